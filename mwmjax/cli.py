@@ -1,0 +1,49 @@
+"""The `mwm` command. Each sub-command lives in `mwmjax/commands/<name>.py` and exposes
+`register(subparsers)`, which adds its parser and sets `func(args) -> int | None`."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from mwmjax import __version__
+from mwmjax.errors import MWMError
+
+# Sub-command modules, in the order `mwm --help` lists them.
+COMMAND_MODULES = [
+    "mwmjax.commands.version",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mwm",
+        description="Mobile World Models in pure JAX: train, post-train, evaluate and plan with navigation world models.",
+    )
+    parser.add_argument("--version", action="version", version=f"mwmjax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        rc = args.func(args)
+    except MWMError as e:
+        print(f"mwm: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("mwm: interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of the `mwm` CLI, one module each (see mwmjax/cli.py)."""

@@ -1,0 +1,157 @@
+"""Pure layers over explicit parameter dicts (NHWC images, (in, out) kernels).
+
+A Linear is {"kernel": (in, out), "bias": (out,)}; a Conv2d is {"kernel": (kh, kw, in, out),
+"bias": (out,)} (HWIO). Every layer computes in the dtype of its input and casts float32
+parameters to it, so bf16 compute with float32 master weights is the caller's `x.astype(bf16)`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+Params = dict
+
+
+# ---------------------------------------------------------------------------- initialisers
+def xavier_uniform(key, fan_in: int, fan_out: int, shape=None, dtype=jnp.float32):
+    """torch.nn.init.xavier_uniform_ for a weight of `shape` (default (fan_in, fan_out))."""
+    limit = math.sqrt(6.0 / (fan_in + fan_out))
+    return jax.random.uniform(key, shape or (fan_in, fan_out), dtype, -limit, limit)
+
+
+def linear_init(key, fan_in: int, fan_out: int, *, init: str = "xavier", std: float = 0.02) -> Params:
+    """A Linear with zero bias; `init` is "xavier", "normal" (N(0, std)), "zeros" or "torch"
+    (nn.Linear's default kaiming-uniform(a=√5) weight and uniform bias)."""
+    if init == "xavier":
+        w = xavier_uniform(key, fan_in, fan_out)
+        b = jnp.zeros((fan_out,), jnp.float32)
+    elif init == "normal":
+        w = std * jax.random.normal(key, (fan_in, fan_out), jnp.float32)
+        b = jnp.zeros((fan_out,), jnp.float32)
+    elif init == "zeros":
+        w = jnp.zeros((fan_in, fan_out), jnp.float32)
+        b = jnp.zeros((fan_out,), jnp.float32)
+    elif init == "torch":
+        kw, kb = jax.random.split(key)
+        bound = 1.0 / math.sqrt(fan_in)
+        w = jax.random.uniform(kw, (fan_in, fan_out), jnp.float32, -bound, bound)
+        b = jax.random.uniform(kb, (fan_out,), jnp.float32, -bound, bound)
+    else:
+        raise ValueError(f"unknown init {init!r}")
+    return {"kernel": w, "bias": b}
+
+
+def conv_init(key, kh: int, kw: int, cin: int, cout: int) -> Params:
+    """nn.Conv2d's default init (kaiming-uniform a=√5 weight, uniform bias), HWIO."""
+    k1, k2 = jax.random.split(key)
+    fan_in = cin * kh * kw
+    bound = 1.0 / math.sqrt(fan_in)
+    return {
+        "kernel": jax.random.uniform(k1, (kh, kw, cin, cout), jnp.float32, -bound, bound),
+        "bias": jax.random.uniform(k2, (cout,), jnp.float32, -bound, bound),
+    }
+
+
+# ---------------------------------------------------------------------------- layers
+def linear(p: Params, x: jax.Array) -> jax.Array:
+    """x: (..., in) -> (..., out)."""
+    y = jnp.matmul(x, p["kernel"].astype(x.dtype))
+    if "bias" in p:
+        y = y + p["bias"].astype(x.dtype)
+    return y
+
+
+def conv2d(p: Params, x: jax.Array, stride: int = 1, padding="SAME") -> jax.Array:
+    """x: (B, H, W, Cin) -> (B, H', W', Cout). `padding` is "SAME", "VALID", an int (symmetric)
+    or ((top, bottom), (left, right))."""
+    if isinstance(padding, int):
+        padding = ((padding, padding), (padding, padding))
+    y = jax.lax.conv_general_dilated(
+        x,
+        p["kernel"].astype(x.dtype),
+        window_strides=(stride, stride),
+        padding=padding,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+    if "bias" in p:
+        y = y + p["bias"].astype(x.dtype)
+    return y
+
+
+def layer_norm(x: jax.Array, eps: float = 1e-6, scale=None, bias=None) -> jax.Array:
+    """LayerNorm over the last axis, statistics in float32."""
+    xf = x.astype(jnp.float32)
+    mean = jnp.mean(xf, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+    y = (xf - mean) * jax.lax.rsqrt(var + eps)
+    if scale is not None:
+        y = y * scale
+    if bias is not None:
+        y = y + bias
+    return y.astype(x.dtype)
+
+
+def group_norm(p: Params | None, x: jax.Array, groups: int, eps: float = 1e-6) -> jax.Array:
+    """GroupNorm over (H, W, C/groups) of NHWC x, statistics in float32; p = {"scale", "bias"}."""
+    b, h, w, c = x.shape
+    xf = x.astype(jnp.float32).reshape(b, h, w, groups, c // groups)
+    mean = jnp.mean(xf, axis=(1, 2, 4), keepdims=True)
+    var = jnp.mean(jnp.square(xf - mean), axis=(1, 2, 4), keepdims=True)
+    y = ((xf - mean) * jax.lax.rsqrt(var + eps)).reshape(b, h, w, c)
+    if p is not None:
+        y = y * p["scale"] + p["bias"]
+    return y.astype(x.dtype)
+
+
+def silu(x):
+    return x * jax.nn.sigmoid(x)
+
+
+def gelu_tanh(x):
+    return jax.nn.gelu(x, approximate=True)
+
+
+def modulate(x, shift, scale):
+    """adaLN modulation; x: (B, N, h), shift/scale: (B, h)."""
+    return x * (1 + scale[:, None, :]) + shift[:, None, :]
+
+
+def split_heads(x: jax.Array, num_heads: int) -> jax.Array:
+    """(B, N, h) -> (B, heads, N, h/heads)."""
+    b, n, h = x.shape
+    return x.reshape(b, n, num_heads, h // num_heads).transpose(0, 2, 1, 3)
+
+
+def merge_heads(x: jax.Array) -> jax.Array:
+    """(B, heads, N, d) -> (B, N, heads*d)."""
+    b, nh, n, d = x.shape
+    return x.transpose(0, 2, 1, 3).reshape(b, n, nh * d)
+
+
+def dot_product_attention(q, k, v) -> jax.Array:
+    """softmax(q·kᵀ/√d)·v with (B, heads, N, d) inputs; softmax in float32."""
+    d = q.shape[-1]
+    logits = jnp.einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(d)), k)
+    w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    return jnp.einsum("bhqk,bhkd->bhqd", w, v)
+
+
+def upsample_nearest2x(x: jax.Array) -> jax.Array:
+    """(B, H, W, C) -> (B, 2H, 2W, C)."""
+    return jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
+
+
+def avg_pool(x: jax.Array, k: int) -> jax.Array:
+    """Non-overlapping k×k average pool of NHWC x."""
+    b, h, w, c = x.shape
+    return x.reshape(b, h // k, k, w // k, k, c).mean(axis=(2, 4))
+
+
+def max_pool(x: jax.Array, window: int, stride: int) -> jax.Array:
+    """torch MaxPool2d(window, stride) without padding on NHWC x."""
+    return jax.lax.reduce_window(
+        x, -jnp.inf, jax.lax.max, (1, window, window, 1), (1, stride, stride, 1), "VALID"
+    )
