@@ -57,10 +57,23 @@ def conv_init(key, kh: int, kw: int, cin: int, cout: int) -> Params:
 
 # ---------------------------------------------------------------------------- layers
 def linear(p: Params, x: jax.Array) -> jax.Array:
-    """x: (..., in) -> (..., out)."""
+    """x: (..., in) -> (..., out).
+
+    A Linear that `mwmjax.lora.inject` has adapted also carries "lora_A" (in, r), "lora_B"
+    (r, out), "lora_scale" (α/r) and optionally "lora_dropout" {"key", "rate"}: the output gains
+    scale·B·A·dropout(x) (peft's LoRA), computed unmerged so only A and B need gradients.
+    """
     y = jnp.matmul(x, p["kernel"].astype(x.dtype))
     if "bias" in p:
         y = y + p["bias"].astype(x.dtype)
+    if "lora_A" in p:
+        xd = x
+        if "lora_dropout" in p:
+            rate = p["lora_dropout"]["rate"]
+            keep = jax.random.bernoulli(p["lora_dropout"]["key"], 1.0 - rate, x.shape)
+            xd = jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
+        low = jnp.matmul(xd, p["lora_A"].astype(x.dtype))
+        y = y + p["lora_scale"].astype(x.dtype) * jnp.matmul(low, p["lora_B"].astype(x.dtype))
     return y
 
 

@@ -1,0 +1,157 @@
+"""Diffusion maths against NWM's create_diffusion (diffusion_nwm.npz) and its laws."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mwmjax import cdit
+from mwmjax import diffusion as D
+from mwmjax.nwm_keys import load_nwm
+
+RESPACINGS = ["250", "25", "5", "ddim10", "10,15,20"]
+
+
+def nhwc(a):
+    return np.moveaxis(a, -3, -1)
+
+
+def nchw(a):
+    return np.moveaxis(np.asarray(a), -1, -3)
+
+
+@pytest.fixture(scope="module")
+def ref(fixtures):
+    return dict(np.load(fixtures / "diffusion_nwm.npz"))
+
+
+@pytest.fixture(scope="module")
+def denoiser(fixtures):
+    params, cfg = load_nwm(fixtures / "cdit_nwm.pth.tar", num_heads=4)
+    io = np.load(fixtures / "cdit_io.npz")
+    y, xc, rel_t = io["y"], nhwc(io["x_cond"]), io["rel_t"]
+    return lambda x, t: cdit.apply(params, cfg, x, t, y, xc, rel_t)
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_schedule_arrays(ref, r):
+    k = r.replace(",", "_")
+    a = D.schedule_arrays(D.kept_steps(r))
+    np.testing.assert_array_equal(a["timestep_map"], ref[f"{k}/timestep_map"])
+    for name in ("betas", "alphas_cumprod", "posterior_log_variance_clipped"):
+        np.testing.assert_allclose(a[name], ref[f"{k}/{name}"], rtol=0, atol=1e-12)
+    s = D.make_schedule(r)
+    np.testing.assert_array_equal(np.asarray(s.timestep_map), ref[f"{k}/timestep_map"])
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_ddim_loop_every_step(ref, denoiser, r):
+    k = r.replace(",", "_")
+    s = D.make_schedule(r)
+    x, (samples, x0s) = jax.jit(lambda z: D.ddim_sample(denoiser, s, z, return_all=True))(nhwc(ref["z"]))
+    np.testing.assert_allclose(nchw(x0s), ref[f"{k}/ddim_pred_xstart"], rtol=1e-4, atol=1e-3 if s.num_steps > 25 else 1e-4)
+    np.testing.assert_allclose(nchw(samples), ref[f"{k}/ddim_samples"], rtol=1e-4, atol=1e-3 if s.num_steps > 25 else 1e-4)
+    np.testing.assert_allclose(nchw(x), ref[f"{k}/ddim_samples"][-1], atol=1e-3)
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_ddim_first_step_one_step_tolerance(ref, denoiser, r):
+    """The top step at one-step tolerance. x̂0 = a·x_t − b·ε with a, b up to ~157 at the top, so
+    x̂0 is compared through the ε it implies (a float32 ulp of ε becomes 1e-4 of x̂0)."""
+    k = r.replace(",", "_")
+    s = D.make_schedule(r)
+    a = D.schedule_arrays(D.kept_steps(r))
+    z = nhwc(ref["z"])
+    top = s.num_steps - 1
+    out = denoiser(z, jnp.full((3,), s.timestep_map[top]))
+    x1, x0 = D.ddim_step(s, out, z, top)
+    ca = np.float32(a["sqrt_recip_alphas_cumprod"][top])
+    cb = np.float32(a["sqrt_recipm1_alphas_cumprod"][top])
+    eps_ref = (ca * z - nhwc(ref[f"{k}/ddim_pred_xstart"][0])) / cb
+    np.testing.assert_allclose(np.asarray(out[..., :4]), eps_ref, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(nchw(x0), ref[f"{k}/ddim_pred_xstart"][0], rtol=1e-4, atol=1e-5 * cb)
+    np.testing.assert_allclose(nchw(x1), ref[f"{k}/ddim_samples"][0], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_ddim_eta05_step(ref, denoiser, r):
+    k = r.replace(",", "_")
+    s = D.make_schedule(r)
+    z = nhwc(ref["z"])
+    top = s.num_steps - 1
+    out, _ = D.ddim_step(s, denoiser(z, jnp.full((3,), s.timestep_map[top])), z, top, eta=0.5,
+                         noise=nhwc(ref[f"{k}/ddim_eta05_step_noise"]))
+    np.testing.assert_allclose(nchw(out), ref[f"{k}/ddim_eta05_step_sample"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_ddpm_loop_with_recorded_noise(ref, denoiser, r):
+    k = r.replace(",", "_")
+    s = D.make_schedule(r)
+    x = jax.jit(lambda z, n: D.ddpm_sample(denoiser, s, z, noise=n))(nhwc(ref["z"]), nhwc(ref[f"{k}/ddpm_noise"]))
+    np.testing.assert_allclose(nchw(x), ref[f"{k}/ddpm_final"], atol=1e-3)
+
+
+def test_training_losses(ref, denoiser):
+    s = D.make_schedule(None)
+    out = D.training_losses(denoiser, s, nhwc(ref["train/x_start"]), ref["train/t"], nhwc(ref["train/noise"]))
+    for name in ("loss", "mse", "vb"):
+        np.testing.assert_allclose(np.asarray(out[name]), ref[f"train/{name}"], rtol=1e-4, atol=1e-5)
+
+
+def test_vb_gradient_reaches_only_variance():
+    s = D.make_schedule(None)
+    x0 = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 4, 3))
+    noise = jax.random.normal(jax.random.PRNGKey(1), x0.shape)
+
+    def vb_of(w):
+        return D.training_losses(lambda x, t: jnp.concatenate([x * w[:3], 0.1 * x * w[3:]], -1), s, x0, jnp.array([10, 500]), noise)["vb"].sum()
+
+    g = jax.grad(vb_of)(jnp.ones((6,)))
+    assert np.all(np.asarray(g[:3]) == 0) and np.any(np.asarray(g[3:]) != 0)
+
+
+def test_traced_stop_single_compile():
+    s = D.make_schedule("ddim5")
+    traces = []
+
+    @jax.jit
+    def run(z, stop):
+        traces.append(1)
+        return D.ddim_sample(lambda x, t: jnp.concatenate([0.1 * x, 0 * x], -1), s, z, stop=stop)
+
+    z = jnp.ones((1, 2, 2, 1))
+    outs = [run(z, k) for k in range(5)]
+    assert len(traces) == 1
+    # stopping later (higher index) leaves the state noisier: the chain is monotone here
+    assert not np.allclose(outs[0], outs[4])
+    x = z
+    for i in (4, 3, 2):  # an eager loop over the same three steps
+        x, _ = D.ddim_step(s, jnp.concatenate([0.1 * x, 0 * x], -1), x, i)
+    np.testing.assert_allclose(outs[2], x, rtol=1e-6)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.integers(1, 60), min_size=1, max_size=4), st.sampled_from([1000, 500, 100]))
+def test_space_timesteps_laws(counts, T):
+    if sum(counts) > T or any(c > T // len(counts) for c in counts):
+        return
+    kept = D.space_timesteps(T, ",".join(map(str, counts)))
+    assert kept == sorted(set(kept)) and kept[0] == 0 and kept[-1] < T
+    assert len(kept) <= sum(counts)
+    a = D.schedule_arrays(kept, T)
+    # respacing preserves the kept cumulative alphas of the original process
+    full = np.cumprod(1 - D.linear_betas(T))
+    np.testing.assert_allclose(a["alphas_cumprod"], full[kept], rtol=1e-10)
+    assert np.all((a["betas"] > 0) & (a["betas"] < 1))
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 999), st.floats(-3, 3))
+def test_xstart_eps_inverse(i, scale):
+    s = D.make_schedule(None)
+    x0 = scale * jnp.ones((1, 2, 2, 1))
+    eps = jnp.full((1, 2, 2, 1), 0.3)
+    xt = D.q_sample(s, x0, jnp.array([i]), eps)
+    np.testing.assert_allclose(D.predict_xstart(s, xt, jnp.array([i]), eps), x0, rtol=2e-3, atol=2e-3)
