@@ -1,0 +1,140 @@
+"""A world model as one value: CDiT parameters + config, tokenizer + config, and the sampler that
+turns (context latents, action, relative time) into the next latent.
+
+`WorldModel` is a pytree (params and tokenizer params are leaves; configs are static aux data),
+so it can be passed straight into jitted functions. Saved as one safetensors file (the project's
+own format, `checkpoints.save_tree`) with the configs in its JSON metadata.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mwmjax import cdit
+from mwmjax import diffusion as D
+from mwmjax.errors import MWMError
+from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
+
+FORMAT = "mwmjax-world-model-v1"
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerConfig:
+    """kind "ddim" (η) or "ddpm" over `steps` respaced steps (NWM's respacing str(steps))."""
+
+    kind: str = "ddim"
+    steps: int = 5
+    eta: float = 0.0
+
+    def __post_init__(self):
+        if self.kind not in ("ddim", "ddpm"):
+            raise MWMError(f"sampler kind must be 'ddim' or 'ddpm', got {self.kind!r}")
+        if self.steps < 1:
+            raise MWMError(f"sampler steps must be >= 1, got {self.steps}")
+
+    @property
+    def name(self) -> str:
+        return f"{self.kind.upper()} {self.steps}"
+
+    def schedule(self) -> D.Schedule:
+        return D.make_schedule(str(self.steps))
+
+    @staticmethod
+    def parse(text: str) -> "SamplerConfig":
+        """"ddim5", "ddim25", "ddpm250", "ddim10:0.5" (η after a colon)."""
+        t = text.strip().lower().replace(" ", "")
+        eta = 0.0
+        if ":" in t:
+            t, e = t.split(":", 1)
+            eta = float(e)
+        for kind in ("ddim", "ddpm"):
+            if t.startswith(kind) and t[len(kind):].isdigit():
+                return SamplerConfig(kind, int(t[len(kind):]), eta)
+        raise MWMError(f"cannot parse sampler {text!r}: use e.g. ddim5, ddim25, ddpm250")
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class WorldModel:
+    params: dict
+    cfg: cdit.CDiTConfig
+    tok_params: Any
+    tok_cfg: TokenizerConfig
+    dataset: str = "sim"  # name of the dataset spec its actions are normalised by
+
+    def tree_flatten(self):
+        return (self.params, self.tok_params), (self.cfg, self.tok_cfg, self.dataset)
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(children[0], aux[0], children[1], aux[1], aux[2])
+
+    def replace(self, **kw) -> "WorldModel":
+        return dataclasses.replace(self, **kw)
+
+    # ------------------------------------------------------------------ maths
+    def denoiser(self, x_cond, y, rel_t):
+        """fn(x_t, t) for the diffusion samplers. x_cond (B, ctx, h, w, c), y (B, 3), rel_t (B,)."""
+        return lambda x, t: cdit.apply(self.params, self.cfg, x, t, y, x_cond, rel_t)
+
+    def encode(self, images, key=None):
+        """images (..., H, W, 3) in [-1, 1] -> latents (..., h, w, c)."""
+        lead = images.shape[:-3]
+        z = tokenizer_encode(self.tok_params, self.tok_cfg, images.reshape((-1,) + images.shape[-3:]), key)
+        return z.reshape(lead + z.shape[1:])
+
+    def decode(self, latents):
+        """latents (..., h, w, c) -> images (..., H, W, 3) in [-1, 1] (unclipped)."""
+        lead = latents.shape[:-3]
+        x = tokenizer_decode(self.tok_params, self.tok_cfg, latents.reshape((-1,) + latents.shape[-3:]))
+        return x.reshape(lead + x.shape[1:])
+
+    def predict(self, x_cond, y, rel_t, key, sampler: SamplerConfig):
+        """Sample the next latent. x_cond (B, ctx, h, w, c), y (B, 3), rel_t (B,) -> (B, h, w, c)."""
+        s = sampler.schedule()
+        shape = (x_cond.shape[0],) + x_cond.shape[2:]
+        k0, k1 = jax.random.split(key)
+        x_T = jax.random.normal(k0, shape, jnp.float32)
+        fn = self.denoiser(x_cond, y, rel_t)
+        if sampler.kind == "ddim":
+            return D.ddim_sample(fn, s, x_T, eta=sampler.eta, key=k1)
+        return D.ddpm_sample(fn, s, x_T, key=k1)
+
+
+def save_model(path, wm: WorldModel, extra: dict | None = None) -> None:
+    """One safetensors file: {"params", "tok_params"} + JSON configs (atomic write)."""
+    from mwmjax import checkpoints
+
+    meta = {"format": FORMAT, "cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
+            "extra": extra or {}}
+    tree = {"params": wm.params, "tok_params": wm.tok_params if wm.tok_params is not None else {}}
+    checkpoints.save_tree(path, tree, metadata=meta)
+
+
+def load_model(path) -> tuple[WorldModel, dict]:
+    """-> (world model, the `extra` metadata it was saved with)."""
+    from mwmjax import checkpoints
+
+    path = Path(path)
+    if not path.exists():
+        raise MWMError(f"world model {path} does not exist")
+    tree, meta = checkpoints.load_tree(path)
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise MWMError(f"{path} is not an mwmjax world model (format {meta.get('format') if isinstance(meta, dict) else None!r}); "
+                       "NWM checkpoints load with mwmjax.checkpoints.load_nwm")
+    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    tok_params = to_jnp(tree.get("tok_params", {})) or None
+    wm = WorldModel(to_jnp(tree["params"]), cdit.CDiTConfig.from_dict(meta["cdit"]), tok_params,
+                    TokenizerConfig.from_dict(meta["tokenizer"]), meta.get("dataset", "sim"))
+    return wm, meta.get("extra", {})
+
+
+def describe(wm: WorldModel) -> str:
+    return json.dumps({"cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
+                       "params": cdit.num_params(wm.params)})

@@ -1,0 +1,192 @@
+"""Stage II: ACC post-training with ICSD (DESIGN §4), one jitted step.
+
+Per training sample: ground-truth context latents, N future targets with their actions and
+relative times. One truncation index k is drawn per step from the training step subset (the
+inference schedule, DDIM 5 by default). For each future frame, in a `lax.scan` carrying the
+rolling context:
+  1. DDIM (η = 0) from Gaussian noise down to t_k under stop-gradient;
+  2. x̂0 at t_k *with gradient* (only the LoRA parameters are differentiated);
+  3. ICSD: the deterministic DDIM chain continued from t_k to the end (stop-gradient) gives the
+     state that few-step inference would produce; it is pushed into the context
+     (`context_state="x0"` pushes x̂0 itself, as MWM's code does — kept for the ablation).
+Loss = mean over frames of LPIPS(decode(x̂0), target) with images in [−1, 1] (L1/L2 variants).
+k is traced: one compilation serves every k.
+
+Batch: ctx_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H, W, 3) images
+or target_latents (B, N, h, w, c) (decoded through the tokenizer, as the reference does);
+actions (B, N, 3); rel_t (B, N).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import jax
+import jax.numpy as jnp
+
+from mwmjax import cdit, lora, optim
+from mwmjax import diffusion as D
+from mwmjax.lpips import LPIPSConfig, lpips
+from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
+
+CONTEXT_STATES = ("ic", "x0")
+LOSSES = ("lpips", "l1", "l2")
+
+
+@dataclasses.dataclass(frozen=True)
+class ACCConfig:
+    lr: float = 2e-4
+    weight_decay: float = 0.0
+    clip_norm: float | None = 10.0
+    total_steps: int = 1500
+    train_steps: int = 5  # the training step subset: NWM's respacing str(train_steps) (DDIM 5 inference)
+    context_state: str = "ic"
+    loss: str = "lpips"
+    lpips_scale: str = "[-1,1]"  # "[0,255]" reproduces the MWM reference's decode scale (parity only)
+    lora: lora.LoRAConfig = lora.LoRAConfig()
+
+    def __post_init__(self):
+        if self.context_state not in CONTEXT_STATES:
+            raise ValueError(f"context_state must be one of {CONTEXT_STATES}, got {self.context_state!r}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.lpips_scale not in ("[-1,1]", "[0,255]"):
+            raise ValueError(f"lpips_scale must be '[-1,1]' or '[0,255]', got {self.lpips_scale!r}")
+
+    @property
+    def adamw(self) -> optim.AdamWConfig:
+        return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
+
+    def schedule(self) -> D.Schedule:
+        return D.make_schedule(str(self.train_steps))
+
+
+def _ddim_range(fn, s: D.Schedule, x, hi, lo):
+    """Deterministic DDIM steps at respaced indices hi, hi−1, …, lo (none when hi < lo); traced bounds."""
+    def body(j, x):
+        i = hi - j
+        t = jnp.full((x.shape[0],), s.timestep_map[i])
+        return D.ddim_step(s, fn(x, t), x, i)[0]
+
+    return jax.lax.fori_loop(0, jnp.maximum(hi - lo + 1, 0), body, x)
+
+
+def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_params, lpips_cfg: LPIPSConfig):
+    """Per-sample loss and latent mse of one frame -> ((B,), (B,)).
+
+    x0, target_latent: (B, h, w, c); pred_img, target_img: (B, H, W, 3) in [−1, 1]. "lpips" compares
+    the decoded images; "l1"/"l2" compare latents, as the reference's mse term does.
+    """
+    diff = x0 - target_latent
+    mse = jnp.mean(diff**2, axis=(1, 2, 3))
+    if cfg.loss == "l2":
+        return mse, mse
+    if cfg.loss == "l1":
+        return jnp.mean(jnp.abs(diff), axis=(1, 2, 3)), mse
+    if cfg.lpips_scale == "[0,255]":
+        # The reference clips the decode and feeds LPIPS 0..255 pixels although LPIPS expects [−1, 1].
+        pred_img = (jnp.clip(pred_img, -1, 1) + 1) * 127.5
+        target_img = (jnp.clip(target_img, -1, 1) + 1) * 127.5
+    return lpips(lpips_params, lpips_cfg, pred_img, target_img), mse
+
+
+def rollout_loss(lora_params, base_params, model_cfg: cdit.CDiTConfig, cfg: ACCConfig, tok_cfg: TokenizerConfig,
+                 tok_params, lpips_params, lpips_cfg, ctx, targets, target_latents, actions, rel_t, k, start_noise,
+                 dropout_key,
+                 schedule: D.Schedule | None = None):
+    """The ACC objective for one batch at truncation index k.
+
+    ctx: (B, ctx, h, w, c) · targets: (B, N, H, W, 3) · target_latents (B, N, h, w, c) · actions (B, N, 3) · rel_t (B, N) ·
+    start_noise: (N, B, h, w, c) · k: () int respaced index. Returns (mean loss, (loss (B,), latent
+    mse (B,), the states pushed into the context (B, N, h, w, c))).
+    """
+    s = cfg.schedule() if schedule is None else schedule
+    top = s.num_steps - 1
+    frozen = jax.tree_util.tree_map(jax.lax.stop_gradient, lora_params)
+
+    def step(context, inp):
+        tau, noise, y, r, target, target_latent = inp
+        dk = None if dropout_key is None else jax.random.fold_in(dropout_key, tau)
+        live = lora.inject(base_params, lora_params, cfg.lora, dk)
+        fixed = lora.inject(base_params, frozen, cfg.lora, dk)
+        fn_live = lambda x, t: cdit.apply(live, model_cfg, x, t, y, context, r)  # noqa: E731
+        fn_fixed = lambda x, t: cdit.apply(fixed, model_cfg, x, t, y, context, r)  # noqa: E731
+        x_k = jax.lax.stop_gradient(_ddim_range(fn_fixed, s, noise, top, k + 1))
+        t_k = jnp.full((x_k.shape[0],), s.timestep_map[k])
+        eps, _ = D.split_output(fn_live(x_k, t_k), x_k.shape[-1])
+        x0 = D.predict_xstart(s, x_k, k, eps)
+        if cfg.context_state == "ic":
+            x0_sg = jax.lax.stop_gradient(x0)
+            x_prev = D.ddim_step_from_x0(s, x0_sg, x_k, k)
+            state = jax.lax.stop_gradient(_ddim_range(fn_fixed, s, x_prev, k - 1, 0))
+        else:
+            state = jax.lax.stop_gradient(x0)
+        pred_img = tokenizer_decode(tok_params, tok_cfg, x0)
+        loss, mse = frame_loss(x0, target_latent, pred_img, target, cfg, lpips_params, lpips_cfg)
+        context = jnp.concatenate([context[:, 1:], state[:, None]], axis=1)
+        return context, (loss, mse, state)
+
+    n = actions.shape[1]
+    xs = (jnp.arange(n), start_noise, jnp.swapaxes(actions, 0, 1), jnp.swapaxes(rel_t, 0, 1), jnp.swapaxes(targets, 0, 1),
+          jnp.swapaxes(target_latents, 0, 1))
+    _, (losses, mses, states) = jax.lax.scan(step, ctx, xs)
+    per_sample, mse = jnp.mean(losses, axis=0), jnp.mean(mses, axis=0)
+    return jnp.mean(per_sample), (per_sample, mse, jnp.swapaxes(states, 0, 1))
+
+
+def prepare_batch(batch: dict, tok_params, tok_cfg: TokenizerConfig):
+    """-> (ctx latents, target images, target latents) from whichever of latents / images the
+    batch carries (missing ones are encoded / decoded through the tokenizer, as the reference does)."""
+    def over_frames(f, a):
+        b, n = a.shape[:2]
+        out = f(tok_params, tok_cfg, a.reshape((b * n,) + a.shape[2:]))
+        return out.reshape((b, n) + out.shape[1:])
+
+    ctx = batch["ctx_latents"] if "ctx_latents" in batch else over_frames(tokenizer_encode, batch["obs"])
+    tl = batch["target_latents"] if "target_latents" in batch else over_frames(tokenizer_encode, batch["targets"])
+    targets = batch["targets"] if "targets" in batch else over_frames(tokenizer_decode, tl)
+    return ctx, targets, tl
+
+
+def init_state(key, base_params: dict, cfg: ACCConfig) -> dict:
+    """Trainable state: LoRA adapters (peft init) and their AdamW moments."""
+    adapters = lora.init(key, base_params, cfg.lora)
+    return {"lora": adapters, "opt": optim.adamw_init(adapters)}
+
+
+def acc_step(state: dict, batch: dict, key: jax.Array, frozen: dict, *, model_cfg: cdit.CDiTConfig, cfg: ACCConfig,
+             tok_cfg: TokenizerConfig, lpips_cfg: LPIPSConfig) -> tuple[dict, dict]:
+    """One ACC + ICSD update of the LoRA adapters.
+
+    frozen: {"params": backbone, "tok_params": tokenizer, "lpips": LPIPS params} — never
+    differentiated or modified. The truncation index, start noises and dropout masks come from key.
+    """
+    s = cfg.schedule()
+    kk, kn, kd = jax.random.split(key, 3)
+    ctx, targets, target_latents = prepare_batch(batch, frozen["tok_params"], tok_cfg)
+    k = jax.random.randint(kk, (), 0, s.num_steps)
+    n = batch["actions"].shape[1]
+    noise = jax.random.normal(kn, (n,) + ctx.shape[:1] + ctx.shape[2:], jnp.float32)
+    dropout_key = kd if cfg.lora.dropout > 0 else None
+    (loss, (per, mse, _)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(
+        state["lora"], frozen["params"], model_cfg, cfg, tok_cfg, frozen["tok_params"], frozen["lpips"], lpips_cfg,
+        ctx, targets, target_latents, batch["actions"], batch["rel_t"], k, noise, dropout_key, s,
+    )
+    lr = optim.constant(state["opt"].step, cfg.lr)
+    new_lora, opt, stats = optim.adamw_update(grads, state["opt"], state["lora"], cfg.adamw, lr=lr)
+    metrics = {"loss": loss, "latent_mse": jnp.mean(mse), "k": k, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
+    return {"lora": new_lora, "opt": opt}, metrics
+
+
+def make_acc_step(model_cfg, cfg: ACCConfig, tok_cfg, lpips_cfg, donate: bool = True):
+    """jit(acc_step) with configs bound: f(state, batch, key, frozen) -> (state, metrics)."""
+    def step(state, batch, key, frozen):
+        return acc_step(state, batch, key, frozen, model_cfg=model_cfg, cfg=cfg, tok_cfg=tok_cfg, lpips_cfg=lpips_cfg)
+
+    return jax.jit(step, donate_argnums=(0,) if donate else ())
+
+
+def merged_params(base_params: dict, lora_params: dict, cfg: ACCConfig) -> dict:
+    """Backbone with the adapters folded in, for inference."""
+    return lora.merge(base_params, lora_params, cfg.lora)
+
+

@@ -1,0 +1,107 @@
+"""Stage I: teacher-forced diffusion pretraining of the CDiT, one jitted step.
+
+Batch layout as NWM: each observation carries `ctx` context frames and G goals; the goals are
+flattened into the batch, each paired with its observation's context.
+    obs: (B, ctx, H, W, 3) images in [-1, 1] (or "obs_latents" (B, ctx, h, w, c))
+    goals: (B, G, H, W, 3) (or "goal_latents" (B, G, h, w, c)) · actions: (B, G, 3) · rel_t: (B, G)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mwmjax import cdit, optim
+from mwmjax import diffusion as D
+from mwmjax.tokenizer import TokenizerConfig, tokenizer_encode
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage1Config:
+    lr: float = 6e-5
+    weight_decay: float = 0.0
+    clip_norm: float | None = 10.0
+    warmup: int = 0
+    total_steps: int = 100_000
+    lr_schedule: str = "constant"  # "constant" | "warmup_constant" | "warmup_cosine"
+    ema_decay: float = 0.9999
+    num_diffusion_steps: int = 1000
+
+    @property
+    def adamw(self) -> optim.AdamWConfig:
+        return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
+
+
+def learning_rate(cfg, step):
+    """The schedule named by cfg.lr_schedule at `step` (updates applied so far)."""
+    if cfg.lr_schedule == "constant":
+        return optim.constant(step, cfg.lr)
+    if cfg.lr_schedule == "warmup_constant":
+        return optim.warmup_constant(step, cfg.lr, cfg.warmup)
+    if cfg.lr_schedule == "warmup_cosine":
+        return optim.warmup_cosine(step, cfg.lr, cfg.warmup, cfg.total_steps)
+    raise ValueError(f"unknown lr_schedule {cfg.lr_schedule!r}")
+
+
+def init_state(params: dict) -> dict:
+    """Training state: params, their EMA, AdamW moments. (The step count lives in opt.step.)"""
+    return {"params": params, "ema": jax.tree_util.tree_map(jnp.array, params), "opt": optim.adamw_init(params)}
+
+
+def encode_batch(batch: dict, tok_params, tok_cfg: TokenizerConfig, key=None) -> tuple[jax.Array, jax.Array]:
+    """-> (context latents (B, ctx, h, w, c), goal latents (B, G, h, w, c))."""
+    def enc(images):
+        b, n = images.shape[:2]
+        z = tokenizer_encode(tok_params, tok_cfg, images.reshape((b * n,) + images.shape[2:]), key)
+        return z.reshape((b, n) + z.shape[1:])
+
+    ctx = batch["obs_latents"] if "obs_latents" in batch else enc(batch["obs"])
+    goals = batch["goal_latents"] if "goal_latents" in batch else enc(batch["goals"])
+    return ctx, goals
+
+
+def flatten_goals(ctx, goals, actions, rel_t):
+    """Pair every goal with its observation's context: leading (B, G) -> (B·G)."""
+    b, g = goals.shape[:2]
+    x_cond = jnp.repeat(ctx, g, axis=0)
+    return x_cond, goals.reshape((b * g,) + goals.shape[2:]), actions.reshape(b * g, 3), rel_t.reshape(b * g)
+
+
+def loss_fn(params, model_cfg: cdit.CDiTConfig, schedule: D.Schedule, x_cond, x_start, y, rel_t, key):
+    """Mean Stage I loss over the flattened batch and its per-term metrics."""
+    kt, kn = jax.random.split(key)
+    n = x_start.shape[0]
+    i = jax.random.randint(kt, (n,), 0, schedule.num_steps)
+    noise = jax.random.normal(kn, x_start.shape, x_start.dtype)
+    fn = lambda x, t: cdit.apply(params, model_cfg, x, t, y, x_cond, rel_t)  # noqa: E731
+    terms = D.training_losses(fn, schedule, x_start, i, noise)
+    return jnp.mean(terms["loss"]), {"mse": jnp.mean(terms["mse"]), "vb": jnp.mean(terms["vb"])}
+
+
+def train_step(state: dict, batch: dict, key: jax.Array, *, model_cfg: cdit.CDiTConfig, train_cfg: Stage1Config,
+               tok_cfg: TokenizerConfig, tok_params: Any = None) -> tuple[dict, dict]:
+    """One Stage I update (jit with the keyword configs static via `make_train_step`)."""
+    schedule = D.make_schedule(None, train_cfg.num_diffusion_steps)
+    kenc, kloss = jax.random.split(key)
+    ctx, goals = encode_batch(batch, tok_params, tok_cfg)
+    x_cond, x_start, y, rel_t = flatten_goals(ctx, goals, batch["actions"], batch["rel_t"])
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state["params"], model_cfg, schedule, x_cond, x_start, y, rel_t, kloss
+    )
+    lr = learning_rate(train_cfg, state["opt"].step)
+    params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], train_cfg.adamw, lr=lr)
+    ema = optim.ema_update(state["ema"], params, train_cfg.ema_decay)
+    metrics = {"loss": loss, **aux, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
+    return {"params": params, "ema": ema, "opt": opt}, metrics
+
+
+def make_train_step(model_cfg, train_cfg, tok_cfg, donate: bool = True):
+    """jit(train_step) with the configs bound: f(state, batch, key, tok_params) -> (state, metrics)."""
+    def step(state, batch, key, tok_params):
+        return train_step(state, batch, key, model_cfg=model_cfg, train_cfg=train_cfg, tok_cfg=tok_cfg,
+                          tok_params=tok_params)
+
+    return jax.jit(step, donate_argnums=(0,) if donate else ())

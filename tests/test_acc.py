@@ -1,0 +1,148 @@
+"""Stage II ACC + ICSD: parity with MWM's objective, one compilation for every k, LoRA-only updates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mwmjax import cdit, lora
+from mwmjax import diffusion as D
+from mwmjax.lpips import LPIPSConfig, init_lpips, load_lpips
+from mwmjax.nwm_keys import load_nwm
+from mwmjax.tokenizer import pixel_tokenizer, vae_tokenizer
+from mwmjax.train import acc
+
+
+def nhwc(a):
+    return np.moveaxis(a, -3, -1)
+
+
+def test_loss_matches_mwm_reference(fixtures):
+    """context_state="x0", the fixture's k and start noises, LPIPS on the reference's [0, 255] decode."""
+    params, cfg = load_nwm(fixtures / "cdit_nwm.pth.tar", num_heads=4)
+    tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
+    lp, lc = load_lpips("alex", fixtures / "alexnet_features_random.pth", fixtures / "lpips_alex_lin_v0.1.pth")
+    d = np.load(fixtures / "acc_loss_mwm.npz")
+    schedule = D.schedule_from_steps(list(d["timestep_map"]))
+    c = acc.ACCConfig(context_state="x0", lpips_scale="[0,255]", lora=lora.LoRAConfig(r=4, dropout=0.0))
+    adapters = lora.init(jax.random.PRNGKey(0), params, c.lora)  # B = 0: the adapted model is the base model
+    ctx, targets, tl = acc.prepare_batch({"ctx_latents": nhwc(d["x_cond"]), "target_latents": nhwc(d["target"])},
+                                         tok_params, tok_cfg)
+    start_noise = nhwc(d["noise"])[0::6]  # the frame's start draw; the 5 DDIM draws are multiplied by σ = 0
+    loss, (per, mse, _) = jax.jit(acc.rollout_loss, static_argnums=(2, 3, 4, 7))(
+        adapters, params, cfg, c, tok_cfg, tok_params, lp, lc, ctx, targets, tl, d["actions"], d["rel_t"],
+        int(d["truncation_index"]), start_noise, None, schedule)
+    np.testing.assert_allclose(np.asarray(per), d["loss"], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(mse), d["mse"], rtol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = cdit.CDiTConfig(input_size=8, in_channels=3, hidden_size=48, depth=2, num_heads=4, context_size=2)
+    params = cdit.init(jax.random.PRNGKey(0), cfg)
+    # give the zero-initialised adaLN/final layers weights so gradients reach the adapters
+    params = jax.tree_util.tree_map_with_path(
+        lambda p, a: 0.02 * jax.random.normal(jax.random.PRNGKey(len(p)), a.shape) if "adaLN" in str(p) or "final" in str(p) else a,
+        params)
+    tok = pixel_tokenizer()
+    lc = LPIPSConfig("alex")
+    lp = init_lpips(jax.random.PRNGKey(3), lc)
+    return cfg, params, tok, lc, lp
+
+
+def _batch(key, b=2, n=3, ctx=2):
+    ks = jax.random.split(key, 4)
+    return {
+        "obs": jax.random.uniform(ks[0], (b, ctx, 32, 32, 3), minval=-1, maxval=1)[:, :, ::4, ::4],
+        "targets": jax.random.uniform(ks[1], (b, n, 32, 32, 3), minval=-1, maxval=1)[:, :, ::4, ::4],
+        "actions": jax.random.normal(ks[2], (b, n, 3)) * 0.3,
+        "rel_t": jnp.full((b, n), 1 / 128),
+    }
+
+
+def test_one_compile_every_k_and_frozen_backbone(tiny):
+    cfg, params, tok, lc, lp = tiny
+    c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, alpha=4, dropout=0.1), lr=1e-2)
+    state = acc.init_state(jax.random.PRNGKey(1), params, c)
+    frozen = {"params": params, "tok_params": None, "lpips": lp}
+    before = jax.tree_util.tree_map(lambda a: np.asarray(a).tobytes(), params)
+    traces = []
+
+    def counted(state, batch, key, frozen):
+        traces.append(1)
+        return acc.acc_step(state, batch, key, frozen, model_cfg=cfg, cfg=c, tok_cfg=tok, lpips_cfg=lc)
+
+    step = jax.jit(counted)
+    ks, losses = set(), []
+    for i in range(20):
+        state, m = step(state, _batch(jax.random.PRNGKey(100 + i)), jax.random.PRNGKey(i), frozen)
+        ks.add(int(m["k"]))
+        losses.append(float(m["loss"]))
+    assert len(traces) == 1, "acc_step retraced"
+    assert len(ks) >= 3, ks
+    assert all(np.isfinite(losses))
+    after = jax.tree_util.tree_map(lambda a: np.asarray(a).tobytes(), params)
+    assert before == after
+    assert float(jnp.abs(state["lora"]["blocks/adaLN_modulation"]["B"]).max()) > 0  # adapters did move
+
+
+def test_gradient_only_for_lora_leaves(tiny):
+    """The differentiated argument is the adapter tree alone: the backbone never gets a gradient."""
+    cfg, params, tok, lc, lp = tiny
+    c = acc.ACCConfig(loss="lpips", lora=lora.LoRAConfig(r=4, alpha=4, dropout=0.0))
+    adapters = acc.init_state(jax.random.PRNGKey(1), params, c)["lora"]
+    b = _batch(jax.random.PRNGKey(5))
+    ctx, targets, tl = acc.prepare_batch(b, None, tok)
+    noise = jax.random.normal(jax.random.PRNGKey(6), (3, 2, 8, 8, 3))
+    f = lambda ad: acc.rollout_loss(ad, params, cfg, c, tok, None, lp, lc, ctx, targets, tl, b["actions"], b["rel_t"],
+                                    jnp.asarray(2), noise, None)[0]
+    g = jax.grad(f)(adapters)
+    assert sorted(g) == sorted(adapters)
+    gb = np.asarray(g["blocks/adaLN_modulation"]["B"])
+    assert np.isfinite(gb).all() and np.abs(gb).max() > 0
+    # the jaxpr of the gradient holds no cotangent for a backbone leaf: it is a closed-over constant
+    jaxpr = jax.make_jaxpr(jax.grad(f))(adapters)
+    assert len(jaxpr.out_avals) == len(jax.tree_util.tree_leaves(adapters))
+
+
+def test_truncation_extremes_agree_with_plain_ddim(tiny):
+    """k = 0 with ICSD pushes the full 5-step DDIM sample: the context equals ordinary inference."""
+    cfg, params, tok, lc, lp = tiny
+    c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=0.0))
+    s = c.schedule()
+    x_T = jax.random.normal(jax.random.PRNGKey(0), (2, 8, 8, 3))
+    xc = jax.random.normal(jax.random.PRNGKey(1), (2, 2, 8, 8, 3))
+    y, r = jnp.zeros((2, 3)), jnp.full((2,), 1 / 128)
+    fn = lambda x, t: cdit.apply(params, cfg, x, t, y, xc, r)
+    full = D.ddim_sample(fn, s, x_T)
+    x_k = acc._ddim_range(fn, s, x_T, s.num_steps - 1, 1)
+    eps = fn(x_k, jnp.full((2,), s.timestep_map[0]))[..., :3]
+    x0 = D.predict_xstart(s, x_k, 0, eps)
+    np.testing.assert_allclose(D.ddim_step_from_x0(s, x0, x_k, 0), full, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(acc._ddim_range(fn, s, x_T, s.num_steps - 1, 0), full, rtol=1e-6)
+
+
+@pytest.mark.parametrize("k", [0, 2, 4])
+def test_icsd_context_is_the_five_step_inference_state(tiny, k):
+    """With ICSD every pushed state is exactly what plain 5-step DDIM would produce from the same
+    start noise and context, whatever k; with "x0" it is x̂0 at t_k."""
+    cfg, params, tok, lc, lp = tiny
+    c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=0.0))
+    adapters = acc.init_state(jax.random.PRNGKey(1), params, c)["lora"]
+    b = _batch(jax.random.PRNGKey(7))
+    ctx, targets, tl = acc.prepare_batch(b, None, tok)
+    noise = jax.random.normal(jax.random.PRNGKey(8), (3, 2, 8, 8, 3))
+    s = c.schedule()
+    _, (_, _, states) = acc.rollout_loss(adapters, params, cfg, c, tok, None, lp, lc, ctx, targets, tl, b["actions"],
+                                         b["rel_t"], jnp.asarray(k), noise, None)
+    context = ctx
+    for tau in range(3):
+        fn = lambda x, t: cdit.apply(params, cfg, x, t, b["actions"][:, tau], context, b["rel_t"][:, tau])
+        want = D.ddim_sample(fn, s, noise[tau])
+        np.testing.assert_allclose(states[:, tau], want, rtol=1e-4, atol=1e-5)
+        context = jnp.concatenate([context[:, 1:], want[:, None]], axis=1)
+    c0 = acc.ACCConfig(loss="l2", context_state="x0", lora=c.lora)
+    _, (_, _, states_x0) = acc.rollout_loss(adapters, params, cfg, c0, tok, None, lp, lc, ctx, targets, tl,
+                                            b["actions"], b["rel_t"], jnp.asarray(k), noise, None)
+    same = np.allclose(states_x0, states, atol=1e-5)
+    assert same == (k == 0)  # at k = 0 the chain ends at x̂0 itself
