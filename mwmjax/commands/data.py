@@ -1,0 +1,28 @@
+"""`mwm data`: dataset tools. Each sub-command lives in a module listed in DATA_SUBCOMMANDS that
+exposes `register(data_sub)` (adds its parser to the `mwm data` sub-parsers and sets
+`func(args) -> int`)."""
+
+from __future__ import annotations
+
+import importlib
+
+# Modules providing `mwm data <sub-command>`, in the order `mwm data --help` lists them.
+# To add one (e.g. `mwm data synth`), append its module path here: "data_tools.synth".
+DATA_SUBCOMMANDS = [
+    "data_tools.ingest",
+    "data_tools.synth",
+]
+
+
+def register(sub):
+    p = sub.add_parser("data", help="dataset tools: ingest robot logs into NWM-format trajectories",
+                       description="Dataset tools.")
+    data_sub = p.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
+    for name in DATA_SUBCOMMANDS:
+        importlib.import_module(name).register(data_sub)
+    p.set_defaults(func=lambda args: _help(p))
+
+
+def _help(parser) -> int:
+    parser.print_help()
+    return 0
