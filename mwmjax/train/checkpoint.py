@@ -1,0 +1,70 @@
+"""Training checkpoints: everything needed to continue bit-for-bit, in one file written atomically.
+
+`<run>/checkpoint.safetensors` holds {"state": the stage's training state (params, EMA, optimiser
+or LoRA + optimiser), "key": the run's base PRNG key} and metadata {stage, step, iterator position,
+the run config}. The previous checkpoint survives a crash mid-write (temporary name, then rename).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from mwmjax import checkpoints, optim
+from mwmjax.errors import MWMError
+
+FORMAT = "mwmjax-train-checkpoint-v1"
+FILENAME = "checkpoint.safetensors"
+
+
+def _to_plain(state):
+    """AdamWState (a NamedTuple) -> dict, so the tree format stores it by field name."""
+    if isinstance(state, optim.AdamWState):
+        return {"__adamw__": {"step": state.step, "mu": _to_plain(state.mu), "nu": _to_plain(state.nu)}}
+    if isinstance(state, dict):
+        return {k: _to_plain(v) for k, v in state.items()}
+    return state
+
+
+def _from_plain(tree):
+    if isinstance(tree, dict):
+        if set(tree) == {"__adamw__"}:
+            t = tree["__adamw__"]
+            return optim.AdamWState(jnp.asarray(t["step"]), _from_plain(t["mu"]), _from_plain(t["nu"]))
+        return {k: _from_plain(v) for k, v in tree.items()}
+    return jnp.asarray(tree) if hasattr(tree, "dtype") else tree
+
+
+def save(run_dir, *, stage: str, step: int, state, key, iterator_state: dict, config: dict) -> Path:
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / FILENAME
+    state = jax.device_get(state)
+    meta = {"format": FORMAT, "stage": stage, "step": int(step), "iterator": iterator_state, "config": config}
+    checkpoints.save_tree(path, {"state": _to_plain(state), "key": jax.device_get(key)}, metadata=meta)
+    return path
+
+
+def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "lora", "data")):
+    """-> (state, key, step, iterator_state). Refuses a checkpoint of another stage or whose config
+    differs in the sections that define the computation (`check_keys`)."""
+    path = Path(run_dir) / FILENAME
+    if not path.exists():
+        raise MWMError(f"no checkpoint to resume at {path}: run without --resume first")
+    try:
+        tree, meta = checkpoints.load_tree(path)
+    except MWMError as e:
+        raise MWMError(f"checkpoint {path} is corrupt or unreadable ({e}); remove it or restore a backup") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise MWMError(f"{path} is not an mwmjax training checkpoint")
+    if meta["stage"] != stage:
+        raise MWMError(f"{path} is a {meta['stage']!r} checkpoint; cannot resume it as {stage!r}")
+    saved = meta.get("config", {})
+    diff = [k for k in check_keys if json.dumps(saved.get(k), sort_keys=True) != json.dumps(config.get(k), sort_keys=True)]
+    if diff:
+        raise MWMError(f"{path} was written with a different config (sections {diff} differ); "
+                       "resume with the config it was trained with or start a new run directory")
+    return _from_plain(tree["state"]), jnp.asarray(tree["key"]), int(meta["step"]), meta["iterator"]
