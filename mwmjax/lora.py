@@ -1,6 +1,6 @@
 """LoRA adapters (peft semantics) on the CDiT's Linear layers, default: every adaLN modulation.
 
-An adapter set is a dict {path: {"A": (…, in, r), "B": (…, r, out)}} keyed by the "/"-joined
+An adapter set is a dict {path: {"A": (…, in, r), "B": (…, r, out)}} keyed by the "."-joined
 path of the target Linear in the parameter tree (stacked block Linears carry the leading depth
 axis). `inject` puts the adapters into a copy of the base tree for `nn.linear` to apply unmerged
 (the form training differentiates); `merge` folds them into the base kernels for inference.
@@ -49,7 +49,7 @@ def _matches(module: str, targets) -> bool:
 
 
 def _get(tree, path: str):
-    for k in path.split("/"):
+    for k in path.split("."):
         tree = tree[k]
     return tree
 
@@ -76,7 +76,7 @@ def init(key: jax.Array, params: dict, cfg: LoRAConfig) -> dict:
 
 def _replace(tree: dict, path: str, fn) -> dict:
     """A shallow-copied tree with the node at `path` replaced by fn(node)."""
-    head, _, rest = path.partition("/")
+    head, _, rest = path.partition(".")
     new = dict(tree)
     new[head] = fn(tree[head]) if not rest else _replace(tree[head], rest, fn)
     return new

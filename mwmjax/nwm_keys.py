@@ -253,16 +253,16 @@ def save_nwm(path, params: dict, cfg: CDiTConfig) -> None:
 
 
 def linear_module_names(params: dict) -> dict[str, list[str]]:
-    """Every Linear of a CDiT pytree: its "/"-joined path -> the torch module name(s) it holds
+    """Every Linear of a CDiT pytree: its "."-joined path -> the torch module name(s) it holds
     (one per block for the stacked block Linears). The cross-attention in-projection is not a
     torch Linear module and is not listed."""
     depth = params["blocks"]["attn"]["qkv"]["kernel"].shape[0]
     out = {}
     for name, path in _EMBEDDERS.items():
-        out["/".join(path + ("fc1",))] = [f"{name}.mlp.0"]
-        out["/".join(path + ("fc2",))] = [f"{name}.mlp.2"]
+        out[".".join(path + ("fc1",))] = [f"{name}.mlp.0"]
+        out[".".join(path + ("fc2",))] = [f"{name}.mlp.2"]
     for tname, path in _BLOCK_LINEARS.items():
-        out["/".join(("blocks",) + path)] = [f"blocks.{i}.{tname}" for i in range(depth)]
-    out["final_layer/linear"] = ["final_layer.linear"]
-    out["final_layer/adaLN_modulation"] = ["final_layer.adaLN_modulation.1"]
+        out[".".join(("blocks",) + path)] = [f"blocks.{i}.{tname}" for i in range(depth)]
+    out["final_layer.linear"] = ["final_layer.linear"]
+    out["final_layer.adaLN_modulation"] = ["final_layer.adaLN_modulation.1"]
     return out

@@ -83,7 +83,7 @@ def test_one_compile_every_k_and_frozen_backbone(tiny):
     assert all(np.isfinite(losses))
     after = jax.tree_util.tree_map(lambda a: np.asarray(a).tobytes(), params)
     assert before == after
-    assert float(jnp.abs(state["lora"]["blocks/adaLN_modulation"]["B"]).max()) > 0  # adapters did move
+    assert float(jnp.abs(state["lora"]["blocks.adaLN_modulation"]["B"]).max()) > 0  # adapters did move
 
 
 def test_gradient_only_for_lora_leaves(tiny):
@@ -98,7 +98,7 @@ def test_gradient_only_for_lora_leaves(tiny):
                                     jnp.asarray(2), noise, None)[0]
     g = jax.grad(f)(adapters)
     assert sorted(g) == sorted(adapters)
-    gb = np.asarray(g["blocks/adaLN_modulation"]["B"])
+    gb = np.asarray(g["blocks.adaLN_modulation"]["B"])
     assert np.isfinite(gb).all() and np.abs(gb).max() > 0
     # the jaxpr of the gradient holds no cotangent for a backbone leaf: it is a closed-over constant
     jaxpr = jax.make_jaxpr(jax.grad(f))(adapters)

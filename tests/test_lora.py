@@ -29,7 +29,7 @@ def test_peft_adapter_reproduces_lora_io(base, io, fixtures):
     params, cfg = base
     adapters, lcfg = lora.load_peft(fixtures / "lora_adapter", params)
     assert (lcfg.r, lcfg.alpha, lcfg.dropout, lcfg.target_modules) == (8, 16.0, 0.1, ("adaLN_modulation.1",))
-    assert sorted(adapters) == ["blocks/adaLN_modulation", "final_layer/adaLN_modulation"]
+    assert sorted(adapters) == ["blocks.adaLN_modulation", "final_layer.adaLN_modulation"]
     want = nhwc(np.load(fixtures / "lora_io.npz")["out"])
     out = cdit.apply(lora.inject(params, adapters, lcfg), cfg, *io)
     np.testing.assert_allclose(np.asarray(out), want, rtol=1e-4, atol=1e-5)
@@ -60,7 +60,7 @@ def test_init_is_peft_like_and_identity(base, io):
     params, cfg = base
     lcfg = lora.LoRAConfig(r=4, alpha=8)
     adapters = lora.init(jax.random.PRNGKey(0), params, lcfg)
-    a = adapters["blocks/adaLN_modulation"]
+    a = adapters["blocks.adaLN_modulation"]
     assert a["A"].shape == (cfg.depth, cfg.hidden_size, 4) and a["B"].shape == (cfg.depth, 4, 11 * cfg.hidden_size)
     assert float(jnp.abs(a["A"]).max()) <= 1 / np.sqrt(cfg.hidden_size) and float(jnp.abs(a["B"]).max()) == 0
     np.testing.assert_array_equal(cdit.apply(lora.inject(params, adapters, lcfg), cfg, *io), cdit.apply(params, cfg, *io))

@@ -1,0 +1,17 @@
+# Stage II of `mwm demo`: ACC + ICSD post-training (LoRA on every adaLN modulation) of the demo's
+# Stage I model, 5-step DDIM training subset, LPIPS loss, 8-frame rollouts in a 16-frame window.
+stage: acc
+seed: 1
+init: {world_model: runs/demo/stage1/model.safetensors}
+data:
+  source: sim
+  dataset: sim
+  image_size: 64
+  num_future: 8
+  window: 16
+  num_workers: 2
+  sim: {seed: 0, num_traj: 64, traj_len: 128}
+acc: {batch_size: 4, steps: 200, lr: 2.0e-4, clip_norm: 10.0, train_steps: 5, context_state: ic, loss: lpips}
+lora: {r: 16, alpha: 16, dropout: 0.1}
+lpips: {net: alex}
+log: {every: 5, sample_every: 100, ckpt_every: 50}

@@ -1,0 +1,124 @@
+"""The training runner: exact resume, refused checkpoints, data parallelism, both stages end to end."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from mwmjax.checkpoints import load_tree
+from mwmjax.cli import main
+from mwmjax.errors import MWMError
+from mwmjax.model import load_model
+from mwmjax.train import loop
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ROOT / "experiments" / "configs" / "tiny_stage1.yaml"
+
+
+def _losses(run):
+    return [json.loads(line)["loss"] for line in (run / "metrics.jsonl").read_text().splitlines() if "loss" in line]
+
+
+def _state(run):
+    tree, meta = load_tree(run / "checkpoint.safetensors")
+    return tree["state"], meta
+
+
+def test_resume_is_bit_for_bit(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    loop.run_stage1(TINY, straight, max_steps=6, progress=False)
+    loop.run_stage1(TINY, split, max_steps=3, progress=False)
+    loop.run_stage1(TINY, split, max_steps=6, resume=True, progress=False)
+    assert len(_losses(straight)) == 6
+    assert _losses(split) == _losses(straight)
+    (a, meta_a), (b, meta_b) = _state(straight), _state(split)
+    assert meta_a["step"] == meta_b["step"] == 6 and meta_a["iterator"] == meta_b["iterator"]
+    flat_a, flat_b = jax.tree_util.tree_leaves_with_path(a), jax.tree_util.tree_leaves_with_path(b)
+    assert [p for p, _ in flat_a] == [p for p, _ in flat_b]
+    for (p, x), (_, y) in zip(flat_a, flat_b):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), p
+    wm, extra = load_model(straight / "model.safetensors")
+    assert extra["stage"] == "stage1" and wm.cfg.hidden_size == 64
+
+
+def test_bad_checkpoints_are_refused(tmp_path):
+    run = tmp_path / "run"
+    loop.run_stage1(TINY, run, max_steps=2, progress=False)
+    cfg = loop.C.load_config(TINY)
+    cfg["train"]["lr"] = 1.0
+    with pytest.raises(MWMError, match="different config"):
+        loop.run_stage1(cfg, run, max_steps=4, resume=True, progress=False)
+    with pytest.raises(MWMError, match="stage1"):
+        loop.run_acc({**loop.C.load_config(TINY), "init": {"world_model": str(run / "model.safetensors")},
+                      "acc": {"loss": "l2", "steps": 2}}, run, resume=True, progress=False)
+    ck = run / "checkpoint.safetensors"
+    good = ck.read_bytes()
+    ck.write_bytes(good[: len(good) // 2])
+    with pytest.raises(MWMError, match="corrupt"):
+        loop.run_stage1(TINY, run, max_steps=4, resume=True, progress=False)
+    with pytest.raises(MWMError, match="no checkpoint"):
+        loop.run_stage1(TINY, tmp_path / "empty", resume=True, progress=False)
+
+
+def test_acc_runner_end_to_end_and_resume(tmp_path):
+    base = tmp_path / "base"
+    loop.run_stage1(TINY, base, max_steps=2, progress=False)
+    cfg = {**loop.C.load_config(TINY), "init": {"world_model": str(base / "model.safetensors")}}
+    cfg["data"] = {**cfg["data"], "num_future": 3, "window": 4}
+    cfg["acc"] = {"batch_size": 2, "steps": 4, "loss": "l2", "lr": 1e-3}
+    cfg["lora"] = {"r": 4, "alpha": 4, "dropout": 0.1}
+    cfg["log"] = {"every": 1, "ckpt_every": 2, "sample_every": 4}
+    straight, split = tmp_path / "acc", tmp_path / "acc_split"
+    out = loop.run_acc(cfg, straight, progress=False)
+    assert out["step"] == 4 and np.isfinite(out["last"]["loss"])
+    assert (straight / "adapter" / "adapter_model.safetensors").exists() and (straight / "samples" / "step_000004.png").exists()
+    loop.run_acc(cfg, split, max_steps=2, progress=False)
+    loop.run_acc(cfg, split, resume=True, progress=False)
+    assert _losses(split) == _losses(straight)
+    merged, extra = load_model(straight / "model.safetensors")
+    backbone, _ = load_model(base / "model.safetensors")
+    assert extra["stage"] == "acc"
+    # the adapters were merged: adaLN weights moved, every other backbone weight is untouched
+    ada = lambda wm: np.asarray(wm.params["blocks"]["adaLN_modulation"]["kernel"])
+    assert not np.array_equal(ada(merged), ada(backbone))
+    np.testing.assert_array_equal(merged.params["blocks"]["mlp"]["fc1"]["kernel"], backbone.params["blocks"]["mlp"]["fc1"]["kernel"])
+
+
+def test_cli_train(tmp_path, capsys):
+    assert main(["train", "stage1", "--config", str(TINY), "--out", str(tmp_path / "r"), "--steps", "2", "--no-progress",
+                 "--set", "train.batch_size=2"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["step"] == 2 and Path(out["model"]).exists()
+    assert main(["train", "acc", "--config", str(TINY), "--out", str(tmp_path / "r2")]) == 2  # stage mismatch
+    assert "stage1" in capsys.readouterr().err
+
+
+SHARDED = r"""
+import os, sys, json
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+import jax, numpy as np
+from mwmjax.train import loop
+assert len(jax.devices()) == 4
+cfg = loop.C.load_config(sys.argv[1])
+outs = {}
+for devices, fsdp in ((1, False), (4, False), (4, True)):
+    c = {**cfg, "train": {**cfg["train"], "devices": devices, "fsdp": fsdp}}
+    r = loop.run_stage1(c, sys.argv[2] + f"/d{devices}{fsdp}", max_steps=3, progress=False)
+    outs[(devices, fsdp)] = jax.tree_util.tree_leaves(jax.device_get(r["state"]["params"]))
+for k in ((4, False), (4, True)):
+    for a, b in zip(outs[(1, False)], outs[k]):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-6)
+print("ok")
+"""
+
+
+def test_data_parallel_step_equals_single_device(tmp_path):
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True, env=env,
+                       timeout=600)
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
