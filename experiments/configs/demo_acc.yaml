@@ -6,7 +6,7 @@ init: {world_model: runs/demo/stage1/model.safetensors}
 data:
   source: sim
   dataset: sim
-  image_size: 64
+  image_size: 32
   num_future: 8
   window: 16
   num_workers: 2
