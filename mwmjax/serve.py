@@ -1,0 +1,459 @@
+"""A robot-facing inference service over HTTP (standard library only: http.server).
+
+Endpoints (JSON responses; localhost by default):
+
+    GET  /health   -> {"status": "ok", "image_size": [H, W], "context_size": n, "queue_depth": q, ...}
+    POST /plan     -> the CEM plan towards a goal image
+    POST /rollout  -> predicted frames for a given action sequence
+
+Request bodies are either JSON with base64-encoded images or multipart/form-data with image
+files. Images are JPEG (or PNG) at exactly the model's image size, RGB, unless the server runs
+with `preprocess=True` (NWM's transform: centre-crop to 4:3 and resize any size).
+
+/plan, JSON:   {"context": [<b64>, ... n frames, oldest first], "goal": <b64>,
+                "seed": 0, "mu": [dx, dy, yaw], "scale": [dx, dy, yaw]}         (seed, mu, scale optional)
+      multipart: files "context" (n parts, oldest first) and "goal"; optional text fields
+                "seed", "mu", "scale" (JSON lists)
+   -> {"deltas": (L, 3) normalised per-step model actions, "waypoints": (L, 2) NWM positions in
+       spacing units, "poses": (L, 3) metres and radians in the current robot frame,
+       "yaw": final yaw, "score": −LPIPS of the plan's predicted terminal frame to the goal,
+       "best_score", "terminal_frame": <b64 JPEG>, "timing_ms": {"queue", "plan", "total"}}
+/rollout, JSON: {"context": [...], "actions": [[dx, dy, dyaw], ...] (1..T normalised model
+                actions, one per predicted frame), "rel_t": 0.0078125 or a list, "seed": 0}
+      multipart: files "context"; text field "actions" (JSON), optional "rel_t", "seed"
+   -> {"frames": [<b64 JPEG>, ...], "timing_ms": {...}}
+
+The planner and the rollout are compiled once at start-up for one episode and T =
+`rollout_steps` (shorter action lists are padded and the extra frames dropped), then reused.
+Requests are validated in their handler thread and run one at a time on a single worker thread
+through a bounded queue, so /health always answers at once. A bad request gets a 4xx JSON
+{"error": message}; an unexpected failure a 500; the server keeps serving either way.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import dataclasses
+import json
+import logging
+import queue
+import threading
+import time
+from email.parser import BytesParser
+from email.policy import HTTP
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mwmjax import plan as P
+from mwmjax.data.transforms import decode_bgr, preprocess_bgr, to_unit_range
+from mwmjax.errors import MWMError
+from mwmjax.model import WorldModel
+
+log = logging.getLogger("mwmjax.serve")
+
+
+@dataclasses.dataclass(frozen=True)
+class ServeConfig:
+    host: str = "127.0.0.1"
+    port: int = 8765  # 0: any free port (see Server.port)
+    max_body_bytes: int = 16 * 2**20
+    rollout_steps: int = 8  # T the rollout endpoint is compiled for
+    queue_size: int = 8  # requests waiting for the worker beyond which /plan and /rollout answer 503
+    request_timeout_s: float = 600.0
+    preprocess: bool = False  # accept any image size (NWM's crop + resize) instead of exactly the model's
+    jpeg_quality: int = 90
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.rollout_steps < 1 or self.queue_size < 1 or self.max_body_bytes < 1:
+            raise MWMError("ServeConfig: rollout_steps, queue_size and max_body_bytes must be >= 1")
+
+
+class RequestError(Exception):
+    """A client error: HTTP status and message."""
+
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+# ============================================================================ request parsing
+def parse_body(content_type: str, body: bytes) -> dict:
+    """JSON or multipart/form-data -> {field: value}; multipart fields are bytes (files and
+    text), repeated fields become lists."""
+    ctype = (content_type or "").split(";")[0].strip().lower()
+    if ctype in ("application/json", ""):
+        try:
+            data = json.loads(body.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise RequestError(400, f"body is not valid JSON: {e}") from None
+        if not isinstance(data, dict):
+            raise RequestError(400, "the JSON body must be an object")
+        return data
+    if ctype == "multipart/form-data":
+        msg = BytesParser(policy=HTTP).parsebytes(b"Content-Type: " + content_type.encode("latin-1") + b"\r\n\r\n" + body)
+        if not msg.is_multipart():
+            raise RequestError(400, "malformed multipart/form-data body (check the boundary)")
+        fields: dict = {}
+        for part in msg.iter_parts():
+            name = part.get_param("name", header="content-disposition")
+            if not name:
+                continue
+            value = part.get_payload(decode=True) or b""
+            if name in fields:
+                fields[name] = (fields[name] if isinstance(fields[name], list) else [fields[name]]) + [value]
+            else:
+                fields[name] = value
+        return fields
+    raise RequestError(415, f"unsupported Content-Type {ctype!r}: send application/json or multipart/form-data")
+
+
+def _json_field(fields: dict, name: str, default=None):
+    """A field that is JSON in multipart (bytes) or already decoded in a JSON body."""
+    if name not in fields:
+        return default
+    v = fields[name]
+    if isinstance(v, (bytes, bytearray)):
+        try:
+            return json.loads(v.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise RequestError(400, f"field {name!r} must be JSON (e.g. [0.1, 0, 0] or 3)") from None
+    return v
+
+
+def _image_bytes(v, what: str) -> bytes:
+    if isinstance(v, (bytes, bytearray)):
+        return bytes(v)
+    if isinstance(v, str):
+        s = v.split(",", 1)[1] if v.startswith("data:") else v
+        try:
+            return base64.b64decode(s, validate=True)
+        except (binascii.Error, ValueError):
+            raise RequestError(400, f"{what} is not valid base64") from None
+    raise RequestError(400, f"{what} must be a base64 string (JSON) or a file part (multipart)")
+
+
+def decode_image(v, what: str, hw: tuple[int, int], preprocess: bool) -> np.ndarray:
+    """Encoded image -> (H, W, 3) float32 RGB in [−1, 1]."""
+    img = decode_bgr(_image_bytes(v, what))
+    if img is None:
+        raise RequestError(400, f"{what} cannot be decoded as an image (send JPEG or PNG)")
+    if preprocess:
+        return preprocess_bgr(img, hw)
+    if img.shape[:2] != tuple(hw):
+        raise RequestError(400, f"{what} is {img.shape[1]}x{img.shape[0]} (WxH); the model needs {hw[1]}x{hw[0]} "
+                                "(resize it, or start the server with --preprocess)")
+    return to_unit_range(np.ascontiguousarray(img[..., ::-1]))
+
+
+def encode_jpeg(img, quality: int) -> str:
+    """(H, W, 3) in [−1, 1] -> base64 JPEG."""
+    import cv2
+
+    u8 = np.clip((np.clip(np.asarray(img, np.float32), -1, 1) + 1) * 127.5 + 0.5, 0, 255).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(u8[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise MWMError("OpenCV could not encode a JPEG")
+    return base64.b64encode(buf.tobytes()).decode("ascii")
+
+
+def _vec3(v, name: str):
+    if v is None:
+        return None
+    try:
+        a = np.asarray(v, np.float32)
+    except (TypeError, ValueError):
+        raise RequestError(400, f"{name} must be a list of 3 numbers") from None
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise RequestError(400, f"{name} must be a list of 3 finite numbers, got {v!r}")
+    return a
+
+
+def _int(v, name: str, default: int) -> int:
+    if v is None:
+        return default
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v:
+        raise RequestError(400, f"{name} must be an integer, got {v!r}")
+    return int(v)
+
+
+# ============================================================================ the service
+class PlanService:
+    """The compiled planner and rollout behind the HTTP front end (usable without HTTP)."""
+
+    def __init__(self, wm: WorldModel, cem: P.CEMConfig, scorer, cfg: ServeConfig = ServeConfig()):
+        self.wm, self.cem, self.cfg = wm, dataclasses.replace(cem, keep_latents=False, final_rollout=True), cfg
+        self.hw = P.model_image_hw(wm)
+        self.ctx_n = wm.cfg.context_size
+        self.spacing = P._spec(wm.dataset).metric_waypoint_spacing
+        t0 = time.perf_counter()
+        img = jnp.zeros((1, self.ctx_n) + self.hw + (3,), jnp.float32)
+        self._encode = jax.jit(lambda w, x: w.encode(x)).lower(wm, img).compile()
+        ctx = self._encode(wm, img)
+        self.latent_shape = tuple(ctx.shape[2:])
+        goal = jnp.zeros((1,) + self.hw + (3,), jnp.float32)
+        self.planner = P.Planner(wm, self.cem, scorer, ctx, goal)
+        t = cfg.rollout_steps
+        acts, rel = jnp.zeros((1, t, 3)), jnp.zeros((1, t))
+        self._rollout, _ = P.compiled(P.rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
+                                      context=self.cem.context, return_all=True)
+        self._decode = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1, t) + self.latent_shape)).compile()
+        self._decode1 = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1,) + self.latent_shape)).compile()
+        self.compile_s = time.perf_counter() - t0
+        self.served = 0
+
+    # ---- validation (handler threads)
+    def _context(self, fields: dict) -> np.ndarray:
+        if "context" not in fields:
+            raise RequestError(400, f"missing field 'context': {self.ctx_n} images, oldest first")
+        ctx = fields["context"]
+        ctx = ctx if isinstance(ctx, list) else [ctx]
+        if len(ctx) != self.ctx_n:
+            raise RequestError(400, f"'context' has {len(ctx)} images; the model needs exactly {self.ctx_n} (oldest first)")
+        return np.stack([decode_image(v, f"context image {i}", self.hw, self.cfg.preprocess) for i, v in enumerate(ctx)])
+
+    def parse_plan(self, fields: dict) -> dict:
+        if "goal" not in fields:
+            raise RequestError(400, "missing field 'goal': the goal image")
+        goal = fields["goal"]
+        if isinstance(goal, list):
+            raise RequestError(400, "'goal' must be one image")
+        return {"context": self._context(fields), "goal": decode_image(goal, "goal image", self.hw, self.cfg.preprocess),
+                "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed),
+                "mu": _vec3(_json_field(fields, "mu"), "mu"), "scale": _vec3(_json_field(fields, "scale"), "scale")}
+
+    def parse_rollout(self, fields: dict) -> dict:
+        acts = _json_field(fields, "actions")
+        if acts is None:
+            raise RequestError(400, "missing field 'actions': a list of [dx, dy, dyaw] normalised model actions")
+        try:
+            a = np.asarray(acts, np.float32)
+        except (TypeError, ValueError):
+            raise RequestError(400, "'actions' must be a list of [dx, dy, dyaw] triples") from None
+        t = self.cfg.rollout_steps
+        if a.ndim != 2 or a.shape[1] != 3 or not 1 <= len(a) <= t or not np.all(np.isfinite(a)):
+            raise RequestError(400, f"'actions' must be 1..{t} finite [dx, dy, dyaw] triples, got shape {a.shape}")
+        rel = _json_field(fields, "rel_t", 1.0 / P.REL_T_SCALE)
+        try:
+            r = np.broadcast_to(np.asarray(rel, np.float32), (len(a),))
+        except (TypeError, ValueError):
+            raise RequestError(400, f"'rel_t' must be a number or a list of {len(a)} numbers") from None
+        if not np.all(np.isfinite(r)):
+            raise RequestError(400, "'rel_t' must be finite")
+        return {"context": self._context(fields), "actions": a, "rel_t": r,
+                "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed)}
+
+    # ---- compute (the worker thread)
+    def plan(self, req: dict) -> dict:
+        t0 = time.perf_counter()
+        wm = self.wm
+        ctx = self._encode(wm, jnp.asarray(req["context"][None]))
+        r = self.planner(wm, ctx, jnp.asarray(req["goal"][None]), jax.random.PRNGKey(req["seed"]), mu=req["mu"], scale=req["scale"])
+        frame = np.asarray(self._decode1(wm, r.terminal))[0]
+        poses = P.plan_poses(r.positions, r.deltas, self.spacing)
+        out = {"deltas": np.asarray(r.deltas[0]).tolist(), "waypoints": np.asarray(r.positions[0]).tolist(),
+               "poses": np.asarray(poses[0]).tolist(), "yaw": float(r.yaw[0]), "score": float(r.score[0]),
+               "best_score": float(r.best_score[0]), "mu": np.asarray(r.mu[0]).tolist(), "std": np.asarray(r.std[0]).tolist(),
+               "terminal_frame": encode_jpeg(frame, self.cfg.jpeg_quality),
+               "units": {"deltas": "normalised model actions", "waypoints": "dataset spacing units",
+                         "poses": "metres, radians, current robot frame (x forward, y left)"}}
+        out["timing_ms"] = {"plan": 1000 * (time.perf_counter() - t0)}
+        return out
+
+    def rollout(self, req: dict) -> dict:
+        t0 = time.perf_counter()
+        wm, t = self.wm, self.cfg.rollout_steps
+        n = len(req["actions"])
+        acts = np.zeros((1, t, 3), np.float32)
+        acts[0, :n] = req["actions"]
+        rel = np.full((1, t), req["rel_t"][-1], np.float32)
+        rel[0, :n] = req["rel_t"]
+        ctx = self._encode(wm, jnp.asarray(req["context"][None]))
+        z = self._rollout(wm, ctx, jnp.asarray(acts), jnp.asarray(rel), jax.random.PRNGKey(req["seed"]))
+        frames = np.asarray(self._decode(wm, z))[0, :n]
+        return {"frames": [encode_jpeg(f, self.cfg.jpeg_quality) for f in frames],
+                "timing_ms": {"rollout": 1000 * (time.perf_counter() - t0)}}
+
+    def health(self) -> dict:
+        c = self.cem
+        return {"image_size": list(self.hw), "context_size": self.ctx_n, "latent_shape": list(self.latent_shape),
+                "dataset": self.wm.dataset, "rollout_steps": self.cfg.rollout_steps, "compile_s": self.compile_s,
+                "planner": {"num_samples": c.num_samples, "topk": c.topk, "iterations": c.iterations, "repeats": c.repeats,
+                            "aggregate": c.aggregate, "len_traj": c.len_traj, "sampler": c.sampler.name},
+                "served": self.served, "preprocess": self.cfg.preprocess}
+
+
+class _Job:
+    __slots__ = ("fn", "arg", "done", "result", "error", "t_queued", "t_start")
+
+    def __init__(self, fn, arg):
+        self.fn, self.arg, self.done = fn, arg, threading.Event()
+        self.result = self.error = None
+        self.t_queued, self.t_start = time.perf_counter(), None
+
+
+class Server:
+    """The HTTP front end: a ThreadingHTTPServer and one worker thread running the jobs in order.
+
+    `start()` serves in a background thread (tests, embedding); `serve_forever()` in this one.
+    `port` is the bound port (useful with port 0)."""
+
+    def __init__(self, service: PlanService, cfg: ServeConfig | None = None):
+        self.service, self.cfg = service, cfg or service.cfg
+        self.jobs: queue.Queue = queue.Queue(maxsize=self.cfg.queue_size)
+        self._worker = threading.Thread(target=self._work, name="mwm-serve-worker", daemon=True)
+        self._http = ThreadingHTTPServer((self.cfg.host, self.cfg.port), _make_handler(self))
+        self._http.daemon_threads = True
+        self._thread: threading.Thread | None = None
+        self._worker.start()
+
+    @property
+    def port(self) -> int:
+        return self._http.server_address[1]
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.cfg.host}:{self.port}"
+
+    def _work(self):
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            job.t_start = time.perf_counter()
+            try:
+                job.result = job.fn(job.arg)
+                self.service.served += 1
+            except Exception as e:  # reported to the client; the worker keeps going
+                log.exception("request failed")
+                job.error = e
+            finally:
+                job.done.set()
+
+    def submit(self, fn, arg) -> dict:
+        job = _Job(fn, arg)
+        try:
+            self.jobs.put_nowait(job)
+        except queue.Full:
+            raise RequestError(503, f"the server is busy ({self.cfg.queue_size} requests queued); retry later") from None
+        if not job.done.wait(self.cfg.request_timeout_s):
+            raise RequestError(504, f"the request did not finish within {self.cfg.request_timeout_s} s")
+        if job.error is not None:
+            if isinstance(job.error, (RequestError, MWMError)):
+                raise RequestError(400, str(job.error))
+            raise job.error
+        out = job.result
+        t = out.setdefault("timing_ms", {})
+        t["queue"] = 1000 * (job.t_start - job.t_queued)
+        t["total"] = 1000 * (time.perf_counter() - job.t_queued)
+        return out
+
+    def start(self) -> "Server":
+        self._thread = threading.Thread(target=self._http.serve_forever, name="mwm-serve-http", daemon=True)
+        self._thread.start()
+        return self
+
+    def serve_forever(self):
+        self._http.serve_forever()
+
+    def shutdown(self):
+        """Stop accepting requests, finish the worker, close the socket."""
+        if self._thread is not None:
+            self._http.shutdown()
+            self._thread.join(timeout=10)
+        self._http.server_close()
+        self.jobs.put(None)
+        self._worker.join(timeout=10)
+
+
+def _make_handler(server: Server):
+    svc = server.service
+
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "mwmjax"
+        protocol_version = "HTTP/1.1"
+
+        def log_message(self, fmt, *args):
+            log.info("%s %s", self.address_string(), fmt % args)
+
+        def _send(self, status: int, obj: dict):
+            data = json.dumps(obj).encode()
+            self.send_response(status)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            if self.close_connection:
+                self.send_header("Connection", "close")
+            self.end_headers()
+            self.wfile.write(data)
+
+        def _error(self, status: int, message: str):
+            self._send(status, {"error": message, "status": status})
+
+        def _body(self) -> bytes:
+            raw = self.headers.get("Content-Length")
+            if raw is None:
+                self.close_connection = True
+                raise RequestError(411, "send a Content-Length header")
+            try:
+                n = int(raw)
+                if n < 0:
+                    raise ValueError
+            except ValueError:
+                self.close_connection = True
+                raise RequestError(400, f"bad Content-Length {raw!r}") from None
+            limit = server.cfg.max_body_bytes
+            if n > limit:
+                self.close_connection = True
+                if n <= 8 * limit:  # read and drop it, so the client sees the answer rather than a reset
+                    left = n
+                    while left > 0:
+                        chunk = self.rfile.read(min(left, 1 << 16))
+                        if not chunk:
+                            break
+                        left -= len(chunk)
+                raise RequestError(413, f"body of {n} bytes exceeds the {limit}-byte limit")
+            body = self.rfile.read(n)
+            if len(body) != n:
+                self.close_connection = True
+                raise RequestError(400, f"body ended after {len(body)} of {n} bytes")
+            return body
+
+        def do_GET(self):
+            try:
+                if self.path.split("?")[0] != "/health":
+                    raise RequestError(404, f"no such endpoint {self.path!r}: GET /health, POST /plan, POST /rollout")
+                self._send(200, {"status": "ok", "queue_depth": server.jobs.qsize(), **svc.health()})
+            except RequestError as e:
+                self._error(e.status, str(e))
+            except Exception as e:  # never let one request take the server down
+                log.exception("GET failed")
+                self._error(500, f"internal error: {type(e).__name__}: {e}")
+
+        def do_POST(self):
+            try:
+                path = self.path.split("?")[0]
+                if path not in ("/plan", "/rollout"):
+                    raise RequestError(404, f"no such endpoint {path!r}: POST /plan or /rollout")
+                fields = parse_body(self.headers.get("Content-Type", ""), self._body())
+                if path == "/plan":
+                    out = server.submit(svc.plan, svc.parse_plan(fields))
+                else:
+                    out = server.submit(svc.rollout, svc.parse_rollout(fields))
+                self._send(200, out)
+            except RequestError as e:
+                self._error(e.status, str(e))
+            except Exception as e:
+                log.exception("POST failed")
+                self._error(500, f"internal error: {type(e).__name__}: {e}")
+
+        def _not_allowed(self):
+            self.close_connection = True
+            self._error(405, f"method {self.command} not allowed: GET /health, POST /plan, POST /rollout")
+
+        do_PUT = do_DELETE = do_PATCH = _not_allowed
+
+    return Handler

@@ -1,0 +1,216 @@
+"""mwmjax.evaluate: report files, figures, the Table III numbers, rollout evaluation (with the
+rollout / time-mode consistency of common random numbers), planning evaluation, navigation
+episodes really executed in the built-in world, and the `mwm eval` command."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mwmjax import cdit
+from mwmjax import evaluate as E
+from mwmjax import metrics as M
+from mwmjax import plan as P
+from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
+from mwmjax.data.samples import PlanningSamples
+from mwmjax.errors import MWMError
+from mwmjax.lpips import LPIPSConfig, init_lpips
+from mwmjax.model import SamplerConfig, WorldModel, save_model
+from mwmjax.sim.world import WorldConfig, make_world
+from mwmjax.tokenizer import pixel_tokenizer
+
+SIM = load_dataset_spec("sim")
+S2 = SamplerConfig("ddim", 2)
+WCFG = WorldConfig(size=12)
+
+
+def tiny_model(seed: int = 0) -> WorldModel:
+    cfg = cdit.CDiTConfig(input_size=8, patch_size=2, in_channels=12, hidden_size=32, depth=1, num_heads=2, context_size=4)
+    shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg))
+    rng = np.random.default_rng(seed)
+    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
+    return WorldModel(params, cfg, {}, pixel_tokenizer(space_to_depth=2, pool=2), "sim")
+
+
+def random_lpips(seed: int = 0) -> dict:
+    """LPIPS-shaped random weights from numpy (no compilation; a test metric, not the real one)."""
+    shapes = jax.eval_shape(lambda: init_lpips(jax.random.PRNGKey(0), LPIPSConfig()))
+    rng = np.random.default_rng(seed)
+    scale = lambda s: 1.0 / math.sqrt(math.prod(s.shape[:-1])) if len(s.shape) == 4 else 0.1  # noqa: E731
+    return jax.tree_util.tree_map(lambda s: jnp.asarray(np.abs(rng.normal(0, scale(s), s.shape)), jnp.float32)
+                                  if len(s.shape) == 1 else jnp.asarray(rng.normal(0, scale(s), s.shape), jnp.float32), shapes)
+
+
+@pytest.fixture(scope="module")
+def wm():
+    return tiny_model()
+
+
+@pytest.fixture(scope="module")
+def ds():
+    from data_tools.synth import synth_arrays
+
+    frames, poses = synth_arrays(0, 3, 24, image_size=32, world_config=WCFG)
+    return ArrayDataset(frames, poses)
+
+
+# ============================================================================ files and figures
+def test_json_is_strict_and_atomic(tmp_path):
+    p = E.write_json(tmp_path / "r.json", {"a": np.float32(1.5), "b": float("inf"), "c": np.arange(3), "d": [np.nan],
+                                           "e": jnp.ones(2), "f": SIM})
+    d = json.loads(p.read_text())
+    assert d["a"] == 1.5 and d["b"] is None and d["c"] == [0, 1, 2] and d["d"] == [None] and d["e"] == [1.0, 1.0]
+    assert d["f"]["name"] == "sim"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["r.json"]  # no temporary file left behind
+
+
+def test_figures(tmp_path):
+    rng = np.random.default_rng(0)
+    img = lambda *s: rng.integers(0, 255, s + (3,), dtype=np.uint8)  # noqa: E731
+    strip = E.rollout_strip(img(32, 32), img(3, 32, 32), img(3, 32, 32), ["1s", "2s", "4s"], size=64)
+    assert strip.shape == (2 * 66 + 2, 4 * 66 + 2, 3)
+    cand = E.candidates_figure(img(32, 32), img(5, 32, 32), [-0.1, -0.2, -0.3, -0.4, -0.5], size=48, ncol=3)
+    assert cand.shape == (2 * 50 + 2, 3 * 50 + 2, 3)
+    world = make_world(0, WCFG)
+    free = np.argwhere(~np.asarray(world.wall))[0]
+    p = np.array([[free[1] + 0.5, free[0] + 0.5], [free[1] + 0.7, free[0] + 0.6]])
+    m = E.topdown_map(world, {"executed": p}, {"executed": E.RED}, goal_xy=p[-1], min_size=100)
+    assert m.shape == (24 + 12 * 24, 12 * 24, 3)  # legend band + the 12 m world at 24 px/m
+    crop = E.topdown_map(world, {"executed": p}, {"executed": E.RED}, crop_to=p, margin=1.0)
+    assert crop.shape[1] >= 360 and crop.shape[0] >= 360
+    assert np.any(np.all(m == np.array(E.RED, np.uint8), axis=-1))  # the path is drawn in its colour
+    t = E.trajectory_plot({"true": np.array([[1.0, 0], [2, 0.5]]), "plan": np.array([[1.0, 0.1], [2, 0.4]])},
+                          {"true": E.GREEN, "plan": E.RED}, extra=[np.array([[0.5, 0], [1, 1]])])
+    assert t.shape == (320, 320, 3) and np.any(np.all(t == np.array(E.GREEN, np.uint8), axis=-1))
+    E.write_png(tmp_path / "f.png", m)
+    import cv2
+
+    back = cv2.imread(str(tmp_path / "f.png"))[..., ::-1]
+    np.testing.assert_array_equal(back, m)
+
+
+def test_plan_metrics_on_known_cases():
+    gt = np.zeros((2, 4, 3))
+    gt[..., 0] = np.arange(1, 5)
+    goal = np.array([[4.0, 0, 0.1], [4.0, 0, 3.0]])
+    off = gt[..., :2] + np.array([0.3, -0.4])  # a constant offset of norm 0.5
+    m = E.plan_metrics(off, np.array([0.1 + 2 * math.pi, -3.0]), gt, goal)
+    np.testing.assert_allclose(m["ate"], [0.5, 0.5])
+    np.testing.assert_allclose(m["rpe_trans"], [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(m["final_pos_error"], [0.5, 0.5])
+    np.testing.assert_allclose(m["final_yaw_error"], [0.0, 2 * math.pi - 6.0], atol=1e-9)  # wrapped
+
+
+# ============================================================================ the programs
+def test_eval_rollout(wm, ds, tmp_path):
+    lp = (random_lpips(), LPIPSConfig())
+    cfg = E.RolloutEvalConfig(samplers=("ddim2",), modes=("rollout", "time"), rollout_fps=(1,), horizons_s=(1, 2, 16),
+                              num_future=8, batch_size=2, max_samples=3, strips=2)
+    r = E.eval_rollout(wm, ds, cfg, lpips=lp, out_dir=tmp_path, spec=SIM)
+    assert r["num_samples"] == 3
+    roll, tm = r["runs"]["DDIM 2 rollout 1fps"], r["runs"]["DDIM 2 time"]
+    assert list(roll["horizons"]) == ["1s", "2s"] and list(tm["horizons"]) == ["1s", "2s"]  # 16 s does not fit 8 frames
+    # Equal draws: the first 1-fps rollout step and the 1 s time-mode jump are the same prediction.
+    for metric in ("lpips", "psnr", "ssim"):
+        assert roll["horizons"]["1s"][metric]["mean"] == pytest.approx(tm["horizons"]["1s"][metric]["mean"], rel=1e-5)
+        assert roll["horizons"]["1s"][metric]["n"] == 3
+    assert roll["horizons"]["2s"]["psnr"]["mean"] != pytest.approx(tm["horizons"]["2s"]["psnr"]["mean"], rel=1e-6)
+    assert roll["horizons"]["1s"]["fid"]["fid"] is None and "Inception" in roll["horizons"]["1s"]["fid"]["reason"]
+    assert r["dreamsim"]["dreamsim"] is None
+    assert roll["ms_per_rollout"] > 0 and roll["compile_s"] > 0
+    files = {p.name for p in tmp_path.iterdir()}
+    assert {"rollout.json", "rollout.md", "rollout_ddim_2_rollout_1fps.png", "rollout_ddim_2_time.png"} <= files
+    assert json.loads((tmp_path / "rollout.json").read_text())["runs"]["DDIM 2 time"]["horizons"]["2s"]["frames"] == 8
+    assert "| DDIM 2 time |" in (tmp_path / "rollout.md").read_text()
+    with pytest.raises(MWMError, match="multiple"):
+        E.eval_rollout(wm, ds, E.RolloutEvalConfig(samplers=("ddim2",), rollout_fps=(3,), num_future=8), spec=SIM)
+
+
+CEM = P.CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S2)
+
+
+def test_eval_plan(wm, ds, tmp_path):
+    r = E.eval_plan(wm, ds, CEM, scorer=P.PixelScorer(), batch_size=2, max_samples=3, figures=1, out_dir=tmp_path, spec=SIM)
+    assert r["num_episodes"] == 3 and r["cem"]["num_samples"] == 8
+    # The reported numbers are the metrics of the reported plans against the true paths.
+    b = PlanningSamples(SIM, context_size=4, goal_offset=4, len_traj_pred=4)
+    rows = E._select_rows(b.index(ds), 3)
+    gt = np.stack([b.sample(ds, row)["actions"] for row in rows])
+    goal = np.stack([b.sample(ds, row)["goal_pose"] for row in rows])
+    pos = np.asarray(r["per_episode"]["positions"])
+    np.testing.assert_allclose(r["per_episode"]["ate"], M.ate(gt[..., :2], pos), rtol=1e-6)
+    np.testing.assert_allclose(r["per_episode"]["final_pos_error"], np.linalg.norm(pos[:, -1] - goal[:, :2], axis=-1), rtol=1e-5)
+    assert r["metrics"]["ate"]["mean"] == pytest.approx(np.mean(r["per_episode"]["ate"]))
+    assert r["timing"]["ms_per_plan_call"] > 0
+    files = {p.name for p in tmp_path.iterdir()}
+    assert {"plan.json", "plan.md", "plan_candidates_0.png", "plan_paths_0.png"} <= files
+
+
+def test_execute_follows_a_true_path_exactly():
+    world = make_world(0, WCFG)
+    ep = E.nav_episodes(world, E.NavConfig(episodes=2, traj_len=24), 4, 4)
+    poses, hits = E.execute(world, ep["start"], ep["true_path"][:, 1:], 4)
+    np.testing.assert_allclose(poses[:, -1, :2], ep["goal"][:, :2], atol=1e-4)
+    assert not hits.any()
+    assert np.all(np.linalg.norm(ep["goal"][:, :2] - ep["start"][:, :2], axis=-1) >= 1.0)
+
+
+def test_eval_nav_open_and_closed_loop(wm, tmp_path):
+    world = make_world(0, WCFG)
+    nav = E.NavConfig(episodes=2, replan_every=3, success_radius=0.6, traj_len=24, figures=1)
+    r = E.eval_nav(wm, world, CEM, nav, scorer=P.PixelScorer(), out_dir=tmp_path)
+    goals = np.asarray(r["goals"])
+    for mode, plans in (("open", 1), ("closed", 2)):  # 4 steps, replanning after 3: two plans
+        m = r["modes"][mode]
+        assert m["plans_per_episode"] == plans
+        final = np.asarray(m["final_poses"])
+        ne = np.linalg.norm(final[:, :2] - goals[:, :2], axis=-1)
+        np.testing.assert_allclose(m["ne_per_episode"], ne, rtol=1e-6)
+        assert m["successes"] == int(np.sum(ne <= 0.6)) and m["success_rate"] == m["successes"] / 2
+        assert m["success_ci95"] == pytest.approx(list(M.wilson_interval(m["successes"], 2)))
+        assert m["ms_per_plan_call"] > 0 and all(c in (0, 1, 2, 3, 4) for c in m["collisions"])
+    files = {p.name for p in tmp_path.iterdir()}
+    assert {"nav.json", "nav.md", "nav_map_0.png", "nav_candidates_0.png"} <= files
+    assert "| closed loop |" in (tmp_path / "nav.md").read_text()
+
+
+# ============================================================================ the command
+def test_mwm_eval_rollout_command(wm, tmp_path):
+    from data_tools.synth import synthesize
+
+    from mwmjax.cli import main
+
+    synthesize(tmp_path / "data", seed=1, num_traj=3, traj_len=20, image_size=32, world_config=WCFG)
+    save_model(tmp_path / "m.safetensors", wm)
+    rc = main(["eval", "rollout", "--model", str(tmp_path / "m.safetensors"), "--data", str(tmp_path / "data"),
+               "--split", "train", "--samplers", "ddim2", "--modes", "time", "--horizons", "1,2", "--num-future", "8",
+               "--batch-size", "2", "--max-samples", "2", "--lpips-weights", "random", "--out", str(tmp_path / "out")])
+    assert rc == 0
+    res = json.loads((tmp_path / "out" / "rollout.json").read_text())
+    assert res["lpips_weights"].startswith("random") and res["num_samples"] == 2
+    assert res["runs"]["DDIM 2 time"]["horizons"]["2s"]["lpips"]["mean"] > 0
+    assert main(["eval", "rollout", "--model", str(tmp_path / "missing"), "--data", str(tmp_path / "data"),
+                 "--out", str(tmp_path / "o2")]) == 2
+
+
+@pytest.mark.slow
+def test_mwm_eval_plan_and_nav_commands(wm, tmp_path):
+    from data_tools.synth import synthesize
+
+    from mwmjax.cli import main
+
+    synthesize(tmp_path / "data", seed=1, num_traj=3, traj_len=24, image_size=32, world_config=WCFG)
+    save_model(tmp_path / "m.safetensors", wm)
+    common = ["--model", str(tmp_path / "m.safetensors"), "--lpips-weights", "random", "--num-samples", "6",
+              "--topk", "2", "--len-traj", "4", "--sampler", "ddim2"]
+    assert main(["eval", "plan", *common, "--data", str(tmp_path / "data"), "--split", "train", "--batch-size", "2",
+                 "--max-samples", "2", "--repeats", "2", "--out", str(tmp_path / "plan")]) == 0
+    assert json.loads((tmp_path / "plan" / "plan.json").read_text())["num_episodes"] == 2
+    assert main(["eval", "nav", *common, "--synth-data", str(tmp_path / "data"), "--episodes", "2", "--iterations", "2",
+                 "--out", str(tmp_path / "nav")]) == 0
+    assert set(json.loads((tmp_path / "nav" / "nav.json").read_text())["modes"]) == {"open", "closed"}

@@ -1,0 +1,360 @@
+"""mwmjax.plan: per-row samplers against the parity-tested diffusion samplers, sliding-context
+rollouts, time mode, NWM's CEM parameterisation (fixture parity), CEM convergence to a known
+optimum, no recompilation, chunk invariance, the refit rules, LPIPS scoring and plan execution."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mwmjax import cdit
+from mwmjax import diffusion as D
+from mwmjax import plan as P
+from mwmjax.data import actions as A
+from mwmjax.errors import MWMError
+from mwmjax.lpips import LPIPSConfig, init_lpips, lpips
+from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.sim.robot import world_displacement
+from mwmjax.tokenizer import pixel_tokenizer
+
+S1 = SamplerConfig("ddim", 2)  # NWM respacing "2": steps 999 and 0 ("1" would be step 0 only)
+
+
+def tiny_model(seed: int = 0, input_size: int = 8) -> WorldModel:
+    """A random CDiT (every parameter N(0, 0.05²), so actions matter; built with numpy: no
+    compilation) over a 2×2-pool, 2× space-to-depth pixel tokenizer: 32×32 images <-> 8×8×12."""
+    cfg = cdit.CDiTConfig(input_size=input_size, patch_size=2, in_channels=12, hidden_size=32, depth=1, num_heads=2,
+                          context_size=4)
+    shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg))
+    rng = np.random.default_rng(seed)
+    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
+    return WorldModel(params, cfg, {}, pixel_tokenizer(space_to_depth=2, pool=2), "sim")
+
+
+def random_lpips(seed: int = 0) -> dict:
+    """LPIPS-shaped random weights from numpy (no compilation; a test metric, not the real one)."""
+    shapes = jax.eval_shape(lambda: init_lpips(jax.random.PRNGKey(0), LPIPSConfig()))
+    rng = np.random.default_rng(seed)
+    scale = lambda s: 1.0 / math.sqrt(math.prod(s.shape[:-1])) if len(s.shape) == 4 else 0.1  # noqa: E731
+    return jax.tree_util.tree_map(lambda s: jnp.asarray(np.abs(rng.normal(0, scale(s), s.shape)), jnp.float32)
+                                  if len(s.shape) == 1 else jnp.asarray(rng.normal(0, scale(s), s.shape), jnp.float32), shapes)
+
+
+@pytest.fixture(scope="module")
+def wm():
+    return tiny_model()
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    return jnp.asarray(np.random.default_rng(7).normal(size=(2, 4, 8, 8, 12)), jnp.float32)
+
+
+# ============================================================================ samplers and rollouts
+def _linear_denoiser(x, t):
+    scale = 0.3 + 0.001 * t.astype(jnp.float32)[:, None, None, None]
+    return jnp.concatenate([scale * x, jnp.tanh(x)], axis=-1)  # eps and a learned-variance channel
+
+
+@pytest.mark.parametrize("sampler", [SamplerConfig("ddim", 5), SamplerConfig("ddim", 4, 0.5), SamplerConfig("ddpm", 6)])
+def test_sample_rows_equals_diffusion_samplers(sampler):
+    keys = jax.random.split(jax.random.PRNGKey(0), 3)
+    shape = (2, 2, 3)
+    s = sampler.schedule()
+    got = P.sample_rows(_linear_denoiser, sampler, keys, shape)
+    x_T = P._normal_rows(keys, 0, shape)
+    noise = jnp.stack([P._normal_rows(keys, 1 + j, shape) for j in range(s.num_steps)])
+    if sampler.kind == "ddim":
+        want = D.ddim_sample(_linear_denoiser, s, x_T, eta=sampler.eta, noise=noise)
+    else:
+        want = D.ddpm_sample(_linear_denoiser, s, x_T, noise=noise)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-6, atol=1e-6)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Cfg:
+    context_size: int = 4
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclasses.dataclass(frozen=True)
+class LinearModel:
+    """A stand-in world model whose denoiser is a cheap function of x, the context, the action
+    and rel_t: rollouts are model-agnostic, and this compiles in a fraction of a CDiT's time."""
+
+    w: jax.Array
+    cfg = _Cfg()
+
+    def tree_flatten(self):
+        return (self.w,), None
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(*children)
+
+    def denoiser(self, x_cond, y, rel_t):
+        cond = 0.5 * jnp.mean(x_cond, axis=1) + (y @ self.w + 10 * rel_t)[:, None, None, None]
+        return lambda x, t: jnp.concatenate([0.3 * x + cond, jnp.zeros_like(x)], axis=-1)
+
+
+LIN = LinearModel(jnp.array([0.5, -0.3, 0.2]))
+
+
+@jax.jit
+def _by_hand(wm, ctx, acts, rel, keys):
+    """Predict, append, drop the oldest — a Python loop over steps, for comparison."""
+    c, out = ctx, []
+    for j in range(acts.shape[1]):
+        sk = jax.vmap(lambda k: jax.random.fold_in(k, j))(keys)
+        z = P.sample_rows(wm.denoiser(c, acts[:, j], rel[:, j]), S1, sk, ctx.shape[2:])
+        out.append(z)
+        c = jnp.concatenate([c[:, 1:], z[:, None]], axis=1)
+    return jnp.stack(out, 1)
+
+
+@functools.partial(jax.jit, static_argnames=("horizons",))
+def _time_by_hand(wm, ctx, deltas, keys, horizons):
+    out = []
+    for j, h in enumerate(horizons):
+        sk = jax.vmap(lambda k: jax.random.fold_in(k, j))(keys)
+        y = jnp.sum(deltas[:, :h], axis=1)
+        out.append(P.sample_rows(wm.denoiser(ctx, y, jnp.full((ctx.shape[0],), h / 128)), S1, sk, ctx.shape[2:]))
+    return jnp.stack(out, 1)
+
+
+@jax.jit
+def _rollout(wm, ctx, acts, rel, keys, n_active):
+    return P.rollout(wm, ctx, acts, rel, keys, S1, n_active=n_active)
+
+
+def test_rollout_slides_the_context_and_masks_inactive_steps(ctx):
+    acts = jnp.asarray(np.random.default_rng(1).uniform(-0.5, 0.5, (2, 3, 3)), jnp.float32)
+    rel = jnp.broadcast_to(jnp.array([1, 2, 4], jnp.float32) / 128, (2, 3))
+    keys = jax.random.split(jax.random.PRNGKey(2), 2)
+    full = jnp.array([3, 3])
+    got = _rollout(LIN, ctx, acts, rel, keys, full)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(_by_hand(LIN, ctx, acts, rel, keys)), rtol=1e-5, atol=1e-5)
+    # n_active: row 0 stops after one step (its frame is held), row 1 runs all three.
+    part = _rollout(LIN, ctx, acts, rel, keys, jnp.array([1, 3]))
+    np.testing.assert_allclose(np.asarray(part[0]), np.asarray(jnp.broadcast_to(got[0, :1], got[0].shape)), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(part[1]), np.asarray(got[1]), rtol=1e-5, atol=1e-5)
+
+
+def test_rollout_time_jumps_to_each_horizon(ctx):
+    deltas = jnp.asarray(np.random.default_rng(3).uniform(-0.3, 0.3, (2, 8, 3)), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    got = P.rollout_time_jit(LIN, ctx, deltas, keys, horizons=(1, 4, 8), sampler=S1)
+    assert got.shape == (2, 3, 8, 8, 12)
+    want = _time_by_hand(LIN, ctx, deltas, keys, (1, 4, 8))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
+    with pytest.raises(MWMError, match="horizons"):
+        P.rollout_time(LIN, ctx, deltas, (9,), keys, S1)
+
+
+def test_stride_actions_and_errors(wm, ctx):
+    d = jnp.arange(2 * 8 * 3, dtype=jnp.float32).reshape(2, 8, 3)
+    s = P.stride_actions(d, 4)
+    np.testing.assert_array_equal(np.asarray(s), np.asarray(d).reshape(2, 2, 4, 3).sum(2))
+    with pytest.raises(MWMError, match="strides"):
+        P.stride_actions(d, 3)
+    with pytest.raises(MWMError, match="context"):
+        P.rollout(wm, ctx[:, :3], d[:, :1], 0.0, jax.random.PRNGKey(0), S1)
+    with pytest.raises(MWMError, match="context must be"):
+        P.rollout(wm, ctx, d[:, :1], 0.0, jax.random.PRNGKey(0), S1, context="pixels")
+
+
+def test_model_image_size(wm):
+    assert P.model_image_hw(wm) == (32, 32)
+
+
+# ============================================================================ CEM parameterisation
+def test_plan_deltas_and_path_match_nwm_fixture(fixtures):
+    d = np.load(fixtures / "actions_nwm.npz")
+    amin, amax = tuple(d["action_min"]), tuple(d["action_max"])
+    deltas = P.plan_deltas(jnp.asarray(d["cem_samples"]), 8, None, amin, amax)
+    np.testing.assert_allclose(np.asarray(deltas), d["cem_deltas"], rtol=1e-5, atol=1e-5)
+    pos, yaw = P.plan_path(deltas, None, amin, amax)
+    np.testing.assert_allclose(np.asarray(pos), d["cem_pred_actions"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(yaw), d["cem_pred_yaw"], rtol=1e-5, atol=1e-5)
+    # A full horizon n = L is exactly cem_deltas.
+    full = P.plan_deltas(jnp.asarray(d["cem_samples"]), 8, jnp.full((5,), 8), amin, amax)
+    np.testing.assert_array_equal(np.asarray(full), np.asarray(deltas))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(1, 6), st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(-0.9, 0.9))
+def test_shorter_horizon_laws(n, dx, dy, fy):
+    """With n active steps: n equal unnormalised moves, the final-yaw term on step n−1, nothing
+    after, positions held, and the summed yaw = heading + fy·π."""
+    sample = jnp.array([[dx, dy, fy]], jnp.float32)
+    d = P.plan_deltas(sample, 6, jnp.array([n]))
+    pos, yaw = P.plan_path(d, jnp.array([n]))
+    step = np.asarray(A.unnormalize_data(np.array([dx, dy], np.float64)))
+    want = np.arange(1, 7)[:, None] * step[None] * 1.0
+    want[n:] = want[n - 1]
+    np.testing.assert_allclose(np.asarray(pos[0]), want, rtol=1e-4, atol=1e-4)
+    assert np.all(np.asarray(d[0, n:]) == 0)
+    np.testing.assert_allclose(float(yaw[0]), math.atan2(step[1], step[0]) + fy * math.pi, atol=1e-5)
+
+
+# ============================================================================ CEM
+TARGET = np.array([[3.0, 1.0, 0.6], [2.0, -1.5, -0.4]], np.float32)  # spacing units, radians
+CONVERGE = P.CEMConfig(num_samples=48, topk=8, iterations=6, repeats=1, len_traj=4, sampler=S1,
+                       mu=(-0.0667, 0.0, 0.0), scale=(0.2, 0.2, 0.2), final_rollout=False)
+
+
+@pytest.fixture(scope="module")
+def converged(wm, ctx):
+    before = P.TRACE_COUNT["cem"]
+    r = P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), CONVERGE, P.PoseScorer(yaw_weight=1.0))
+    return r, P.TRACE_COUNT["cem"] - before
+
+
+def test_cem_converges_to_a_known_optimum(converged):
+    r, traces = converged
+    assert traces == 1
+    final = np.asarray(r.positions[:, -1])
+    assert np.all(np.linalg.norm(final - TARGET[:, :2], axis=-1) < 0.2), final
+    yaw_err = np.abs(np.arctan2(np.sin(np.asarray(r.yaw) - TARGET[:, 2]), np.cos(np.asarray(r.yaw) - TARGET[:, 2])))
+    assert np.all(yaw_err < 0.15), yaw_err
+    # The optimum is 0, and the search improves on the first iteration.
+    hist = np.asarray(r.history_best)
+    assert hist.shape == (2, 6) and np.all(hist[:, -1] > hist[:, 0]) and np.all(hist <= 0)
+    assert np.all(np.asarray(r.best_score) > -0.35) and np.all(np.isnan(np.asarray(r.score)))
+    # refit="samples": mu/std are the elites' mean and unbiased std.
+    elite = np.take_along_axis(np.asarray(r.samples), np.asarray(r.elite)[..., None], axis=1)
+    np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
+    # The elites are the top-k of the aggregated scores.
+    sc = np.asarray(r.scores)
+    np.testing.assert_allclose(np.sort(sc, 1)[:, ::-1][:, :8], np.take_along_axis(sc, np.asarray(r.elite), 1), rtol=1e-6)
+
+
+def test_cem_second_call_with_new_inputs_does_not_recompile(wm, ctx, converged):
+    r0, _ = converged
+    before = P.TRACE_COUNT["cem"]
+    target = TARGET[::-1].copy()
+    r = P.cem_plan(wm, ctx * 0.5, target, jax.random.PRNGKey(1), CONVERGE, P.PoseScorer(yaw_weight=1.0),
+                   mu=(-0.1, 0.05, 0.0), n_steps=jnp.array([4, 3]))
+    assert P.TRACE_COUNT["cem"] == before
+    assert not np.allclose(np.asarray(r.positions), np.asarray(r0.positions))
+    # Episode 1 had 3 steps: its last waypoint is held and its 4th delta is zero.
+    np.testing.assert_array_equal(np.asarray(r.positions[1, 3]), np.asarray(r.positions[1, 2]))
+    assert np.all(np.asarray(r.deltas[1, 3]) == 0)
+    assert np.linalg.norm(np.asarray(r.positions[:, -1]) - target[:, :2], axis=-1).max() < 0.3
+
+
+def test_cem_chunking_does_not_change_candidates_and_nwm_refit(wm, ctx, converged):
+    r0, _ = converged
+    cfg = dataclasses.replace(CONVERGE, chunk=5, refit="nwm")
+    r = P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), cfg, P.PoseScorer(yaw_weight=1.0))
+    # Iteration 0 samples the same candidates with the same keys: same scores whatever the chunking.
+    np.testing.assert_allclose(np.asarray(r.history_best[:, 0]), np.asarray(r0.history_best[:, 0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.history_elite[:, 0]), np.asarray(r0.history_elite[:, 0]), rtol=1e-5, atol=1e-6)
+    # NWM's refit: mean/std of the elites' last-step deltas (the yaw one is sample·π).
+    last = np.asarray(P.plan_deltas(r.samples.reshape(-1, 3), 4))[:, -1].reshape(2, -1, 3)
+    elite = np.take_along_axis(last, np.asarray(r.elite)[..., None], axis=1)
+    np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.mu[:, 2]),
+                               np.take_along_axis(np.asarray(r.samples[..., 2]), np.asarray(r.elite), 1).mean(1) * math.pi,
+                               rtol=1e-5, atol=1e-6)
+
+
+def test_cem_lpips_score_is_minus_lpips_of_the_decoded_terminal_frame(wm, ctx):
+    """Goal latents (goal_kind="latent") are decoded and clipped; every candidate's aggregated
+    score is the best over its repeats of −LPIPS(clip(decode(terminal)), goal)."""
+    lp = random_lpips()
+    goal_lat = jnp.asarray(np.random.default_rng(4).uniform(-1.5, 1.5, (2, 8, 8, 12)), jnp.float32)
+    cfg = P.CEMConfig(num_samples=6, topk=2, iterations=1, repeats=2, aggregate="best", len_traj=2, sampler=S1,
+                      keep_latents=True, final_rollout=False)
+    r = P.cem_plan(wm, ctx, goal_lat, jax.random.PRNGKey(5), cfg, P.LPIPSScorer(lp), goal_kind="latent")
+    assert r.latents.shape == (2, 2, 6, 8, 8, 12)
+    goal = jnp.clip(wm.decode(goal_lat), -1, 1)
+    imgs = jnp.clip(wm.decode(r.latents.reshape(-1, 8, 8, 12)), -1, 1)
+    d = np.asarray(jax.jit(lambda a, b: lpips(lp, LPIPSConfig(), a, b))(imgs, jnp.repeat(goal, 12, axis=0)))
+    np.testing.assert_allclose(np.asarray(r.scores), (-d.reshape(2, 2, 6)).max(axis=1), rtol=1e-4, atol=1e-5)
+    # Candidates differ (different actions and draws), and the elites are the best of them.
+    assert np.ptp(np.asarray(r.scores), axis=1).min() > 0
+
+
+def test_final_rollout_scores_its_own_terminal_frame(wm, ctx):
+    """The returned plan is rolled out once more; its score is the scorer's on that terminal."""
+    goal = jnp.asarray(np.random.default_rng(8).uniform(-1, 1, (2, 32, 32, 3)), jnp.float32)
+    # The configuration test_evaluate plans with (same shapes: the compilation is shared).
+    cfg = P.CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S1, keep_latents=True)
+    r = P.cem_plan(wm, ctx, goal, jax.random.PRNGKey(9), cfg, P.PixelScorer())
+    img = jnp.clip(wm.decode(r.terminal), -1, 1)
+    np.testing.assert_allclose(np.asarray(r.score), -np.mean(np.abs(np.asarray(img - goal)), axis=(1, 2, 3)), rtol=1e-5)
+    # The plan is the refit mean's: its waypoints are the mean sample's.
+    want, _ = P.plan_path(P.plan_deltas(r.mu, 4))
+    np.testing.assert_allclose(np.asarray(r.positions), np.asarray(want), rtol=1e-5, atol=1e-6)
+
+
+def test_function_scorer_and_config_errors(wm, ctx):
+    fn = lambda lat, img, pos, yaw, goal: -jnp.abs(pos[:, -1, 1] - goal[:, 0])  # noqa: E731
+    fn.needs_image = False
+    sc = P.as_scorer(fn)
+    assert isinstance(sc, P.FunctionScorer) and not sc.needs_image
+    with pytest.raises(MWMError, match="topk"):
+        P.CEMConfig(num_samples=4, topk=5)
+    with pytest.raises(MWMError, match="aggregate"):
+        P.CEMConfig(aggregate="max")
+    with pytest.raises(MWMError, match="n_steps"):
+        P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), CONVERGE, P.PoseScorer(), n_steps=jnp.array([0, 4]))
+    with pytest.raises(MWMError, match="cem_mu"):
+        P.cem_plan(wm.replace(dataset="go_stanford"), ctx, TARGET, jax.random.PRNGKey(0),
+                   dataclasses.replace(CONVERGE, mu=None, scale=None), P.PoseScorer())
+
+
+def test_planner_shares_the_compilation_and_checks_shapes(wm, ctx, converged):
+    r0, _ = converged
+    before = P.TRACE_COUNT["cem"]
+    planner = P.Planner(wm, CONVERGE, P.PoseScorer(yaw_weight=1.0), ctx, jnp.asarray(TARGET))
+    a = planner(wm, ctx, TARGET, jax.random.PRNGKey(0))
+    b = planner(wm, ctx, TARGET[::-1].copy(), jax.random.PRNGKey(1))
+    assert P.TRACE_COUNT["cem"] == before and planner.compile_s > 0
+    np.testing.assert_array_equal(np.asarray(a.positions), np.asarray(r0.positions))
+    assert not np.allclose(np.asarray(a.positions), np.asarray(b.positions))
+    with pytest.raises(MWMError, match="compiled for context"):
+        planner(wm, ctx[:1], TARGET[:1], jax.random.PRNGKey(0))
+
+
+# ============================================================================ executing a plan
+angles = st.floats(-math.pi, math.pi)
+coords = st.floats(-5, 5)
+
+
+@settings(max_examples=40, deadline=None)
+@given(coords, coords, angles, coords, coords, angles)
+def test_action_to_lands_on_the_target(x, y, a, tx, ty, ta):
+    """The robot's kinematics (new xy = xy + R(yaw)·(dx, dy), yaw + dyaw) applied to action_to."""
+    pose, target = jnp.array([x, y, a]), jnp.array([tx, ty, ta])
+    act = P.action_to(pose, target)
+    new_xy = pose[:2] + world_displacement(pose, act)
+    np.testing.assert_allclose(np.asarray(new_xy), [tx, ty], atol=1e-4)
+    e = float(pose[2] + act[2] - ta)
+    assert abs(math.atan2(math.sin(e), math.cos(e))) < 1e-4
+
+
+@settings(max_examples=30, deadline=None)
+@given(coords, coords, angles, st.floats(-0.6, 0.6), st.floats(-0.6, 0.6))
+def test_plan_poses_to_world(x, y, a, dx, dy):
+    d = P.plan_deltas(jnp.array([[dx, dy, 0.0]]), 3)
+    pos, _ = P.plan_path(d)
+    local = P.plan_poses(pos, d, 0.25)
+    w = np.asarray(P.to_world(jnp.array([x, y, a]), local[0]))
+    c, s = math.cos(a), math.sin(a)
+    p = np.asarray(pos[0]) * 0.25
+    np.testing.assert_allclose(w[:, 0], x + c * p[:, 0] - s * p[:, 1], atol=1e-4)
+    np.testing.assert_allclose(w[:, 1], y + s * p[:, 0] + c * p[:, 1], atol=1e-4)
+    # Every waypoint faces the direction of travel (the heading of the repeated step).
+    head = a + math.atan2(float(A.unnormalize_data(np.array([dx, dy]))[1]), float(A.unnormalize_data(np.array([dx, dy]))[0]))
+    assert np.allclose(np.cos(w[:, 2]), math.cos(head), atol=1e-4) and np.allclose(np.sin(w[:, 2]), math.sin(head), atol=1e-4)
