@@ -13,6 +13,12 @@ from mwmjax.errors import MWMError
 # Sub-command modules, in the order `mwm --help` lists them.
 COMMAND_MODULES = [
     "mwmjax.commands.version",
+    "mwmjax.commands.data",
+    "mwmjax.commands.weights",
+    "mwmjax.commands.train",
+    "mwmjax.commands.demo",
+    "mwmjax.commands.eval",
+    "mwmjax.commands.serve",
 ]
 
 

@@ -1,0 +1,335 @@
+"""`mwm demo`: the paper's comparison in miniature, in the built-in world, on a CPU.
+
+Three rows, all measured in this run on held-out episodes of the built-in world:
+  Stage I, DDIM 25 · Stage I, DDIM 5 (the NWM-style baseline) · Stage I + ACC + ICSD, DDIM 5 (MWM)
+with rollout LPIPS at 1/2/4/8/16 model steps (NWM's 1-fps rollout protocol), open- and
+closed-loop image-goal navigation with the chosen actions executed by the simulated robot
+(SR with a Wilson interval, NE, collisions), planning ATE/RPE (NWM's Table III protocol on the
+held-out split) and milliseconds per plan.
+
+Models: by default the small checkpoints shipped in `mwmjax/assets/demo/` (trained by this
+project's own pipeline from `experiments/configs/demo_*.yaml`, see the manifest beside them);
+`retrain=True` rebuilds them from nothing; `quick=True` runs the whole pipeline at toy size.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mwmjax import evaluate as E
+from mwmjax import lora
+from mwmjax import plan as P
+from mwmjax.errors import MWMError
+from mwmjax.model import WorldModel, load_model
+
+ASSETS = Path(__file__).parent / "assets" / "demo"
+CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
+ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"))
+LABELS = {"Stage I": "Stage I only", "MWM": "Stage I + ACC + ICSD (MWM)"}
+HORIZONS = (1, 2, 4, 8, 16)
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoSettings:
+    stage1_config: str = "demo_stage1.yaml"
+    acc_config: str = "demo_acc.yaml"
+    stage1_steps: int | None = None
+    acc_steps: int | None = None
+    rollout_samples: int = 8
+    plan_samples: int = 8
+    nav_episodes: int = 8
+    cem_samples: int = 32
+    cem_topk: int = 5
+    cem_iterations: int = 1
+    cem_repeats: int = 1
+    replan_every: int = 2
+    success_radius: float = 0.5
+    ablation_steps: int = 100
+    seed: int = 0
+    overrides: tuple = ()  # (section.key, value) applied to both training configs (quick mode)
+
+
+QUICK = DemoSettings(
+    stage1_config="demo_stage1.yaml", acc_config="demo_acc.yaml", stage1_steps=None, acc_steps=None,
+    rollout_samples=4, plan_samples=4, nav_episodes=4, cem_samples=8, cem_topk=3, ablation_steps=3,
+    overrides=(("model", {"input_size": 16, "patch_size": 2, "in_channels": 12, "hidden_size": 32, "depth": 1,
+                          "num_heads": 2, "context_size": 4}),
+               ("data.image_size", 32), ("data.sim", {"seed": 0, "num_traj": 8, "traj_len": 80}),
+               ("data.num_workers", 0), ("train.steps", 30), ("train.warmup", 5), ("train.ema_decay", 0.9),
+               ("acc.steps", 4), ("acc.batch_size", 2), ("lora.r", 4),
+               ("log", {"every": 5, "sample_every": 0, "ckpt_every": 1000})),
+)
+
+
+def _apply(cfg: dict, overrides) -> dict:
+    for path, value in overrides:
+        node, keys = cfg, path.split(".")
+        for k in keys[:-1]:
+            node = node.setdefault(k, {})
+        node[keys[-1]] = value
+    return cfg
+
+
+def _load_yaml(name: str) -> dict:
+    import yaml
+
+    path = CONFIGS / name
+    if not path.exists():
+        raise MWMError(f"demo config {path} is missing (the demo runs from a source checkout of mwmjax)")
+    return yaml.safe_load(path.read_text())
+
+
+def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict:
+    """Stage I then ACC + ICSD with the demo configs -> {"Stage I": wm, "MWM": wm, "_runs": paths}."""
+    from mwmjax.train import loop
+
+    s1 = _apply(_load_yaml(st.stage1_config), st.overrides)
+    log(f"demo: Stage I training ({s1.get('train', {}).get('steps')} steps in the config, "
+        f"running {st.stage1_steps or 'all'})")
+    r1 = loop.run_stage1(s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
+    ac = _apply(_load_yaml(st.acc_config), st.overrides)
+    ac["init"] = {"world_model": r1["model"]}
+    log("demo: ACC + ICSD post-training")
+    r2 = loop.run_acc(ac, out / "acc", max_steps=st.acc_steps, progress=progress)
+    return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0],
+            "_runs": {"stage1": str(out / "stage1"), "acc": str(out / "acc")}, "_acc_config": ac}
+
+
+def shipped_models() -> dict:
+    """The checkpoints that ship with the package: Stage I model + the ACC adapter merged into it."""
+    path = ASSETS / "stage1.safetensors"
+    if not path.exists():
+        raise MWMError(f"the shipped demo checkpoints are missing ({path}); run `mwm demo --retrain`")
+    base, _ = load_model(path)
+    adapters, lcfg = lora.load_peft(ASSETS / "acc_adapter", base.params)
+    mwm = base.replace(params=lora.merge(base.params, adapters, lcfg))
+    manifest = json.loads((ASSETS / "manifest.json").read_text())
+    return {"Stage I": base, "MWM": mwm, "_manifest": manifest}
+
+
+def _cem(st: DemoSettings, sampler: str) -> P.CEMConfig:
+    from mwmjax.model import SamplerConfig
+
+    return P.CEMConfig(num_samples=st.cem_samples, topk=st.cem_topk, iterations=st.cem_iterations,
+                       repeats=st.cem_repeats, aggregate="best", len_traj=8, sampler=SamplerConfig.parse(sampler))
+
+
+def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, out: Path, log=print,
+                 nav: bool = True) -> dict:
+    """Rollout LPIPS per horizon, planning ATE/RPE, navigation SR/NE/collisions/ms for one model and sampler."""
+    rcfg = E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
+                               num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
+                               seed=st.seed, strips=2)
+    ro = E.eval_rollout(wm, test_ds, rcfg, lpips=lp, out_dir=out, log=log)
+    run = next(iter(ro["runs"].values()))
+    lp_h = {h: run["horizons"][h]["lpips"] for h in run["horizons"]}
+    row = {"lpips": {h: v["mean"] for h, v in lp_h.items()},
+           "lpips_se": {h: v["std"] / math.sqrt(max(v["n"], 1)) for h, v in lp_h.items()},
+           "psnr": {h: run["horizons"][h]["psnr"]["mean"] for h in run["horizons"]},
+           "ms_per_rollout": run["ms_per_rollout"], "rollout": ro}
+    if not nav:
+        return row
+    scorer = P.default_scorer(*lp)
+    cem = _cem(st, sampler)
+    pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
+                     seed=st.seed, figures=1, out_dir=out, log=log)
+    row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl)
+    nv = E.eval_nav(wm, world, cem, E.NavConfig(episodes=st.nav_episodes, modes=("open", "closed"),
+                                                replan_every=st.replan_every, success_radius=st.success_radius,
+                                                seed=st.seed + 1, figures=2, traj_len=48), scorer=scorer,
+                    out_dir=out, log=log)
+    row["nav"] = nv
+    for mode in ("open", "closed"):
+        m = nv["modes"][mode]
+        row[mode] = {"sr": m["success_rate"], "ci": m["success_ci95"], "successes": m["successes"],
+                     "ne": m["navigation_error"]["mean"], "collisions": m["collisions_per_episode"]["mean"],
+                     "ms_per_plan": m["ms_per_plan_call"], "plans_per_episode": m["plans_per_episode"]}
+    return row
+
+
+def _fmt(v, nd=3):
+    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
+
+
+def _verdict(mwm: float, base: float, se: float, kind: str) -> str:
+    """"better": MWM lower by more than 2 standard errors; "no worse": not higher by more than 2 SE."""
+    if kind == "better":
+        return "holds" if base - mwm > 2 * se else ("does not hold" if mwm - base > 2 * se else "inconclusive")
+    return "holds" if mwm - base <= 2 * se else "does not hold"
+
+
+def claims(rows: dict) -> list[dict]:
+    """The paper's claims, checked against this run's numbers (no tuning, reported as found).
+    LPIPS comparisons use ±2 standard errors of the two means (unpaired, conservative)."""
+    b5, b25, m5 = rows["Stage I · DDIM 5"], rows["Stage I · DDIM 25"], rows["MWM · DDIM 5"]
+    far = [h for h in ("8s", "16s") if h in m5["lpips"]]
+    out = []
+    for h in far:
+        for base, kind, text in ((b5, "better", f"post-training improves {h[:-1]}-step rollout LPIPS at 5 DDIM steps"),
+                                 (b25, "no worse", f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} "
+                                                   "steps (LPIPS)")):
+            se = math.hypot(m5["lpips_se"][h], base["lpips_se"][h])
+            out.append({"claim": text, "verdict": _verdict(m5["lpips"][h], base["lpips"][h], se, kind),
+                        "mwm": m5["lpips"][h], "baseline": base["lpips"][h], "se": se})
+    if "open" in m5:
+        ratio = b25["open"]["ms_per_plan"] / m5["open"]["ms_per_plan"]
+        out.append({"claim": "5-step MWM plans at least 4x faster than the 25-step baseline",
+                    "verdict": "holds" if ratio >= 4.0 else "does not hold",
+                    "mwm": m5["open"]["ms_per_plan"], "baseline": b25["open"]["ms_per_plan"], "ratio": ratio})
+        for mode in ("open", "closed"):
+            a, b = m5[mode], b5[mode]
+            # overlapping Wilson intervals: the episode count cannot separate the two
+            overlap = a["ci"][0] <= b["ci"][1] and b["ci"][0] <= a["ci"][1]
+            verdict = "inconclusive" if overlap else ("holds" if a["sr"] > b["sr"] else "does not hold")
+            out.append({"claim": f"planning success follows ({mode} loop): MWM SR above Stage I DDIM 5 SR",
+                        "verdict": verdict, "mwm": a["sr"], "baseline": b["sr"]})
+    return out
+
+
+def report_markdown(res: dict) -> str:
+    rows = res["rows"]
+    hs = [f"{h}s" for h in HORIZONS]
+    head = ["model (sampler)"] + [f"LPIPS@{h[:-1]}" for h in hs] + ["loop", "SR [95% CI]", "NE (m)", "coll./ep",
+                                                                     "ATE", "RPE", "ms per plan"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, r in rows.items():
+        for mode in ("open", "closed"):
+            m = r[mode]
+            lp = [_fmt(r["lpips"].get(h)) for h in hs] if mode == "open" else [""] * len(hs)
+            lines.append("| " + " | ".join([name if mode == "open" else ""] + lp + [
+                mode, f"{m['sr']:.2f} [{m['ci'][0]:.2f}, {m['ci'][1]:.2f}]", _fmt(m["ne"]), _fmt(m["collisions"], 2),
+                _fmt(r["ate"]) if mode == "open" else "", _fmt(r["rpe"]) if mode == "open" else "",
+                f"{m['ms_per_plan']:.0f}"]) + " |")
+    st = res["settings"]
+    text = [f"# mwm demo — {res['mode']}\n",
+            f"Built-in world (seed {res['world_seed']}), held-out episodes: rollouts on {st['rollout_samples']} "
+            f"test trajectories (operator seeds disjoint from training), planning on {st['plan_samples']} test "
+            f"samples, navigation on {st['nav_episodes']} episodes (seed {st['seed'] + 1}); CEM {st['cem_samples']} "
+            f"samples × {st['cem_repeats']} repeat(s), {st['cem_iterations']} iteration(s), top-{st['cem_topk']}, 8 steps, "
+            f"scored by −LPIPS (pretrained AlexNet) to the goal image; success within {st['success_radius']} m; "
+            f"closed loop replans every {st['replan_every']} steps. LPIPS at k model steps of NWM's 1-fps rollout "
+            f"(4 frames per step). Total time {res['seconds']:.0f} s on {res['device']}.\n",
+            "\n".join(lines), "\n\n## The paper's claims, as measured here\n"]
+    for c in res["claims"]:
+        extra = f" (×{c['ratio']:.1f})" if "ratio" in c else (f", ±2 SE = {2 * c['se']:.3g}" if "se" in c else "")
+        text.append(f"- **{c['verdict']}**: {c['claim']} — MWM {c['mwm']:.4g} vs baseline {c['baseline']:.4g}{extra}")
+    if res.get("ablations"):
+        text.append("\n## Ablations (rollout LPIPS, DDIM 5, same held-out trajectories)\n")
+        text.append("| variant | " + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |")
+        text.append("|---|" + "---|" * len(hs))
+        for name, a in res["ablations"].items():
+            text.append(f"| {name} | " + " | ".join(_fmt(a.get(h)) for h in hs) + " |")
+    text.append("\n## Figures\n")
+    for f in res["figures"]:
+        text.append(f"![{f}]({f})")
+    text.append(f"\nModels: {res['models']}.\n")
+    return "\n".join(text) + "\n"
+
+
+def _ablations(base: WorldModel, acc_cfg: dict, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
+    """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, and Stage I
+    only / ACC only / both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
+    from mwmjax import cdit
+    from mwmjax.model import save_model
+    from mwmjax.train import loop
+
+    variants = {"ACC loss L2 (latent)": {"acc.loss": "l2"}, "ACC loss L1 (latent)": {"acc.loss": "l1"},
+                "ACC loss LPIPS": {"acc.loss": "lpips"}, "context x̂0 (MWM code)": {"acc.context_state": "x0"},
+                "context IC state (ICSD)": {"acc.context_state": "ic"}, "ACC only (no Stage I)": {"_scratch": True}}
+    res = {"Stage I only": None}
+    out.mkdir(parents=True, exist_ok=True)
+    for name, ov in variants.items():
+        cfg = json.loads(json.dumps(acc_cfg))
+        cfg["acc"]["steps"] = st.ablation_steps
+        for k, v in ov.items():
+            if k != "_scratch":
+                _apply(cfg, [(k, v)])
+        init = base
+        if ov.get("_scratch"):
+            init = base.replace(params=cdit.init(jax.random.PRNGKey(st.seed), base.cfg))
+        path = out / f"base_{'scratch' if ov.get('_scratch') else 'stage1'}.safetensors"
+        if not path.exists():
+            save_model(path, init)
+        cfg["init"] = {"world_model": str(path)}
+        log(f"demo ablation: {name}")
+        r = loop.run_acc(cfg, out / E._slug(name), progress=progress)
+        wm = load_model(r["model"])[0]
+        res[name] = evaluate_row(wm, "ddim5", test_ds, None, lp, st, out / E._slug(name), log=log, nav=False)["lpips"]
+    res["Stage I only"] = evaluate_row(base, "ddim5", test_ds, None, lp, st, out / "stage1_only", log=log, nav=False)["lpips"]
+    return res
+
+
+def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = False, ablations: bool = False,
+             progress: bool = True, log=print) -> dict:
+    """Run the demo and write report.md, metrics.json and PNG figures into out_dir."""
+    from mwmjax import weights
+    from mwmjax.lpips import load_lpips
+    from mwmjax.sim.world import WorldConfig, make_world
+    from mwmjax.train import config as C
+
+    t0 = time.perf_counter()
+    st = QUICK if quick else DemoSettings()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not weights.lpips_weights_path("alex").exists():
+        log("demo: fetching the LPIPS weights (mwm weights fetch lpips)")
+        weights.fetch_lpips()
+    lp = load_lpips("alex")
+    if quick or retrain:
+        models = train_models(out / "train", st, progress, log)
+        acc_cfg = models["_acc_config"]
+        source = ("toy-size pipeline trained in this run" if quick else "retrained in this run") + f" ({models['_runs']})"
+    else:
+        models = shipped_models()
+        acc_cfg = _apply(_load_yaml(st.acc_config), st.overrides)
+        source = f"shipped checkpoints ({ASSETS}; {models['_manifest'].get('command', '')})"
+    s1cfg = C.load_config(_apply(_load_yaml(st.stage1_config), st.overrides))
+    test_ds, _ = C.dataset(s1cfg, "test")
+    world_seed = s1cfg["data"]["sim"]["world_seed"] if s1cfg["data"]["sim"]["world_seed"] is not None else s1cfg["data"]["sim"]["seed"]
+    world = make_world(world_seed, WorldConfig())
+    rows, figures = {}, []
+    for model_name, sampler in ROWS:
+        name = f"{model_name} · {'DDIM ' + sampler[4:] if sampler.startswith('ddim') else sampler.upper()}"
+        log(f"demo: evaluating {name}")
+        sub = out / E._slug(name)
+        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, sub, log=log)
+        for pattern in ("rollout_*.png", "nav_map_0.png", "nav_candidates_0.png", "plan_candidates_0.png"):
+            figures += [str(p.relative_to(out)) for p in sorted(sub.glob(pattern))[:1]]
+    abl = _ablations(models["Stage I"], acc_cfg, test_ds, lp, st, out / "ablations", progress, log) if ablations else None
+    res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),
+           "world_seed": world_seed, "models": source, "device": f"{jax.default_backend()} ({jax.device_count()} device)",
+           "rows": {k: {kk: vv for kk, vv in v.items() if kk not in ("rollout", "plan", "nav")} for k, v in rows.items()},
+           "details": {k: {kk: v[kk] for kk in ("rollout", "plan", "nav") if kk in v} for k, v in rows.items()},
+           "ablations": abl, "figures": figures}
+    res["claims"] = claims(res["rows"])
+    res["seconds"] = time.perf_counter() - t0
+    E.write_json(out / "metrics.json", res)
+    E.write_text(out / "report.md", report_markdown(res))
+    log(f"demo: wrote {out / 'report.md'} in {res['seconds']:.0f} s")
+    return res
+
+
+def check_finite(res: dict) -> list[str]:
+    """Paths of every non-finite number in a demo result (the smoke test wants none)."""
+    bad = []
+
+    def walk(x, path):
+        if isinstance(x, dict):
+            for k, v in x.items():
+                walk(v, f"{path}.{k}")
+        elif isinstance(x, (list, tuple)):
+            for i, v in enumerate(x):
+                walk(v, f"{path}[{i}]")
+        elif isinstance(x, (float, np.floating)) and not math.isfinite(float(x)):
+            bad.append(path)
+
+    walk(res, "")
+    return bad
+
