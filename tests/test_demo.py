@@ -8,7 +8,7 @@ from mwmjax.demo import HORIZONS, ROWS, check_finite
 
 def test_demo_quick_end_to_end(tmp_path, capsys):
     out = tmp_path / "report"
-    assert main(["demo", "--quick", "--out", str(out), "--no-progress"]) == 0
+    assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
     report = (out / "report.md").read_text()
     res = json.loads((out / "metrics.json").read_text())
     assert res["mode"] == "quick"
@@ -29,6 +29,10 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
         assert (out / fig).stat().st_size > 0 and fig in report
     assert any("rollout_" in f for f in res["figures"]) and any("nav_map" in f for f in res["figures"])
     assert "report.md" in capsys.readouterr().out
+    abl = res["ablations"]
+    assert set(abl) == {"Stage I only", "ACC loss L2 (latent)", "ACC loss L1 (latent)", "ACC loss LPIPS",
+                        "context x̂0 (MWM code)", "context IC state (ICSD)", "ACC only (no Stage I)"}
+    assert check_finite(abl) == [] and "## Ablations" in report
 
 
 def test_check_finite_finds_nan():
