@@ -7,43 +7,26 @@ from __future__ import annotations
 import json
 import math
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import cdit
 from mwmjax import evaluate as E
 from mwmjax import metrics as M
 from mwmjax import plan as P
 from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.errors import MWMError
-from mwmjax.lpips import LPIPSConfig, init_lpips
-from mwmjax.model import SamplerConfig, WorldModel, save_model
+from mwmjax.lpips import LPIPSConfig
+from mwmjax.model import SamplerConfig, save_model
 from mwmjax.sim.world import WorldConfig, make_world
-from mwmjax.tokenizer import pixel_tokenizer
+from models import tiny_model, random_lpips
 
 SIM = load_dataset_spec("sim")
 S2 = SamplerConfig("ddim", 2)
 WCFG = WorldConfig(size=12)
 
 
-def tiny_model(seed: int = 0) -> WorldModel:
-    cfg = cdit.CDiTConfig(input_size=8, patch_size=2, in_channels=12, hidden_size=32, depth=1, num_heads=2, context_size=4)
-    shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg))
-    rng = np.random.default_rng(seed)
-    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
-    return WorldModel(params, cfg, {}, pixel_tokenizer(space_to_depth=2, pool=2), "sim")
-
-
-def random_lpips(seed: int = 0) -> dict:
-    """LPIPS-shaped random weights from numpy (no compilation; a test metric, not the real one)."""
-    shapes = jax.eval_shape(lambda: init_lpips(jax.random.PRNGKey(0), LPIPSConfig()))
-    rng = np.random.default_rng(seed)
-    scale = lambda s: 1.0 / math.sqrt(math.prod(s.shape[:-1])) if len(s.shape) == 4 else 0.1  # noqa: E731
-    return jax.tree_util.tree_map(lambda s: jnp.asarray(np.abs(rng.normal(0, scale(s), s.shape)), jnp.float32)
-                                  if len(s.shape) == 1 else jnp.asarray(rng.normal(0, scale(s), s.shape), jnp.float32), shapes)
 
 
 @pytest.fixture(scope="module")

@@ -15,37 +15,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mwmjax import cdit
 from mwmjax import diffusion as D
 from mwmjax import plan as P
 from mwmjax.data import actions as A
 from mwmjax.errors import MWMError
-from mwmjax.lpips import LPIPSConfig, init_lpips, lpips
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.lpips import LPIPSConfig, lpips
+from mwmjax.model import SamplerConfig
 from mwmjax.sim.robot import world_displacement
-from mwmjax.tokenizer import pixel_tokenizer
+from models import tiny_model, random_lpips
 
 S1 = SamplerConfig("ddim", 2)  # NWM respacing "2": steps 999 and 0 ("1" would be step 0 only)
 
 
-def tiny_model(seed: int = 0, input_size: int = 8) -> WorldModel:
-    """A random CDiT (every parameter N(0, 0.05²), so actions matter; built with numpy: no
-    compilation) over a 2×2-pool, 2× space-to-depth pixel tokenizer: 32×32 images <-> 8×8×12."""
-    cfg = cdit.CDiTConfig(input_size=input_size, patch_size=2, in_channels=12, hidden_size=32, depth=1, num_heads=2,
-                          context_size=4)
-    shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg))
-    rng = np.random.default_rng(seed)
-    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
-    return WorldModel(params, cfg, {}, pixel_tokenizer(space_to_depth=2, pool=2), "sim")
-
-
-def random_lpips(seed: int = 0) -> dict:
-    """LPIPS-shaped random weights from numpy (no compilation; a test metric, not the real one)."""
-    shapes = jax.eval_shape(lambda: init_lpips(jax.random.PRNGKey(0), LPIPSConfig()))
-    rng = np.random.default_rng(seed)
-    scale = lambda s: 1.0 / math.sqrt(math.prod(s.shape[:-1])) if len(s.shape) == 4 else 0.1  # noqa: E731
-    return jax.tree_util.tree_map(lambda s: jnp.asarray(np.abs(rng.normal(0, scale(s), s.shape)), jnp.float32)
-                                  if len(s.shape) == 1 else jnp.asarray(rng.normal(0, scale(s), s.shape), jnp.float32), shapes)
 
 
 @pytest.fixture(scope="module")

@@ -11,26 +11,16 @@ import urllib.error
 import urllib.request
 
 import cv2
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import cdit
 from mwmjax import plan as P
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import SamplerConfig
 from mwmjax.serve import PlanService, Server, ServeConfig
-from mwmjax.tokenizer import pixel_tokenizer
+from models import tiny_model
 
 CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=1, len_traj=3, sampler=SamplerConfig("ddim", 2))
 
-
-def tiny_model(seed: int = 0) -> WorldModel:
-    cfg = cdit.CDiTConfig(input_size=8, patch_size=2, in_channels=12, hidden_size=32, depth=1, num_heads=2, context_size=4)
-    shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg))
-    rng = np.random.default_rng(seed)
-    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
-    return WorldModel(params, cfg, {}, pixel_tokenizer(space_to_depth=2, pool=2), "sim")
 
 
 def jpeg(seed: int, size=(32, 32)) -> bytes:
