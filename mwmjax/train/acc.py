@@ -82,11 +82,12 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
         return mse, mse
     if cfg.loss == "l1":
         return jnp.mean(jnp.abs(diff), axis=(1, 2, 3)), mse
-    # As the reference, the decoded frames are clipped to the image range first; the reference then
-    # feeds LPIPS 0..255 pixels although LPIPS expects [−1, 1] ("[0,255]", kept for parity).
-    pred_img, target_img = jnp.clip(pred_img, -1, 1), jnp.clip(target_img, -1, 1)
     if cfg.lpips_scale == "[0,255]":
-        pred_img, target_img = (pred_img + 1) * 127.5, (target_img + 1) * 127.5
+        # The reference clips the decode and feeds LPIPS 0..255 pixels although LPIPS expects [−1, 1].
+        pred_img = (jnp.clip(pred_img, -1, 1) + 1) * 127.5
+        target_img = (jnp.clip(target_img, -1, 1) + 1) * 127.5
+    # Production: [−1, 1] and no clip — a clip zeroes the gradient of exactly the out-of-range
+    # pixels that post-training must pull back (with a pixel tokenizer, latents are pixels).
     return lpips(lpips_params, lpips_cfg, pred_img, target_img), mse
 
 

@@ -98,6 +98,43 @@ def _initial_params(cfg: dict, model_cfg: cdit.CDiTConfig, key):
     raise MWMError(f"init must be empty, {{nwm: PATH}} or {{world_model: PATH}}, got {init}")
 
 
+def _drive(stage: str, run_dir: Path, cfg: dict, ds, builder, batch_size: int, num_workers: int, *, state, base_key,
+           step: int, it_state, total: int, mesh, step_call, world_model, truth_key: str, sample_steps: int,
+           prepare=lambda hb: hb, progress: bool, eval_fn):
+    """The loop both stages share: batches -> compiled step -> metrics, sample grids, evaluation
+    hook and checkpoints. step_call(state, device_batch, key) -> (state, metrics);
+    world_model(state) -> WorldModel for samples / evaluation. Returns (state, step, last metrics)."""
+    lg, last = cfg["log"], {}
+    with BatchIterator(ds, builder, batch_size, seed=cfg["seed"], num_workers=num_workers) as it:
+        if it_state is not None:
+            it.load_state_dict(it_state)
+        bar = _progress(total, step, stage, progress)
+        t0, n0 = time.perf_counter(), step
+        while step < total:
+            hb = prepare(next(it))
+            state, m = step_call(state, _to_device(hb, mesh), jax.random.fold_in(base_key, step))
+            step += 1
+            if step % lg["every"] == 0 or step == total:
+                last = {k: float(v) for k, v in m.items()}
+                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
+                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
+                bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
+            bar.update(1)
+            wm = None
+            if lg["sample_every"] and (step % lg["sample_every"] == 0 or step == total):
+                wm = world_model(state)
+                rows = sample_rows(wm, np.asarray(hb["obs"]), np.asarray(hb["actions"][:, 0]), np.asarray(hb["rel_t"][:, 0]),
+                                   np.asarray(hb[truth_key][:, 0]), jax.random.PRNGKey(step), sample_steps)
+                write_grid(run_dir / "samples" / f"step_{step:06d}.png", rows)
+            if eval_fn is not None and lg["eval_every"] and step % lg["eval_every"] == 0:
+                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(wm or world_model(state), step)})
+            if step % lg["ckpt_every"] == 0 or step == total:
+                checkpoint.save(run_dir, stage=stage, step=step, state=state, key=base_key,
+                                iterator_state=it.state_dict(), config=cfg)
+        bar.close()
+    return state, step, last
+
+
 def run_stage1(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
                eval_fn: Callable | None = None) -> dict:
     """Stage I pretraining. Returns {"step", "last": last metrics, "model": path}."""
@@ -107,7 +144,7 @@ def run_stage1(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | Non
     model_cfg = C.model_config(cfg)
     tok_params, tok_cfg = C.tokenizer(cfg)
     ds, spec = C.dataset(cfg, "train")
-    d, t, lg = cfg["data"], cfg["train"], cfg["log"]
+    d, t = cfg["data"], cfg["train"]
     builder = Stage1Samples(spec, context_size=model_cfg.context_size, goals_per_obs=d["goals_per_obs"],
                             min_goal_offset=d["min_goal_offset"], max_goal_offset=d["max_goal_offset"],
                             len_traj_pred=d["len_traj_pred"])
@@ -124,36 +161,12 @@ def run_stage1(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | Non
         state = parallel.put_tree(state, parallel.param_shardings(state, mesh, fsdp=t["fsdp"]))
     step_fn = stage1.make_train_step(model_cfg, train_cfg, tok_cfg)
     total = t["steps"] if max_steps is None else min(t["steps"], max_steps)
-    last = {}
-    with BatchIterator(ds, builder, t["batch_size"], seed=cfg["seed"], num_workers=d["num_workers"]) as it:
-        if it_state is not None:
-            it.load_state_dict(it_state)
-        bar = _progress(total, step, "stage1", progress)
-        t0, n0 = time.perf_counter(), step
-        while step < total:
-            batch = _to_device(next(it), mesh)
-            state, m = step_fn(state, batch, jax.random.fold_in(base_key, step), tok_params)
-            step += 1
-            if step % lg["every"] == 0 or step == total:
-                last = {k: float(v) for k, v in m.items()}
-                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
-                bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
-            bar.update(1)
-            wm = None
-            if lg["sample_every"] and (step % lg["sample_every"] == 0 or step == total):
-                wm = WorldModel(state["ema"], model_cfg, tok_params, tok_cfg, spec.name)
-                rows = sample_rows(wm, np.asarray(batch["obs"]), np.asarray(batch["actions"][:, 0]),
-                                   np.asarray(batch["rel_t"][:, 0]), np.asarray(batch["goals"][:, 0]),
-                                   jax.random.PRNGKey(step), lg["sample_steps"])
-                write_grid(run_dir / "samples" / f"step_{step:06d}.png", rows)
-            if eval_fn is not None and lg["eval_every"] and step % lg["eval_every"] == 0:
-                wm = wm or WorldModel(state["ema"], model_cfg, tok_params, tok_cfg, spec.name)
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(wm, step)})
-            if step % lg["ckpt_every"] == 0 or step == total:
-                checkpoint.save(run_dir, stage="stage1", step=step, state=state, key=base_key,
-                                iterator_state=it.state_dict(), config=cfg)
-        bar.close()
+    state, step, last = _drive(
+        "stage1", run_dir, cfg, ds, builder, t["batch_size"], d["num_workers"], state=state, base_key=base_key,
+        step=step, it_state=it_state, total=total, mesh=mesh,
+        step_call=lambda st, batch, key: step_fn(st, batch, key, tok_params),
+        world_model=lambda st: WorldModel(st["ema"], model_cfg, tok_params, tok_cfg, spec.name),
+        truth_key="goals", sample_steps=cfg["log"]["sample_steps"], progress=progress, eval_fn=eval_fn)
     wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec.name)
     save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": cfg})
     return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
@@ -196,7 +209,7 @@ def run_acc(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | None =
     run_dir.mkdir(parents=True, exist_ok=True)
     base = _base_model(cfg)
     ds, spec = C.dataset(cfg, "train")
-    d, a, lg = cfg["data"], cfg["acc"], cfg["log"]
+    d, a = cfg["data"], cfg["acc"]
     acfg = acc_config(cfg)
     lpips_params, lpips_cfg = _lpips_for(cfg)
     builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d["num_future"], window=d["window"])
@@ -212,37 +225,17 @@ def run_acc(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | None =
         frozen = parallel.put_tree(frozen, parallel.param_shardings(frozen, mesh))
     step_fn = acc.make_acc_step(base.cfg, acfg, base.tok_cfg, lpips_cfg)
     total = a["steps"] if max_steps is None else min(a["steps"], max_steps)
-    last = {}
-    with BatchIterator(ds, builder, a["batch_size"], seed=cfg["seed"], num_workers=d["num_workers"]) as it:
-        if it_state is not None:
-            it.load_state_dict(it_state)
-        bar = _progress(total, step, "acc", progress)
-        t0, n0 = time.perf_counter(), step
-        while step < total:
-            hb = next(it)
-            hb["actions"] = hb.pop("deltas")
-            batch = _to_device(hb, mesh)
-            state, m = step_fn(state, batch, jax.random.fold_in(base_key, step), frozen)
-            step += 1
-            if step % lg["every"] == 0 or step == total:
-                last = {k: float(v) for k, v in m.items()}
-                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
-                bar.set_postfix(loss=f"{last['loss']:.4f}", k=int(last["k"]), it_s=f"{rate:.2f}")
-            bar.update(1)
-            merged = None
-            if lg["sample_every"] and (step % lg["sample_every"] == 0 or step == total):
-                merged = base.replace(params=acc.merged_params(base.params, state["lora"], acfg))
-                rows = sample_rows(merged, hb["obs"], hb["actions"][:, 0], hb["rel_t"][:, 0], hb["targets"][:, 0],
-                                   jax.random.PRNGKey(step), acfg.train_steps)
-                write_grid(run_dir / "samples" / f"step_{step:06d}.png", rows)
-            if eval_fn is not None and lg["eval_every"] and step % lg["eval_every"] == 0:
-                merged = merged or base.replace(params=acc.merged_params(base.params, state["lora"], acfg))
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(merged, step)})
-            if step % lg["ckpt_every"] == 0 or step == total:
-                checkpoint.save(run_dir, stage="acc", step=step, state=state, key=base_key,
-                                iterator_state=it.state_dict(), config=cfg)
-        bar.close()
+
+    def rename(hb):
+        hb["actions"] = hb.pop("deltas")
+        return hb
+
+    state, step, last = _drive(
+        "acc", run_dir, cfg, ds, builder, a["batch_size"], d["num_workers"], state=state, base_key=base_key,
+        step=step, it_state=it_state, total=total, mesh=mesh,
+        step_call=lambda st, batch, key: step_fn(st, batch, key, frozen),
+        world_model=lambda st: base.replace(params=acc.merged_params(base.params, st["lora"], acfg)),
+        truth_key="targets", sample_steps=acfg.train_steps, prepare=rename, progress=progress, eval_fn=eval_fn)
     adapters = jax.device_get(state["lora"])
     lora.save_peft(run_dir / "adapter", adapters, acfg.lora, base.params)
     merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, acfg)))
