@@ -2,6 +2,7 @@
 
     mwm train stage1 --config experiments/configs/demo_stage1.yaml --out runs/demo/stage1
     mwm train acc    --config experiments/configs/demo_acc.yaml    --out runs/demo/acc
+    mwm train acc    --config experiments/configs/demo_acc.yaml    --out runs/demo/acc_l2 --set acc.loss=l2
     python experiments/make_demo_assets.py --runs runs/demo
 
 (`mwm demo --retrain` runs the same two trainings itself.)
@@ -38,18 +39,23 @@ def main():
     s1, acc = runs / "stage1", runs / "acc"
     ASSETS.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(s1 / "model.safetensors", ASSETS / "stage1.safetensors")
-    if (ASSETS / "acc_adapter").exists():
-        shutil.rmtree(ASSETS / "acc_adapter")
-    shutil.copytree(acc / "adapter", ASSETS / "acc_adapter")
+    for run, folder in ((acc, "acc_adapter"), (runs / "acc_l2", "acc_l2_adapter")):
+        if (ASSETS / folder).exists():
+            shutil.rmtree(ASSETS / folder)
+        shutil.copytree(run / "adapter", ASSETS / folder)
     wm, extra = load_model(ASSETS / "stage1.safetensors")
     _, acc_extra = load_model(acc / "model.safetensors")
     manifest = {
         "command": "mwm train stage1 --config experiments/configs/demo_stage1.yaml --out runs/demo/stage1 && "
-                   "mwm train acc --config experiments/configs/demo_acc.yaml --out runs/demo/acc",
+                   "mwm train acc --config experiments/configs/demo_acc.yaml --out runs/demo/acc && "
+                   "mwm train acc --config experiments/configs/demo_acc.yaml --out runs/demo/acc_l2 --set acc.loss=l2",
         "stage1": {"config": extra["config"], "steps": extra["step"], "final_metrics": _last(s1 / "metrics.jsonl"),
                    "data_seed": extra["config"]["data"]["sim"], "sha256": _sha(ASSETS / "stage1.safetensors")},
         "acc": {"config": acc_extra["config"], "steps": acc_extra["step"], "final_metrics": _last(acc / "metrics.jsonl"),
                 "sha256": _sha(ASSETS / "acc_adapter" / "adapter_model.safetensors")},
+        "acc_l2": {"steps": load_model(runs / "acc_l2" / "model.safetensors")[1]["step"],
+                   "final_metrics": _last(runs / "acc_l2" / "metrics.jsonl"),
+                   "sha256": _sha(ASSETS / "acc_l2_adapter" / "adapter_model.safetensors")},
         "model": {"cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict()},
     }
     with atomic_write(ASSETS / "manifest.json") as tmp:

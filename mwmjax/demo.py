@@ -31,8 +31,8 @@ from mwmjax.model import WorldModel, load_model
 
 ASSETS = Path(__file__).parent / "assets" / "demo"
 CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
-ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"))
-LABELS = {"Stage I": "Stage I only", "MWM": "Stage I + ACC + ICSD (MWM)"}
+# MWM is ACC + ICSD with the paper's LPIPS loss; "MWM (L2)" the same with the latent L2 loss.
+ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"), ("MWM (L2)", "ddim5"))
 HORIZONS = (1, 2, 4, 8, 16)
 
 
@@ -43,13 +43,13 @@ class DemoSettings:
     stage1_steps: int | None = None
     acc_steps: int | None = None
     rollout_samples: int = 8
-    plan_samples: int = 8
-    nav_episodes: int = 8
-    cem_samples: int = 32
-    cem_topk: int = 5
+    plan_samples: int = 6
+    nav_episodes: int = 6
+    cem_samples: int = 16
+    cem_topk: int = 4
     cem_iterations: int = 1
     cem_repeats: int = 1
-    replan_every: int = 2
+    replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
     seed: int = 0
@@ -58,7 +58,7 @@ class DemoSettings:
 
 QUICK = DemoSettings(
     stage1_config="demo_stage1.yaml", acc_config="demo_acc.yaml", stage1_steps=None, acc_steps=None,
-    rollout_samples=4, plan_samples=4, nav_episodes=4, cem_samples=8, cem_topk=3, ablation_steps=3,
+    rollout_samples=4, plan_samples=4, nav_episodes=4, cem_samples=8, cem_topk=3, replan_every=4, ablation_steps=3,
     overrides=(("model", {"input_size": 16, "patch_size": 2, "in_channels": 12, "hidden_size": 32, "depth": 1,
                           "num_heads": 2, "context_size": 4}),
                ("data.image_size", 32), ("data.sim", {"seed": 0, "num_traj": 8, "traj_len": 80}),
@@ -96,22 +96,28 @@ def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict
     r1 = loop.run_stage1(s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
     ac = _apply(_load_yaml(st.acc_config), st.overrides)
     ac["init"] = {"world_model": r1["model"]}
-    log("demo: ACC + ICSD post-training")
+    log("demo: ACC + ICSD post-training (LPIPS loss)")
     r2 = loop.run_acc(ac, out / "acc", max_steps=st.acc_steps, progress=progress)
-    return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0],
-            "_runs": {"stage1": str(out / "stage1"), "acc": str(out / "acc")}, "_acc_config": ac}
+    log("demo: ACC + ICSD post-training (latent L2 loss)")
+    r3 = loop.run_acc(_apply(json.loads(json.dumps(ac)), [("acc.loss", "l2")]), out / "acc_l2", max_steps=st.acc_steps,
+                      progress=progress)
+    return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "MWM (L2)": load_model(r3["model"])[0],
+            "_runs": {"stage1": str(out / "stage1"), "acc": str(out / "acc"), "acc_l2": str(out / "acc_l2")},
+            "_acc_config": ac}
 
 
 def shipped_models() -> dict:
-    """The checkpoints that ship with the package: Stage I model + the ACC adapter merged into it."""
+    """The checkpoints that ship with the package: the Stage I model, and the ACC adapters (LPIPS
+    and latent-L2 losses) each merged into it."""
     path = ASSETS / "stage1.safetensors"
     if not path.exists():
         raise MWMError(f"the shipped demo checkpoints are missing ({path}); run `mwm demo --retrain`")
     base, _ = load_model(path)
-    adapters, lcfg = lora.load_peft(ASSETS / "acc_adapter", base.params)
-    mwm = base.replace(params=lora.merge(base.params, adapters, lcfg))
-    manifest = json.loads((ASSETS / "manifest.json").read_text())
-    return {"Stage I": base, "MWM": mwm, "_manifest": manifest}
+    out = {"Stage I": base, "_manifest": json.loads((ASSETS / "manifest.json").read_text())}
+    for name, folder in (("MWM", "acc_adapter"), ("MWM (L2)", "acc_l2_adapter")):
+        adapters, lcfg = lora.load_peft(ASSETS / folder, base.params)
+        out[name] = base.replace(params=lora.merge(base.params, adapters, lcfg))
+    return out
 
 
 def _cem(st: DemoSettings, sampler: str) -> P.CEMConfig:

@@ -13,7 +13,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     res = json.loads((out / "metrics.json").read_text())
     assert res["mode"] == "quick"
     names = list(res["rows"])
-    assert len(names) == len(ROWS) == 3
+    assert len(names) == len(ROWS) == 4
     for name, row in res["rows"].items():
         assert name in report
         assert sorted(row["lpips"], key=lambda h: float(h[:-1])) == [f"{h}s" for h in HORIZONS]

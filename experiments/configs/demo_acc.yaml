@@ -11,7 +11,7 @@ data:
   window: 16
   num_workers: 2
   sim: {seed: 0, num_traj: 64, traj_len: 128}
-acc: {batch_size: 4, steps: 200, lr: 2.0e-4, clip_norm: 10.0, train_steps: 5, context_state: ic, loss: lpips}
-lora: {r: 16, alpha: 16, dropout: 0.1}
+acc: {batch_size: 4, steps: 400, lr: 1.0e-4, clip_norm: 10.0, train_steps: 5, context_state: ic, loss: lpips}
+lora: {r: 16, alpha: 4, dropout: 0.1}   # α/r = 0.25 as the paper's r 64 α 16
 lpips: {net: alex}
 log: {every: 5, sample_every: 100, ckpt_every: 50}
