@@ -41,7 +41,7 @@ def _time(f, args, steps):
     return compile_s, steps / (time.perf_counter() - t0)
 
 
-def bench(name, cfg: cdit.CDiTConfig, b: int, g: int, acc_b: int, n_future: int, steps: int, img: int):
+def bench(name, cfg: cdit.CDiTConfig, b: int, g: int, acc_b: int, n_future: int, img: int, steps: int):
     tok = pixel_tokenizer(space_to_depth=img // cfg.input_size)
     k = jax.random.split(jax.random.PRNGKey(0), 6)
     params = cdit.init(k[0], cfg)
@@ -71,8 +71,8 @@ def main():
     print(f"backend: {jax.default_backend()} ({jax.devices()[0].device_kind})\n")
     print("| model | step | batch | compile s | steps/s | peak MiB |")
     print("|---|---|---:|---:|---:|---:|")
-    small = cdit.CDiTConfig(input_size=16, in_channels=48, hidden_size=128, depth=6, num_heads=4, context_size=4)
-    todo = [("demo CDiT (h128 d6, 64×64 px)", small, 8, 4, 2, 8, 64)]
+    small = cdit.CDiTConfig(input_size=16, in_channels=12, hidden_size=64, depth=4, num_heads=4, context_size=4)
+    todo = [("demo CDiT (h64 d4, 32×32 px)", small, 8, 4, 4, 8, 32)]
     if a.xl:
         # XL transformer shapes (28×28 latent grid, 4 context frames) on a pixel tokenizer of 56×56 frames
         todo.append(("CDiT-XL/2 (28×28×12, bf16)", cdit.CDiTConfig.preset("CDiT-XL/2", in_channels=12, dtype="bfloat16"),
