@@ -86,10 +86,14 @@ def expected_keys(cfg: CDiTConfig) -> dict[str, tuple]:
             "x_embedder.proj.bias": (h,)}
     dims = {"t_embedder": h, "time_embedder": h, "y_embedder.x_emb": h // 3, "y_embedder.y_emb": h // 3,
             "y_embedder.angle_emb": h - 2 * (h // 3)}
-    for name in ("t_embedder", "y_embedder.x_emb", "y_embedder.y_emb", "y_embedder.angle_emb"):
+
+    def embedder(name):
         d = dims[name]
         keys.update({f"{name}.mlp.0.weight": (d, 256), f"{name}.mlp.0.bias": (d,), f"{name}.mlp.2.weight": (d, d),
                      f"{name}.mlp.2.bias": (d,)})
+
+    for name in ("t_embedder", "y_embedder.x_emb", "y_embedder.y_emb", "y_embedder.angle_emb"):
+        embedder(name)
     shapes = {"attn.qkv": (3 * h, h), "attn.proj": (h, h), "cttn.out_proj": (h, h), "adaLN_modulation.1": (11 * h, h),
               "mlp.fc1": (mh, h), "mlp.fc2": (h, mh)}
     for i in range(cfg.depth):
@@ -103,10 +107,7 @@ def expected_keys(cfg: CDiTConfig) -> dict[str, tuple]:
     keys.update({"final_layer.linear.weight": (p * p * cfg.out_channels, h),
                  "final_layer.linear.bias": (p * p * cfg.out_channels,),
                  "final_layer.adaLN_modulation.1.weight": (2 * h, h), "final_layer.adaLN_modulation.1.bias": (2 * h,)})
-    name = "time_embedder"
-    d = dims[name]
-    keys.update({f"{name}.mlp.0.weight": (d, 256), f"{name}.mlp.0.bias": (d,), f"{name}.mlp.2.weight": (d, d),
-                 f"{name}.mlp.2.bias": (d,)})
+    embedder("time_embedder")  # NWM registers it after the final layer
     return keys
 
 
