@@ -39,6 +39,7 @@ from typing import Sequence
 import numpy as np
 
 from mwmjax.errors import MWMError
+from mwmjax.files import write_bytes
 
 from .ingest_sync import REASONS, SyncConfig, plan_trajectories, quat_to_yaw
 
@@ -319,13 +320,6 @@ def _existing_trajectories(out: Path, name: str) -> list[Path]:
     return sorted(p for p in out.iterdir() if p.is_dir() and pat.fullmatch(p.name))
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 def ingest_bag(path: str | Path, cfg: IngestConfig, name: str | None = None) -> dict:
     """Ingest one log into `cfg.out`; returns its summary (also written to <out>/ingest/<name>.json)."""
     try:
@@ -410,7 +404,7 @@ def _ingest_bag(path, cfg: IngestConfig, name):
             for t in trajs:
                 os.replace(tmp / t["name"], out / t["name"])
             summary["seconds"] = round(time.perf_counter() - t_start, 3)
-            _atomic_write(out / "ingest" / f"{name}.json",
+            write_bytes(out / "ingest" / f"{name}.json",
                           json.dumps(summary, indent=1).encode())
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -493,7 +487,7 @@ def write_splits(out: str | Path, test_ratio: float = 0.1, seed: int = 0) -> dic
     n_test = int(round(test_ratio * len(names)))
     split = {"train": sorted(shuffled[n_test:]), "test": sorted(shuffled[:n_test])}
     for key, items in split.items():
-        _atomic_write(out / key / "traj_names.txt", "".join(f"{n}\n" for n in items).encode())
+        write_bytes(out / key / "traj_names.txt", "".join(f"{n}\n" for n in items).encode())
     return split
 
 

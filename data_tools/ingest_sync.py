@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mwmjax.data.actions import wrap_angle
+
 REASONS = ("kept", "no_pose", "pose_gap", "image_gap", "reversing", "stationary", "short")
 KEPT, NO_POSE, POSE_GAP, IMAGE_GAP, REVERSING, STATIONARY, SHORT = range(len(REASONS))
 
@@ -50,11 +52,6 @@ class Plan:
     reason: np.ndarray  # (K,) int index into REASONS; KEPT exactly for samples inside `pieces`
     pieces: tuple  # ((start, stop), ...) sample ranges of the trajectories, stop exclusive
     cuts: tuple  # ({"reason", "start", "end", "samples"}, ...) in time order
-
-
-def wrap_angle(a):
-    """Angles → [-π, π)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def quat_to_yaw(x, y, z, w):

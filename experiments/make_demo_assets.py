@@ -16,7 +16,7 @@ import json
 import shutil
 from pathlib import Path
 
-from mwmjax.checkpoints import atomic_write
+from mwmjax.files import atomic_write
 from mwmjax.model import load_model
 
 ASSETS = Path(__file__).resolve().parents[1] / "mwmjax" / "assets" / "demo"

@@ -19,8 +19,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mwmjax.checkpoints.nwm import linear_module_names
+from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
 from mwmjax.errors import MWMError
-from mwmjax.nwm_keys import linear_module_names
+from mwmjax.files import atomic_write
 
 PEFT_PREFIX = "base_model.model."
 
@@ -110,8 +112,6 @@ def merge(params: dict, lora: dict, cfg: LoRAConfig) -> dict:
 def save_peft(directory, lora: dict, cfg: LoRAConfig, params: dict) -> None:
     """Write peft's `adapter_config.json` + `adapter_model.safetensors` (torch names, (r, in) and
     (out, r) layouts) into `directory`, atomically per file."""
-    from mwmjax import checkpoints
-
     names = linear_module_names(params)
     tensors = {}
     for path, ab in lora.items():
@@ -128,15 +128,13 @@ def save_peft(directory, lora: dict, cfg: LoRAConfig, params: dict) -> None:
         "init_lora_weights": True, "use_rslora": False, "use_dora": False, "inference_mode": True,
         "base_model_name_or_path": None, "task_type": None,
     }
-    with checkpoints.atomic_write(directory / "adapter_config.json") as tmp:
+    with atomic_write(directory / "adapter_config.json") as tmp:
         Path(tmp).write_text(json.dumps(config, indent=2))
-    checkpoints.save_safetensors(directory / "adapter_model.safetensors", tensors, metadata={"format": "pt"})
+    save_safetensors(directory / "adapter_model.safetensors", tensors, metadata={"format": "pt"})
 
 
 def load_peft(directory, params: dict) -> tuple[dict, LoRAConfig]:
     """Read a peft LoRA adapter saved on NWM's CDiT -> (adapters, config)."""
-    from mwmjax import checkpoints
-
     directory = Path(directory)
     cfg_path, w_path = directory / "adapter_config.json", directory / "adapter_model.safetensors"
     if not cfg_path.exists() or not w_path.exists():
@@ -148,7 +146,7 @@ def load_peft(directory, params: dict) -> tuple[dict, LoRAConfig]:
     targets = (targets,) if isinstance(targets, str) else tuple(targets)
     cfg = LoRAConfig(r=int(pc["r"]), alpha=float(pc["lora_alpha"]), dropout=float(pc.get("lora_dropout", 0.0)),
                      target_modules=targets)
-    tensors = checkpoints.load_safetensors(w_path)
+    tensors = load_safetensors(w_path)
     names = linear_module_names(params)
     lora, used = {}, set()
     for path in target_paths(params, cfg):

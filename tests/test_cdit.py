@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from mwmjax import cdit
-from mwmjax.nwm_keys import load_nwm, save_nwm
+from mwmjax.checkpoints.nwm import load_nwm, save_nwm
 from mwmjax.errors import MWMError
-from mwmjax.nwm_keys import from_params
+from mwmjax.checkpoints.nwm import from_params
 
 
 def nhwc(a):
@@ -70,7 +70,7 @@ def test_init_is_identity_gated():
     out = cdit.apply(params, cfg, x, jnp.array([3, 500]), jnp.zeros((2, 3)), xc, jnp.zeros((2,)))
     assert out.shape == (2, 8, 8, 8) and float(jnp.abs(out).max()) == 0.0
     assert cdit.num_params(params) == sum(int(np.prod(s)) for s in
-                                          __import__("mwmjax.nwm_keys", fromlist=["x"]).expected_keys(cfg).values())
+                                          __import__("mwmjax.checkpoints.nwm", fromlist=["x"]).expected_keys(cfg).values())
 
 
 def test_presets():
@@ -113,7 +113,7 @@ def test_load_nwm_errors(fixtures, tmp_path):
 
 def test_loading_does_not_import_torch(fixtures):
     code = (
-        "import sys\nfrom mwmjax.nwm_keys import load_nwm\n"
+        "import sys\nfrom mwmjax.checkpoints.nwm import load_nwm\n"
         f"load_nwm({str(fixtures / 'cdit_nwm.pth.tar')!r}, num_heads=4)\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )

@@ -21,10 +21,10 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from mwmjax import checkpoints as ck
+from mwmjax.checkpoints import torch_load, torch_save
 from mwmjax.checkpoints import (
     Placeholder,
     StorageView,
-    atomic_write,
     flatten_state_dict,
     load_numpy_pickle,
     load_safetensors,
@@ -36,6 +36,7 @@ from mwmjax.checkpoints import (
     save_tree,
 )
 from mwmjax.errors import MWMError
+from mwmjax.files import atomic_write
 
 REPO = Path(__file__).resolve().parents[1]
 BF16 = np.dtype(ml_dtypes.bfloat16)
@@ -158,7 +159,7 @@ def test_non_contiguous_views_share_one_storage(tmp_path, legacy):
 
 def test_chunked_copy(tmp_path, monkeypatch):
     """Large contiguous tensors are copied out of the map in chunks; the chunk seams must not show."""
-    monkeypatch.setattr(ck, "_CHUNK_BYTES", 28)  # 7 float32 per chunk, not a divisor of anything below
+    monkeypatch.setattr(torch_load, "_CHUNK_BYTES", 28)  # 7 float32 per chunk, not a divisor of anything below
     base = np.random.default_rng(0).standard_normal(101).astype(np.float32)
     p = tmp_path / "chunks.pth"
     save_torch_like(p, {"v": StorageView(base, offset=5, shape=(8, 12), stride=(12, 1)), "b": BF16.type(1.5) * np.ones(50, BF16)}, byteorder="big")
@@ -251,7 +252,7 @@ def test_malicious_protocol4_data_pkl(tmp_path):
     p = tmp_path / "evil4.pth"
     pkl = pickle.dumps({"a": _Evil(os.system, f"touch {marker}"), "ns": argparse.Namespace(x=1)}, protocol=4)
     with atomic_write(p) as tmp:
-        ck._write_zip(tmp, "evil4", pkl, [], "little")
+        torch_save._write_zip(tmp, "evil4", pkl, [], "little")
     out = load_torch(p)
     assert not marker.exists()
     assert isinstance(out["ns"], Placeholder) and out["ns"].state == {"x": 1}
@@ -270,8 +271,8 @@ def test_select_reads_only_the_selected_storages(tmp_path, monkeypatch):
     p = tmp_path / "train.pth.tar"
     save_torch_like(p, ckpt)
     touched = []
-    orig = ck._ZipContainer.locate
-    monkeypatch.setattr(ck._ZipContainer, "locate", lambda self, s: (touched.append(s.key), orig(self, s))[1])
+    orig = torch_load._ZipContainer.locate
+    monkeypatch.setattr(torch_load._ZipContainer, "locate", lambda self, s: (touched.append(s.key), orig(self, s))[1])
     ema = load_torch(p, select="ema")
     assert list(ema) == list(ckpt["ema"]) and all(same(ema[k], ckpt["ema"][k]) for k in ema)
     assert touched == ["3", "4", "5"]  # model is 0-2, ema 3-5, opt 6-8
@@ -365,7 +366,7 @@ def test_flatten_state_dict():
 
 
 def test_checkpoints_reexports_nwm():
-    import mwmjax.nwm_keys as nk
+    import mwmjax.checkpoints.nwm as nk
 
     assert ck.load_nwm is nk.load_nwm and ck.save_nwm is nk.save_nwm
     with pytest.raises(AttributeError):

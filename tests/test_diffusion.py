@@ -8,7 +8,7 @@ from hypothesis import given, settings, strategies as st
 
 from mwmjax import cdit
 from mwmjax import diffusion as D
-from mwmjax.nwm_keys import load_nwm
+from mwmjax.checkpoints.nwm import load_nwm
 
 RESPACINGS = ["250", "25", "5", "ddim10", "10,15,20"]
 

@@ -7,7 +7,7 @@ import pytest
 
 from mwmjax import cdit, lora
 from mwmjax.errors import MWMError
-from mwmjax.nwm_keys import load_nwm
+from mwmjax.checkpoints.nwm import load_nwm
 
 
 def nhwc(a):

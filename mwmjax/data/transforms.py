@@ -16,13 +16,16 @@ Normalize(0.5, 0.5). Here:
   applied after OpenCV's BGR is turned into RGB;
 - `reduced_decode=True` (opt-in, off by default) lets libjpeg decode at half size when that
   still covers the model size: about twice as fast, pixels slightly different (bench_data.py).
-Images are NHWC float32, RGB.
+Images are NHWC float32, RGB. The way back is `to_uint8` (the one float → uint8 rule of the
+project: clip to [−1, 1], scale to [0, 255], round half up) and `encode_image` (PNG / JPEG bytes).
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from mwmjax.errors import MWMError
 
 IMAGE_ASPECT_RATIO = 4 / 3  # NWM centre-crops every frame to 4:3 before resizing
 
@@ -68,6 +71,27 @@ def resize(img: np.ndarray, image_size) -> np.ndarray:
 def to_unit_range(img: np.ndarray) -> np.ndarray:
     """uint8 0..255 → float32 [-1, 1] (torchvision's exact values)."""
     return _TO_UNIT[img]
+
+
+def to_uint8(img) -> np.ndarray:
+    """(..., 3) float in [−1, 1] → uint8: clip, (x + 1) · 127.5, round half up. It inverts
+    `to_unit_range` exactly (to_uint8(to_unit_range(u)) == u for every uint8 u)."""
+    x = (np.clip(np.asarray(img, np.float32), -1.0, 1.0) + 1.0) * 127.5
+    return np.clip(x + 0.5, 0, 255).astype(np.uint8)
+
+
+def from_uint8(img) -> np.ndarray:
+    """uint8 → float32 in [−1, 1] (`to_unit_range` of any integer array)."""
+    return to_unit_range(np.asarray(img, np.uint8))
+
+
+def encode_image(rgb: np.ndarray, ext: str = ".png", quality: int = 95) -> bytes:
+    """(H, W, 3) uint8 RGB → the bytes of a PNG or JPEG file (`quality` for JPEG)."""
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if ext.lower() in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(ext, np.ascontiguousarray(np.asarray(rgb)[..., ::-1]), params)
+    if not ok:
+        raise MWMError(f"OpenCV could not encode an image as {ext}; check the opencv-python-headless install")
+    return buf.tobytes()
 
 
 def preprocess_bgr(img_bgr: np.ndarray, image_size=224) -> np.ndarray:

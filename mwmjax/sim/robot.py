@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mwmjax.data.actions import wrap_angle
 from mwmjax.errors import MWMError
 from mwmjax.sim.world import World
 
@@ -39,11 +40,6 @@ class RobotConfig:
             raise MWMError(
                 f"RobotConfig.max_substep={self.max_substep} must be in (0, 2*radius] so a wall corner cannot be skipped"
             )
-
-
-def wrap_angle(a):
-    """Wrap to [−π, π)."""
-    return (a + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
 
 
 @functools.partial(jax.jit, static_argnames=("radius",))

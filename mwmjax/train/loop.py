@@ -23,7 +23,9 @@ import numpy as np
 
 from mwmjax import cdit, lora
 from mwmjax.data import AccSamples, BatchIterator, Stage1Samples
+from mwmjax.data.transforms import encode_image, to_uint8
 from mwmjax.errors import MWMError
+from mwmjax.files import write_bytes
 from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
 from mwmjax.train import acc, checkpoint, parallel, stage1
 from mwmjax.train import config as C
@@ -47,30 +49,19 @@ def _to_device(batch: dict, mesh) -> dict:
     return {k: jnp.asarray(v) for k, v in batch.items()}
 
 
-def _to_uint8(img) -> np.ndarray:
-    return np.asarray(np.clip((np.asarray(img, np.float32) + 1) * 127.5, 0, 255).round(), np.uint8)
-
-
 def write_grid(path: Path, rows: list[list[np.ndarray]]) -> None:
     """PNG of image rows (each (H, W, 3) in [−1, 1]), 2-pixel white gutters, written atomically."""
     import cv2
-
-    from mwmjax.checkpoints import atomic_write
 
     h, w = rows[0][0].shape[:2]
     ncol = max(len(r) for r in rows)
     canvas = np.full((len(rows) * (h + 2), ncol * (w + 2), 3), 255, np.uint8)
     for i, r in enumerate(rows):
         for j, im in enumerate(r):
-            canvas[i * (h + 2): i * (h + 2) + h, j * (w + 2): j * (w + 2) + w] = _to_uint8(im)
-    path.parent.mkdir(parents=True, exist_ok=True)
+            canvas[i * (h + 2): i * (h + 2) + h, j * (w + 2): j * (w + 2) + w] = to_uint8(im)
     scale = max(1, 96 // h)
     canvas = cv2.resize(canvas, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-    ok, buf = cv2.imencode(".png", canvas[..., ::-1])
-    if not ok:
-        raise MWMError(f"cannot encode sample grid {path}")
-    with atomic_write(path) as tmp:
-        Path(tmp).write_bytes(buf.tobytes())
+    write_bytes(path, encode_image(canvas, ".png"))
 
 
 def sample_rows(wm: WorldModel, obs, actions, rel_t, truth, key, steps: int, n: int = 4):
@@ -86,7 +77,7 @@ def _initial_params(cfg: dict, model_cfg: cdit.CDiTConfig, key):
     if not init:
         return cdit.init(key, model_cfg)
     if "nwm" in init:
-        from mwmjax.nwm_keys import load_nwm
+        from mwmjax.checkpoints.nwm import load_nwm
 
         params, loaded = load_nwm(init["nwm"], which=init.get("which", "ema"), num_heads=model_cfg.num_heads)
         if loaded.to_dict() | {"dtype": model_cfg.dtype} != model_cfg.to_dict():

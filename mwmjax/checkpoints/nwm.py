@@ -7,12 +7,16 @@ Linear weights are transposed ((out, in) -> (in, out)), the patch conv (h, C, p,
 
 from __future__ import annotations
 
+import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 
 from mwmjax.cdit import PRESETS, CDiTConfig
+from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
+from mwmjax.checkpoints.torch_load import flatten_state_dict, load_torch
 from mwmjax.errors import MWMError
 
 _EMBEDDERS = {
@@ -220,26 +224,22 @@ def load_nwm(path, which: str = "ema", num_heads: int | None = None, **overrides
     `.pth`, or a `.safetensors` written by `save_nwm`. `which` picks "ema" or "model" in a training
     checkpoint. Only that sub-dict's tensors are read from disk.
     """
-    from pathlib import Path
-
-    from mwmjax import checkpoints
-
     path = Path(path)
     if not path.exists():
         raise MWMError(f"NWM checkpoint {path} does not exist")
     if which not in ("ema", "model"):
         raise MWMError(f"which must be 'ema' or 'model', got {which!r}")
     if path.suffix == ".safetensors":
-        sd = checkpoints.load_safetensors(path)
+        sd = load_safetensors(path)
     else:
-        obj = checkpoints.load_torch(path, select=lambda top: top in (which,) or top not in ("model", "ema", "opt"))
+        obj = load_torch(path, select=lambda top: top in (which,) or top not in ("model", "ema", "opt"))
         if isinstance(obj, dict) and which in obj:
             sd = obj[which]
-        elif isinstance(obj, dict) and "pos_embed" in strip_prefix(checkpoints.flatten_state_dict(obj)):
+        elif isinstance(obj, dict) and "pos_embed" in strip_prefix(flatten_state_dict(obj)):
             sd = obj
         else:
             raise MWMError(f"{path} holds no {which!r} state_dict (keys: {sorted(obj)[:8] if isinstance(obj, dict) else type(obj)})")
-        sd = checkpoints.flatten_state_dict(sd)
+        sd = flatten_state_dict(sd)
     sd = strip_prefix(sd)
     cfg = infer_config(sd, num_heads=num_heads, **overrides)
     return to_params(sd, cfg), cfg
@@ -248,9 +248,7 @@ def load_nwm(path, which: str = "ema", num_heads: int | None = None, **overrides
 def save_nwm(path, params: dict, cfg: CDiTConfig) -> None:
     """Write params as a safetensors state_dict with NWM's key names and torch layouts, so
     `model.load_state_dict(safetensors.torch.load_file(path))` works in NWM's PyTorch code."""
-    from mwmjax import checkpoints
-
-    checkpoints.save_safetensors(path, from_params(params, cfg), metadata={"format": "pt", "cdit_config": __import__("json").dumps(cfg.to_dict())})
+    save_safetensors(path, from_params(params, cfg), metadata={"format": "pt", "cdit_config": json.dumps(cfg.to_dict())})
 
 
 def linear_module_names(params: dict) -> dict[str, list[str]]:
