@@ -602,7 +602,7 @@ class NavConfig:
 def nav_episodes(world, nav: NavConfig, context_size: int, goal_offset: int) -> dict:
     """Episodes from operator drives: ctx_poses (E, ctx, 3), start (E, 3), goal (E, 3),
     true_path (E, goal_offset + 1, 3), world poses."""
-    from data_tools.synth import simulate_poses
+    from mwmjax.sim.synth import simulate_poses
 
     need = context_size - 1 + goal_offset + 1
     if nav.traj_len < need:

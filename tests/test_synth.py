@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from data_tools import synth
+from mwmjax.sim import synth
 from mwmjax.errors import MWMError
 from mwmjax.sim.render import render
 from mwmjax.sim.robot import is_free

@@ -10,7 +10,7 @@ import importlib
 # To add one (e.g. `mwm data synth`), append its module path here: "data_tools.synth".
 DATA_SUBCOMMANDS = [
     "data_tools.ingest",
-    "data_tools.synth",
+    "mwmjax.sim.synth",
     "mwmjax.commands.data_check",
 ]
 

@@ -202,7 +202,7 @@ def run_nav(a) -> int:
     wm = load_model(a)
     fov = 90.0
     if a.synth_data:
-        from data_tools.synth import load_world
+        from mwmjax.sim.synth import load_world
 
         world, meta = load_world(a.synth_data)
         fov = float(meta.get("fov_deg", fov))  # render what the recorded camera saw

@@ -102,7 +102,7 @@ def dataset(cfg: dict, split: str | None = None):
         spec = load_dataset_spec(d["dataset"])
         return NWMFolderDataset(d["root"], split, spec, image_size=d["image_size"], on_bad=d["on_bad"]), spec
     if d["source"] == "sim":
-        from data_tools.synth import synth_arrays
+        from mwmjax.sim.synth import synth_arrays
 
         s = d["sim"]
         # test trajectories come from a different operator seed in the same world
