@@ -42,6 +42,7 @@ from mwmjax.data.loader import stack_samples
 from mwmjax.data.samples import PlanningSamples, RolloutSamples
 from mwmjax.errors import MWMError
 from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.sim.render import render_poses
 
 HORIZONS_S = (1, 2, 4, 8, 16)
 
@@ -576,7 +577,7 @@ def plan_markdown(results: dict) -> str:
 class NavConfig:
     """Image-goal navigation episodes in the built-in world.
 
-    Episodes are cut from the scripted operator's drives (data_tools.synth): the context is the
+    Episodes are cut from the scripted operator's drives (mwmjax.sim.synth): the context is the
     true frames at the last `context` poses, the goal is the frame `goal_offset` steps ahead
     (at least `min_goal_distance` m away, no collision on the way). success_radius: metres.
     closed loop replans every `replan_every` executed steps for the remaining steps."""
@@ -633,21 +634,6 @@ def nav_episodes(world, nav: NavConfig, context_size: int, goal_offset: int) -> 
     return {"ctx_poses": ctx, "start": true[:, 0], "goal": true[:, -1], "true_path": true}
 
 
-def _render(world, poses: np.ndarray, hw: tuple[int, int], fov_deg: float, chunk: int = 64) -> np.ndarray:
-    """poses (..., 3) -> frames (..., H, W, 3) uint8, rendered in padded chunks of one shape
-    (one compilation whatever the number of poses)."""
-    from mwmjax.sim.render import render
-
-    flat = np.asarray(poses, np.float32).reshape(-1, 3)
-    out = []
-    for a in range(0, len(flat), chunk):
-        part = flat[a:a + chunk]
-        pad = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), 0)])
-        out.append(np.asarray(render(world, jnp.asarray(pad), hw[0], hw[1], math.radians(fov_deg)))[:len(part)])
-    img = np.concatenate(out)
-    return img.reshape(np.shape(poses)[:-1] + img.shape[1:])
-
-
 def execute(world, start: np.ndarray, waypoints: np.ndarray, steps: int):
     """Drive each robot from start (E, 3) towards its world-frame waypoints (E, ≥steps, 3), one
     `robot.step` per waypoint. -> (poses (E, steps + 1, 3), collided (E, steps))."""
@@ -674,8 +660,8 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
     cem = dataclasses.replace(cem, keep_latents=nav.figures > 0)
     encode = _encode_jit(wm)
     decode = jax.jit(lambda w, z: P.decode_frames(w, z))
-    goal_img = jnp.asarray(from_uint8(_render(world, ep["goal"], hw, nav.fov_deg)))
-    ctx_img = from_uint8(_render(world, ep["ctx_poses"], hw, nav.fov_deg))
+    goal_img = jnp.asarray(from_uint8(render_poses(world, ep["goal"], hw, nav.fov_deg, chunk=64)))
+    ctx_img = from_uint8(render_poses(world, ep["ctx_poses"], hw, nav.fov_deg, chunk=64))
     key = jax.random.PRNGKey(nav.seed)
     planner = P.Planner(wm, cem, scorer, encode(wm, jnp.asarray(ctx_img)), goal_img)
     compile_s = planner.compile_s
@@ -708,7 +694,7 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
             done += steps
             plans += 1
             if done < L_:
-                new = _render(world, poses[:, 1:], hw, nav.fov_deg)
+                new = render_poses(world, poses[:, 1:], hw, nav.fov_deg, chunk=64)
                 frames += list(np.swapaxes(from_uint8(new), 0, 1))
         path = np.stack(executed, 1)
         hits = np.concatenate(collided, 1)

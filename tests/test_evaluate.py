@@ -164,7 +164,7 @@ def test_eval_nav_open_and_closed_loop(wm, tmp_path):
 
 # ============================================================================ the command
 def test_mwm_eval_rollout_command(wm, tmp_path):
-    from mwmjax.sim.synth import synthesize
+    from data_tools.synth import synthesize
 
     from mwmjax.cli import main
 
@@ -183,7 +183,7 @@ def test_mwm_eval_rollout_command(wm, tmp_path):
 
 @pytest.mark.slow
 def test_mwm_eval_plan_and_nav_commands(wm, tmp_path):
-    from mwmjax.sim.synth import synthesize
+    from data_tools.synth import synthesize
 
     from mwmjax.cli import main
 

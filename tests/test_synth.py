@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax.sim import synth
+from data_tools import synth
+from mwmjax.sim import synth as sim_synth
 from mwmjax.errors import MWMError
 from mwmjax.sim.render import render
 from mwmjax.sim.robot import is_free
@@ -36,8 +37,8 @@ def _load(ds, name):
 
 # ---------------------------------------------------------------------------- in-memory API
 def test_synth_arrays_are_deterministic_physical_and_rendered_at_their_poses():
-    frames, poses = synth.synth_arrays(1, 3, 16, SIZE)
-    frames2, poses2 = synth.synth_arrays(1, 3, 16, SIZE)
+    frames, poses = sim_synth.synth_arrays(1, 3, 16, SIZE)
+    frames2, poses2 = sim_synth.synth_arrays(1, 3, 16, SIZE)
     assert len(frames) == len(poses) == 3
     for f, p, f2, p2 in zip(frames, poses, frames2, poses2):
         assert f.shape == (16, SIZE, SIZE, 3) and f.dtype == np.uint8 and p.shape == (16, 3)
@@ -48,13 +49,13 @@ def test_synth_arrays_are_deterministic_physical_and_rendered_at_their_poses():
     again = np.asarray(render(world, jnp.asarray(poses[1], jnp.float32), SIZE, SIZE, math.radians(90.0)))
     np.testing.assert_array_equal(again, frames[1])
     # trajectory i depends on (seed, i) only
-    _, more = synth.synth_arrays(1, 4, 16, SIZE)
+    _, more = sim_synth.synth_arrays(1, 4, 16, SIZE)
     np.testing.assert_array_equal(more[2], poses[2])
 
 
 def test_operator_drives_like_a_teleoperator():
     world = make_world(0)
-    poses, collided = synth.simulate_poses(world, 0, 8, 64)
+    poses, collided = sim_synth.simulate_poses(world, 0, 8, 64)
     d = np.diff(poses[..., :2], axis=1)
     step = np.hypot(d[..., 0], d[..., 1])
     yaw = poses[..., 2]
@@ -94,7 +95,7 @@ def test_dataset_layout_and_splits(recording):
 
 def test_frames_are_views_of_the_world_at_the_stored_poses(recording):
     root, _ = recording
-    world, meta = synth.load_world(root / "ds")
+    world, meta = sim_synth.load_world(root / "ds")
     for name in synth.traj_names(SEED, N_TRAJ)[:2]:
         d = _load(root / "ds", name)
         poses = np.concatenate([d["position"], d["yaw"][:, None]], 1)

@@ -10,7 +10,7 @@ import importlib
 # To add one (e.g. `mwm data synth`), append its module path here: "data_tools.synth".
 DATA_SUBCOMMANDS = [
     "data_tools.ingest",
-    "mwmjax.sim.synth",
+    "data_tools.synth",
     "mwmjax.commands.data_check",
 ]
 

@@ -171,3 +171,20 @@ def render_one(world: World, pose: jax.Array, height: int, width: int, fov: floa
 def render(world: World, poses: jax.Array, height: int = 64, width: int = 64, fov: float = math.radians(90.0)) -> jax.Array:
     """poses (B, 3) = (x, y, yaw) -> images (B, H, W, 3) uint8. `fov` is horizontal, radians."""
     return jax.vmap(lambda p: render_one(world, p, height, width, fov))(poses)
+
+
+def render_poses(world: World, poses, hw: tuple[int, int], fov_deg: float, chunk: int = 128):
+    """poses (..., 3) -> frames (..., H, W, 3) uint8 numpy, rendered in padded chunks of `chunk`
+    poses (one compilation per image size and chunk, whatever the number of poses)."""
+    import numpy as np
+
+    flat = np.asarray(poses, np.float32).reshape(-1, 3)
+    n = len(flat)
+    out = np.zeros((n, hw[0], hw[1], 3), np.uint8)
+    for a in range(0, n, chunk):
+        part = flat[a : a + chunk]
+        k = len(part)
+        if k < chunk:
+            part = np.concatenate([part, np.repeat(part[-1:], chunk - k, 0)])
+        out[a : a + k] = np.asarray(render(world, jnp.asarray(part), hw[0], hw[1], math.radians(fov_deg)))[:k]
+    return out.reshape(*np.shape(poses)[:-1], hw[0], hw[1], 3)
