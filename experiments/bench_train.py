@@ -49,15 +49,15 @@ def bench(name, cfg: cdit.CDiTConfig, b: int, g: int, acc_b: int, n_future: int,
     batch = {"obs": jax.random.uniform(k[1], (b, ctx, img, img, 3), minval=-1, maxval=1),
              "goals": jax.random.uniform(k[2], (b, g, img, img, 3), minval=-1, maxval=1),
              "actions": jax.random.normal(k[3], (b, g, 3)), "rel_t": jnp.full((b, g), 1 / 128)}
-    f1 = stage1.make_train_step(cfg, stage1.Stage1Config(), tok, donate=False)
+    f1 = stage1.make_train_step(stage1.Stage1Setup(cfg, tok, stage1.Stage1Config()), donate=False)
     c1, s1 = _time(lambda st, bt, key: f1(st, bt, key, None), (stage1.init_state(params), batch, k[4]), steps)
     rows = [(name, "Stage I", f"{b}×{g}", c1, s1, _peak_mb())]
     lc = LPIPSConfig("alex")
     acfg = acc.ACCConfig(lora=lora.LoRAConfig(r=64, alpha=16, dropout=0.1))
     abatch = {"obs": batch["obs"][:acc_b], "targets": jax.random.uniform(k[5], (acc_b, n_future, img, img, 3), minval=-1, maxval=1),
               "actions": jax.random.normal(k[3], (acc_b, n_future, 3)), "rel_t": jnp.full((acc_b, n_future), 1 / 128)}
-    frozen = {"params": params, "tok_params": None, "lpips": init_lpips(k[0], lc)}
-    f2 = acc.make_acc_step(cfg, acfg, tok, lc, donate=False)
+    frozen = acc.Frozen(params, None, init_lpips(k[0], lc))
+    f2 = acc.make_acc_step(acc.ACCSetup(cfg, tok, acfg, lc), donate=False)
     c2, s2 = _time(lambda st, bt, key: f2(st, bt, key, frozen), (acc.init_state(k[1], params, acfg), abatch, k[4]), steps)
     rows.append((name, f"ACC+ICSD ({n_future} frames, DDIM {acfg.train_steps})", f"{acc_b}", c2, s2, _peak_mb()))
     return rows

@@ -1,6 +1,6 @@
 """NWM's CDiT denoiser (conditional diffusion transformer with cross-attention to context frames).
 
-Pure `init`/`apply` over a parameter dict whose names follow NWM's state_dict (see DESIGN §2);
+Pure `init`/`apply` over a parameter dict whose names follow NWM's state_dict (docs/design.md §2);
 the transformer blocks are stacked along a leading `depth` axis and run under `lax.scan`, so a
 28-block XL model compiles one block. Latents are NHWC.
 
@@ -20,7 +20,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mwmjax import nn
+from mwmjax import config, nn
+from mwmjax.errors import MWMError
 
 PRESETS = {
     "CDiT-XL/2": dict(depth=28, hidden_size=1152, num_heads=16, patch_size=2),
@@ -59,6 +60,18 @@ class CDiTConfig:
             raise ValueError(f"unknown CDiT preset {name!r}; choose one of {sorted(PRESETS)}")
         return CDiTConfig(**{**PRESETS[name], **overrides})
 
+    @classmethod
+    def expand(cls, d: dict) -> dict:
+        """A config mapping may name a preset ("preset": "CDiT-XL/2"); its fields come first,
+        the mapping's own keys override them."""
+        d = dict(d)
+        name = d.pop("preset", None)
+        if name is None:
+            return d
+        if name not in PRESETS:
+            raise MWMError(f"unknown CDiT preset {name!r}; choose one of {sorted(PRESETS)}")
+        return {**PRESETS[name], **d}
+
     @property
     def out_channels(self) -> int:
         return self.in_channels * 2 if self.learn_sigma else self.in_channels
@@ -76,11 +89,11 @@ class CDiTConfig:
         return _DTYPES[self.dtype]
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        return config.to_dict(self)
 
     @staticmethod
     def from_dict(d: dict) -> "CDiTConfig":
-        return CDiTConfig(**d)
+        return config.from_dict(CDiTConfig, d, "model")
 
 
 # ---------------------------------------------------------------------------- init

@@ -27,10 +27,13 @@ from mwmjax import evaluate as E
 from mwmjax import lora
 from mwmjax import plan as P
 from mwmjax.errors import MWMError
-from mwmjax.model import WorldModel, load_model
+from mwmjax import config
+from mwmjax.config import override, with_value
+from mwmjax.files import write_json, write_text
+from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.train.config import RunConfig, load_config
 
 ASSETS = Path(__file__).parent / "assets" / "demo"
-CONFIGS = Path(__file__).resolve().parents[1] / "experiments" / "configs"
 # MWM is ACC + ICSD with the paper's LPIPS loss; "MWM (L2)" the same with the latent L2 loss.
 ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"), ("MWM (L2)", "ddim5"))
 HORIZONS = (1, 2, 4, 8, 16)
@@ -38,72 +41,51 @@ HORIZONS = (1, 2, 4, 8, 16)
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
-    stage1_config: str = "demo_stage1.yaml"
-    acc_config: str = "demo_acc.yaml"
+    """The demo's evaluation sizes. The models, the data and the planner (`cem`) are the run
+    configs' (mwmjax/configs/demo_*.yaml); `overrides` ("section.key=value") change both."""
+
+    stage1_config: str = "demo_stage1"
+    acc_config: str = "demo_acc"
     stage1_steps: int | None = None
     acc_steps: int | None = None
     rollout_samples: int = 8
     plan_samples: int = 6
     nav_episodes: int = 6
-    cem_samples: int = 16
-    cem_topk: int = 4
-    cem_iterations: int = 1
-    cem_repeats: int = 1
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
     seed: int = 0
-    overrides: tuple = ()  # (section.key, value) applied to both training configs (quick mode)
+    overrides: tuple[str, ...] = ()
+
+    def configs(self) -> tuple[RunConfig, RunConfig]:
+        """(Stage I run config, ACC run config) with the overrides applied."""
+        return tuple(override(load_config(name), *self.overrides) for name in (self.stage1_config, self.acc_config))
 
 
 QUICK = DemoSettings(
-    stage1_config="demo_stage1.yaml", acc_config="demo_acc.yaml", stage1_steps=None, acc_steps=None,
-    rollout_samples=4, plan_samples=4, nav_episodes=4, cem_samples=8, cem_topk=3, replan_every=4, ablation_steps=3,
-    overrides=(("model", {"input_size": 16, "patch_size": 2, "in_channels": 12, "hidden_size": 32, "depth": 1,
-                          "num_heads": 2, "context_size": 4}),
-               ("data.image_size", 32), ("data.sim", {"seed": 0, "num_traj": 8, "traj_len": 80}),
-               ("data.num_workers", 0), ("train.steps", 30), ("train.warmup", 5), ("train.ema_decay", 0.9),
-               ("acc.steps", 4), ("acc.batch_size", 2), ("lora.r", 4),
-               ("log", {"every": 5, "sample_every": 0, "ckpt_every": 1000})),
+    rollout_samples=4, plan_samples=4, nav_episodes=4, replan_every=4, ablation_steps=3,
+    overrides=("model={input_size: 16, patch_size: 2, in_channels: 12, hidden_size: 32, depth: 1, num_heads: 2, "
+               "context_size: 4}",
+               "data.image_size=32", "data.sim={seed: 0, num_traj: 8, traj_len: 80}", "data.num_workers=0",
+               "train.steps=30", "train.warmup=5", "train.ema_decay=0.9", "acc.steps=4", "acc.batch_size=2",
+               "acc.lora.r=4", "log={every: 5, sample_every: 0, ckpt_every: 1000}", "cem.num_samples=8", "cem.topk=3"),
 )
-
-
-def _apply(cfg: dict, overrides) -> dict:
-    for path, value in overrides:
-        node, keys = cfg, path.split(".")
-        for k in keys[:-1]:
-            node = node.setdefault(k, {})
-        node[keys[-1]] = value
-    return cfg
-
-
-def _load_yaml(name: str) -> dict:
-    import yaml
-
-    path = CONFIGS / name
-    if not path.exists():
-        raise MWMError(f"demo config {path} is missing (the demo runs from a source checkout of mwmjax)")
-    return yaml.safe_load(path.read_text())
 
 
 def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict:
     """Stage I then ACC + ICSD with the demo configs -> {"Stage I": wm, "MWM": wm, "_runs": paths}."""
     from mwmjax.train import loop
 
-    s1 = _apply(_load_yaml(st.stage1_config), st.overrides)
-    log(f"demo: Stage I training ({s1.get('train', {}).get('steps')} steps in the config, "
-        f"running {st.stage1_steps or 'all'})")
+    s1, ac = st.configs()
+    log(f"demo: Stage I training ({s1.train.steps} steps in the config, running {st.stage1_steps or 'all'})")
     r1 = loop.run_stage1(s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
-    ac = _apply(_load_yaml(st.acc_config), st.overrides)
-    ac["init"] = {"world_model": r1["model"]}
+    ac = with_value(ac, "init.world_model", r1["model"])
     log("demo: ACC + ICSD post-training (LPIPS loss)")
     r2 = loop.run_acc(ac, out / "acc", max_steps=st.acc_steps, progress=progress)
     log("demo: ACC + ICSD post-training (latent L2 loss)")
-    r3 = loop.run_acc(_apply(json.loads(json.dumps(ac)), [("acc.loss", "l2")]), out / "acc_l2", max_steps=st.acc_steps,
-                      progress=progress)
+    r3 = loop.run_acc(with_value(ac, "acc.loss", "l2"), out / "acc_l2", max_steps=st.acc_steps, progress=progress)
     return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "MWM (L2)": load_model(r3["model"])[0],
-            "_runs": {"stage1": str(out / "stage1"), "acc": str(out / "acc"), "acc_l2": str(out / "acc_l2")},
-            "_acc_config": ac}
+            "_runs": {"stage1": str(out / "stage1"), "acc": str(out / "acc"), "acc_l2": str(out / "acc_l2")}}
 
 
 def shipped_models() -> dict:
@@ -120,15 +102,8 @@ def shipped_models() -> dict:
     return out
 
 
-def _cem(st: DemoSettings, sampler: str) -> P.CEMConfig:
-    from mwmjax.model import SamplerConfig
-
-    return P.CEMConfig(num_samples=st.cem_samples, topk=st.cem_topk, iterations=st.cem_iterations,
-                       repeats=st.cem_repeats, aggregate="best", len_traj=8, sampler=SamplerConfig.parse(sampler))
-
-
-def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, out: Path, log=print,
-                 nav: bool = True) -> dict:
+def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
+                 log=print, nav: bool = True) -> dict:
     """Rollout LPIPS per horizon, planning ATE/RPE, navigation SR/NE/collisions/ms for one model and sampler."""
     rcfg = E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
                                num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
@@ -143,7 +118,7 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     if not nav:
         return row
     scorer = P.default_scorer(*lp)
-    cem = _cem(st, sampler)
+    cem = dataclasses.replace(cem, sampler=SamplerConfig.parse(sampler))
     pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log)
     row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl)
@@ -213,12 +188,13 @@ def report_markdown(res: dict) -> str:
                 mode, f"{m['sr']:.2f} [{m['ci'][0]:.2f}, {m['ci'][1]:.2f}]", _fmt(m["ne"]), _fmt(m["collisions"], 2),
                 _fmt(r["ate"]) if mode == "open" else "", _fmt(r["rpe"]) if mode == "open" else "",
                 f"{m['ms_per_plan']:.0f}"]) + " |")
-    st = res["settings"]
+    st, cem = res["settings"], res["cem"]
     text = [f"# mwm demo — {res['mode']}\n",
             f"Built-in world (seed {res['world_seed']}), held-out episodes: rollouts on {st['rollout_samples']} "
             f"test trajectories (operator seeds disjoint from training), planning on {st['plan_samples']} test "
-            f"samples, navigation on {st['nav_episodes']} episodes (seed {st['seed'] + 1}); CEM {st['cem_samples']} "
-            f"samples × {st['cem_repeats']} repeat(s), {st['cem_iterations']} iteration(s), top-{st['cem_topk']}, 8 steps, "
+            f"samples, navigation on {st['nav_episodes']} episodes (seed {st['seed'] + 1}); CEM {cem['num_samples']} "
+            f"samples × {cem['repeats']} repeat(s), {cem['iterations']} iteration(s), top-{cem['topk']}, "
+            f"{cem['len_traj']} steps, "
             f"scored by −LPIPS (pretrained AlexNet) to the goal image; success within {st['success_radius']} m; "
             f"closed loop replans every {st['replan_every']} steps. LPIPS at k model steps of NWM's 1-fps rollout "
             f"(4 frames per step). Total time {res['seconds']:.0f} s on {res['device']}.\n",
@@ -239,36 +215,32 @@ def report_markdown(res: dict) -> str:
     return "\n".join(text) + "\n"
 
 
-def _ablations(base: WorldModel, acc_cfg: dict, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
+def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
     """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, and Stage I
     only / ACC only / both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
     from mwmjax import cdit
     from mwmjax.model import save_model
     from mwmjax.train import loop
 
-    variants = {"ACC loss L2 (latent)": {"acc.loss": "l2"}, "ACC loss L1 (latent)": {"acc.loss": "l1"},
-                "ACC loss LPIPS": {"acc.loss": "lpips"}, "context x̂0 (MWM code)": {"acc.context_state": "x0"},
-                "context IC state (ICSD)": {"acc.context_state": "ic"}, "ACC only (no Stage I)": {"_scratch": True}}
+    variants = {"ACC loss L2 (latent)": ("acc.loss=l2",), "ACC loss L1 (latent)": ("acc.loss=l1",),
+                "ACC loss LPIPS": ("acc.loss=lpips",), "context x̂0 (MWM code)": ("acc.context_state=x0",),
+                "context IC state (ICSD)": ("acc.context_state=ic",), "ACC only (no Stage I)": ()}
     res = {"Stage I only": None}
     out.mkdir(parents=True, exist_ok=True)
-    for name, ov in variants.items():
-        cfg = json.loads(json.dumps(acc_cfg))
-        cfg["acc"]["steps"] = st.ablation_steps
-        for k, v in ov.items():
-            if k != "_scratch":
-                _apply(cfg, [(k, v)])
-        init = base
-        if ov.get("_scratch"):
-            init = base.replace(params=cdit.init(jax.random.PRNGKey(st.seed), base.cfg))
-        path = out / f"base_{'scratch' if ov.get('_scratch') else 'stage1'}.safetensors"
+    for name, changes in variants.items():
+        cfg = override(with_value(acc_cfg, "acc.steps", st.ablation_steps), *changes)
+        scratch = name == "ACC only (no Stage I)"
+        init = base.replace(params=cdit.init(jax.random.PRNGKey(st.seed), base.cfg)) if scratch else base
+        path = out / f"base_{'scratch' if scratch else 'stage1'}.safetensors"
         if not path.exists():
             save_model(path, init)
-        cfg["init"] = {"world_model": str(path)}
+        cfg = with_value(cfg, "init.world_model", str(path))
         log(f"demo ablation: {name}")
         r = loop.run_acc(cfg, out / E._slug(name), progress=progress)
         wm = load_model(r["model"])[0]
-        res[name] = evaluate_row(wm, "ddim5", test_ds, None, lp, st, out / E._slug(name), log=log, nav=False)["lpips"]
-    res["Stage I only"] = evaluate_row(base, "ddim5", test_ds, None, lp, st, out / "stage1_only", log=log, nav=False)["lpips"]
+        res[name] = evaluate_row(wm, "ddim5", test_ds, None, lp, st, cfg.cem, out / E._slug(name), log=log, nav=False)["lpips"]
+    res["Stage I only"] = evaluate_row(base, "ddim5", test_ds, None, lp, st, acc_cfg.cem, out / "stage1_only", log=log,
+                                       nav=False)["lpips"]
     return res
 
 
@@ -276,48 +248,47 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
              progress: bool = True, log=print) -> dict:
     """Run the demo and write report.md, metrics.json and PNG figures into out_dir."""
     from mwmjax import weights
-    from mwmjax.lpips import load_lpips
+    from mwmjax.lpips import canonical_net
     from mwmjax.sim.world import WorldConfig, make_world
-    from mwmjax.train import config as C
+    from mwmjax.train.config import dataset
 
     t0 = time.perf_counter()
     st = QUICK if quick else DemoSettings()
+    s1cfg, acc_cfg = st.configs()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if not weights.lpips_weights_path("alex").exists():
+    if acc_cfg.lpips.path is None and not weights.lpips_weights_path(canonical_net(acc_cfg.lpips.net)).exists():
         log("demo: fetching the LPIPS weights (mwm weights fetch lpips)")
         weights.fetch_lpips()
-    lp = load_lpips("alex")
+    lp = acc_cfg.lpips.load()
     if quick or retrain:
         models = train_models(out / "train", st, progress, log)
-        acc_cfg = models["_acc_config"]
         source = ("toy-size pipeline trained in this run" if quick else "retrained in this run") + f" ({models['_runs']})"
     else:
         models = shipped_models()
-        acc_cfg = _apply(_load_yaml(st.acc_config), st.overrides)
         source = f"shipped checkpoints ({ASSETS}; {models['_manifest'].get('command', '')})"
-    s1cfg = C.load_config(_apply(_load_yaml(st.stage1_config), st.overrides))
-    test_ds, _ = C.dataset(s1cfg, "test")
-    world_seed = s1cfg["data"]["sim"]["world_seed"] if s1cfg["data"]["sim"]["world_seed"] is not None else s1cfg["data"]["sim"]["seed"]
+    test_ds, _ = dataset(s1cfg, "test")
+    world_seed = s1cfg.data.sim.world
     world = make_world(world_seed, WorldConfig())
     rows, figures = {}, []
     for model_name, sampler in ROWS:
         name = f"{model_name} · {'DDIM ' + sampler[4:] if sampler.startswith('ddim') else sampler.upper()}"
         log(f"demo: evaluating {name}")
         sub = out / E._slug(name)
-        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, sub, log=log)
+        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log)
         for pattern in ("rollout_*.png", "nav_map_0.png", "nav_candidates_0.png", "plan_candidates_0.png"):
             figures += [str(p.relative_to(out)) for p in sorted(sub.glob(pattern))[:1]]
     abl = _ablations(models["Stage I"], acc_cfg, test_ds, lp, st, out / "ablations", progress, log) if ablations else None
     res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),
-           "world_seed": world_seed, "models": source, "device": f"{jax.default_backend()} ({jax.device_count()} device)",
+           "cem": config.to_dict(acc_cfg.cem), "world_seed": world_seed, "models": source,
+           "device": f"{jax.default_backend()} ({jax.device_count()} device)",
            "rows": {k: {kk: vv for kk, vv in v.items() if kk not in ("rollout", "plan", "nav")} for k, v in rows.items()},
            "details": {k: {kk: v[kk] for kk in ("rollout", "plan", "nav") if kk in v} for k, v in rows.items()},
            "ablations": abl, "figures": figures}
     res["claims"] = claims(res["rows"])
     res["seconds"] = time.perf_counter() - t0
-    E.write_json(out / "metrics.json", res)
-    E.write_text(out / "report.md", report_markdown(res))
+    write_json(out / "metrics.json", res)
+    write_text(out / "report.md", report_markdown(res))
     log(f"demo: wrote {out / 'report.md'} in {res['seconds']:.0f} s")
     return res
 

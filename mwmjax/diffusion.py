@@ -1,10 +1,15 @@
 """Gaussian diffusion with NWM's (IDDPM/DiT) conventions: linear betas, respacing, learned-range
-variance, ancestral (DDPM) and DDIM steps, samplers as `lax.scan`, and the Stage I loss.
+variance, ancestral (DDPM) and DDIM steps, the sampler loop, and the Stage I loss
+(docs/design.md §3).
 
 The schedule is computed in float64 on the host (as the reference does with numpy) and stored as
 float32 arrays in a pytree; each step gathers coefficients at a respaced index `i` and feeds the
 denoiser the original step `timestep_map[i]`. A denoiser is `fn(x_t, t_original) -> model_output`
 with model_output (B, H, W, 2C) (ε, v) for learned sigma or (B, H, W, C) (ε only).
+
+Exactly one loop runs a sampler over a denoiser: `sample` (DDIM or DDPM, static or traced
+bounds, noise from an array, a key or per-row keys). `ddim_sample` / `ddpm_sample`, the world
+model's `predict`, the planner's rollouts and ACC's truncated chains all call it.
 """
 
 from __future__ import annotations
@@ -207,6 +212,24 @@ def ddim_step(s: Schedule, model_output, x_t, i, eta: float = 0.0, noise=None):
 
 
 # ---------------------------------------------------------------------------- samplers
+def normal(key, shape) -> jax.Array:
+    """jax.random.normal drawn flat and reshaped: the same values, but XLA:CPU compiles the
+    flat draw ~10x faster than a 4-D one."""
+    return jax.random.normal(key, (math.prod(shape),), jnp.float32).reshape(shape)
+
+
+def row_normals(keys, draw, shape) -> jax.Array:
+    """(B,) keys -> (B, *shape) standard normals: draw number `draw` of each row's own stream
+    (`fold_in(key_b, draw)`), so a row's values never depend on the batch it is in."""
+    return jax.vmap(lambda k: normal(jax.random.fold_in(k, draw), tuple(shape)))(keys)
+
+
+def row_noise(keys, shape) -> Callable:
+    """Per-row-key noise for `sample`: loop step j uses draw 1 + j of each row (draw 0 is
+    left for the row's x_T, `row_normals(keys, 0, shape)`)."""
+    return lambda j: row_normals(keys, 1 + j, shape)
+
+
 def _step_noise(key, noise, shape, n):
     if noise is not None:
         if noise.shape[0] != n:
@@ -217,43 +240,62 @@ def _step_noise(key, noise, shape, n):
     return jax.random.normal(key, (n,) + tuple(shape))
 
 
-def ddim_sample(fn: Denoiser, s: Schedule, x_T, *, eta: float = 0.0, key=None, noise=None, start=None, stop: int = 0,
-                return_all: bool = False):
-    """DDIM from respaced index `start` (default the top, K−1) down to `stop` (inclusive).
+def _is_static(i) -> bool:
+    return i is None or isinstance(i, (int, np.integer))
 
-    `start`/`stop` may be traced when `return_all` is False: the loop runs over all K steps and
-    masks the ones outside [stop, start], so one compilation serves every range.
-    Returns x after the step at `stop` (and, with return_all, per-step samples and x̂0 (K, ...)).
+
+def sample(fn: Denoiser, s: Schedule, x_T, *, kind: str = "ddim", eta: float = 0.0, noise=None, start=None,
+           stop=0, return_all: bool = False):
+    """The sampler loop: x at respaced index `start` (default the top, K−1) stepped down to `stop`
+    (inclusive), one DDIM(η) ("ddim") or ancestral ("ddpm") step per index.
+
+    noise: the draw added at loop step j (j = 0 is the top step, K−1 − i at index i): None
+    (deterministic DDIM, η = 0), an array (K, B, ...), or a function j -> (B, ...) (`row_noise`
+    gives every row its own key). start/stop: ints, or traced scalars — then the loop is a
+    `fori_loop` over exactly start − stop + 1 steps and one compilation serves every range.
+    Returns x after the step at `stop`; with `return_all` (static bounds only) also the per-step
+    samples and x̂0, stacked (steps, ...).
     """
+    if kind not in ("ddim", "ddpm"):
+        raise ValueError(f"sampler kind must be 'ddim' or 'ddpm', got {kind!r}")
+    if noise is None and (kind == "ddpm" or eta != 0.0):
+        raise ValueError(f"a {kind} sampler with eta={eta} needs noise")
     k = s.num_steps
+    draw = noise if callable(noise) or noise is None else (lambda j: noise[j])
+
+    def step(i, x):
+        out = fn(x, jnp.full((x.shape[0],), s.timestep_map[i]))
+        z = None if draw is None else draw(k - 1 - i)
+        if kind == "ddim":
+            return ddim_step(s, out, x, i, eta, z)
+        return p_sample_step(s, out, x, i, z)
+
     start = k - 1 if start is None else start
-    eps_noise = None if eta == 0.0 else _step_noise(key, noise, x_T.shape, k)
+    if _is_static(start) and _is_static(stop):
+        def body(x, i):
+            x_new, x0 = step(i, x)
+            return x_new, (x_new, x0) if return_all else None
 
-    def body(x, j):
-        i = k - 1 - j
-        eps_t = jnp.zeros_like(x) if eps_noise is None else eps_noise[j]
-        x_new, x0 = ddim_step(s, fn(x, jnp.full((x.shape[0],), s.timestep_map[i])), x, i, eta, eps_t)
-        active = (i <= start) & (i >= stop)
-        x_out = jnp.where(active, x_new, x)
-        return x_out, (x_new, x0) if return_all else None
+        x, traj = jax.lax.scan(body, x_T, jnp.arange(int(start), int(stop) - 1, -1))
+        return (x, traj) if return_all else x
+    if return_all:
+        raise ValueError("return_all needs static start and stop")
+    return jax.lax.fori_loop(0, jnp.maximum(start - stop + 1, 0), lambda j, x: step(start - j, x)[0], x_T)
 
-    x, traj = jax.lax.scan(body, x_T, jnp.arange(k))
-    return (x, traj) if return_all else x
+
+def ddim_sample(fn: Denoiser, s: Schedule, x_T, *, eta: float = 0.0, key=None, noise=None, start=None, stop=0,
+                return_all: bool = False):
+    """DDIM(η) from respaced index `start` (default the top, K−1) down to `stop` (inclusive) —
+    `sample` with the noise (η ≠ 0) drawn from `key` or given as (K, B, ...)."""
+    draws = None if eta == 0.0 else _step_noise(key, noise, x_T.shape, s.num_steps)
+    return sample(fn, s, x_T, kind="ddim", eta=eta, noise=draws, start=start, stop=stop, return_all=return_all)
 
 
 def ddpm_sample(fn: Denoiser, s: Schedule, x_T, *, key=None, noise=None, return_all: bool = False):
     """Ancestral sampling over every respaced step, top to bottom. `noise`: (K, B, ...) draws in
     the order the loop uses them (first draw for the top step)."""
-    k = s.num_steps
-    draws = _step_noise(key, noise, x_T.shape, k)
-
-    def body(x, j):
-        i = k - 1 - j
-        x_new, x0 = p_sample_step(s, fn(x, jnp.full((x.shape[0],), s.timestep_map[i])), x, i, draws[j])
-        return x_new, (x_new, x0) if return_all else None
-
-    x, traj = jax.lax.scan(body, x_T, jnp.arange(k))
-    return (x, traj) if return_all else x
+    draws = _step_noise(key, noise, x_T.shape, s.num_steps)
+    return sample(fn, s, x_T, kind="ddpm", noise=draws, return_all=return_all)
 
 
 # ---------------------------------------------------------------------------- Stage I loss

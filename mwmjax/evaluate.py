@@ -357,7 +357,7 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
     ds: a TrajectoryDataset at the model's image size; lpips: (params, LPIPSConfig) or None
     (LPIPS reported unavailable); inception: FID Inception params or None (FID unavailable).
     Returns the results dict (also written to out_dir/rollout.{json,md} and PNG strips)."""
-    spec = spec or getattr(ds, "spec", None) or P._spec(wm.dataset)
+    spec = spec or getattr(ds, "spec", None) or wm.spec
     builder = RolloutSamples(spec, context_size=wm.cfg.context_size, num_future=cfg.num_future)
     skipped: list[str] = []
     rows = _select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
@@ -490,7 +490,7 @@ def _time_plan(fn, *args):
 def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int = 8, max_samples: int | None = None,
               seed: int = 0, figures: int = 3, out_dir=None, spec=None, log=print) -> dict:
     """NWM's planning evaluation (Table III) on an NWM-format split (see the module doc)."""
-    spec = spec or getattr(ds, "spec", None) or P._spec(wm.dataset)
+    spec = spec or getattr(ds, "spec", None) or wm.spec
     builder = PlanningSamples(spec, context_size=wm.cfg.context_size, goal_offset=cem.len_traj, len_traj_pred=cem.len_traj)
     skipped: list[str] = []
     rows = _select_rows(builder.index(ds, on_bad="skip", skipped=skipped), max_samples)
@@ -651,7 +651,7 @@ def execute(world, start: np.ndarray, waypoints: np.ndarray, steps: int):
 def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig(), *, scorer, out_dir=None,
              log=print) -> dict:
     """Open- and closed-loop image-goal navigation in the built-in world (see the module doc)."""
-    spec = P._spec(wm.dataset)
+    spec = wm.spec
     hw = P.model_image_hw(wm)
     L_ = cem.len_traj
     ep = nav_episodes(world, nav, wm.cfg.context_size, L_)

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mwmjax import config
 from mwmjax.checkpoints.nwm import linear_module_names
 from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
 from mwmjax.errors import MWMError
@@ -39,11 +40,11 @@ class LoRAConfig:
         return self.alpha / self.r
 
     def to_dict(self) -> dict:
-        return {**dataclasses.asdict(self), "target_modules": list(self.target_modules)}
+        return config.to_dict(self)
 
     @staticmethod
     def from_dict(d: dict) -> "LoRAConfig":
-        return LoRAConfig(**{**d, "target_modules": tuple(d["target_modules"])})
+        return config.from_dict(LoRAConfig, d, "lora")
 
 
 def _matches(module: str, targets) -> bool:

@@ -1,9 +1,10 @@
 """A world model as one value: CDiT parameters + config, tokenizer + config, and the sampler that
 turns (context latents, action, relative time) into the next latent.
 
-`WorldModel` is a pytree (params and tokenizer params are leaves; configs are static aux data),
-so it can be passed straight into jitted functions. Saved as one safetensors file (the project's
-own format, `checkpoints.save_tree`) with the configs in its JSON metadata.
+`WorldModel` is a registered dataclass pytree (params and tokenizer params are leaves; configs
+and the dataset spec are static), so it can be passed straight into jitted functions. Saved as
+one safetensors file (the project's own format, `checkpoints.save_tree`) with the configs and
+the dataset spec in its JSON metadata.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mwmjax import cdit
+from mwmjax import cdit, config
 from mwmjax import diffusion as D
+from mwmjax.data.nwm_format import DatasetSpec, load_dataset_spec
 from mwmjax.errors import MWMError
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 
@@ -59,21 +61,27 @@ class SamplerConfig:
         raise MWMError(f"cannot parse sampler {text!r}: use e.g. ddim5, ddim25, ddpm250")
 
 
-@jax.tree_util.register_pytree_node_class
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class WorldModel:
+    """params and tok_params are the pytree's leaves; the configs and the dataset spec (whose
+    action bounds and CEM defaults the model's actions follow) are static. `spec` may be given
+    as a dataset name or YAML path (`load_dataset_spec`)."""
+
     params: dict
-    cfg: cdit.CDiTConfig
+    cfg: cdit.CDiTConfig = dataclasses.field(metadata=dict(static=True))
     tok_params: Any
-    tok_cfg: TokenizerConfig
-    dataset: str = "sim"  # name of the dataset spec its actions are normalised by
+    tok_cfg: TokenizerConfig = dataclasses.field(metadata=dict(static=True))
+    spec: DatasetSpec = dataclasses.field(default="sim", metadata=dict(static=True))
 
-    def tree_flatten(self):
-        return (self.params, self.tok_params), (self.cfg, self.tok_cfg, self.dataset)
+    def __post_init__(self):
+        if not isinstance(self.spec, DatasetSpec):
+            object.__setattr__(self, "spec", load_dataset_spec(self.spec))
 
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(children[0], aux[0], children[1], aux[1], aux[2])
+    @property
+    def dataset(self) -> str:
+        """The name of its dataset spec."""
+        return self.spec.name
 
     def replace(self, **kw) -> "WorldModel":
         return dataclasses.replace(self, **kw)
@@ -101,10 +109,9 @@ class WorldModel:
         shape = (x_cond.shape[0],) + x_cond.shape[2:]
         k0, k1 = jax.random.split(key)
         x_T = jax.random.normal(k0, shape, jnp.float32)
-        fn = self.denoiser(x_cond, y, rel_t)
-        if sampler.kind == "ddim":
-            return D.ddim_sample(fn, s, x_T, eta=sampler.eta, key=k1)
-        return D.ddpm_sample(fn, s, x_T, key=k1)
+        noisy = sampler.kind == "ddpm" or sampler.eta != 0.0
+        noise = jax.random.normal(k1, (s.num_steps,) + shape) if noisy else None
+        return D.sample(self.denoiser(x_cond, y, rel_t), s, x_T, kind=sampler.kind, eta=sampler.eta, noise=noise)
 
 
 def save_model(path, wm: WorldModel, extra: dict | None = None) -> None:
@@ -112,7 +119,7 @@ def save_model(path, wm: WorldModel, extra: dict | None = None) -> None:
     from mwmjax import checkpoints
 
     meta = {"format": FORMAT, "cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
-            "extra": extra or {}}
+            "dataset_spec": config.to_dict(wm.spec), "extra": extra or {}}
     tree = {"params": wm.params, "tok_params": wm.tok_params if wm.tok_params is not None else {}}
     checkpoints.save_tree(path, tree, metadata=meta)
 
@@ -130,8 +137,9 @@ def load_model(path) -> tuple[WorldModel, dict]:
                        "NWM checkpoints load with mwmjax.checkpoints.load_nwm")
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     tok_params = to_jnp(tree.get("tok_params", {})) or None
+    spec = config.from_dict(DatasetSpec, meta["dataset_spec"]) if "dataset_spec" in meta else meta.get("dataset", "sim")
     wm = WorldModel(to_jnp(tree["params"]), cdit.CDiTConfig.from_dict(meta["cdit"]), tok_params,
-                    TokenizerConfig.from_dict(meta["tokenizer"]), meta.get("dataset", "sim"))
+                    TokenizerConfig.from_dict(meta["tokenizer"]), spec)
     return wm, meta.get("extra", {})
 
 

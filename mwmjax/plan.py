@@ -2,7 +2,7 @@
 
 Rollout: predict the next latent from the context window, append it, drop the oldest frame,
 repeat (`lax.scan` over steps, batched over rows). Time mode jumps from the true context straight
-to each horizon with the summed per-frame deltas and rel_t = frames / 128 (DESIGN §5).
+to each horizon with the summed per-frame deltas and rel_t = frames / 128 (docs/design.md §5).
 
 CEM (NWM `planning_eval.py`): each candidate is a sample (normalised dx, dy, final-yaw fraction)
 ~ N(mu, std), turned into L per-step deltas by `mwmjax.data.actions.cem_deltas`, rolled out
@@ -59,16 +59,8 @@ def model_image_hw(wm: WorldModel) -> tuple[int, int]:
     return s, s
 
 
-@functools.lru_cache(maxsize=None)
-def _spec(name: str):
-    from mwmjax.data.nwm_format import load_dataset_spec
-
-    return load_dataset_spec(name)
-
-
 def action_bounds(wm: WorldModel) -> tuple[tuple[float, float], tuple[float, float]]:
-    s = _spec(wm.dataset)
-    return tuple(s.action_min), tuple(s.action_max)
+    return tuple(wm.spec.action_min), tuple(wm.spec.action_max)
 
 
 def _is_key_batch(key, b: int) -> bool:
@@ -82,39 +74,14 @@ def row_keys(key, b: int):
     return key if _is_key_batch(key, b) else jax.random.split(key, b)
 
 
-def normal(key, shape) -> jax.Array:
-    """jax.random.normal drawn flat and reshaped: the same values, but XLA:CPU compiles the
-    flat draw ~10x faster than a 4-D one."""
-    return jax.random.normal(key, (math.prod(shape),), jnp.float32).reshape(shape)
-
-
-def _normal_rows(keys, step: int | jax.Array, shape) -> jax.Array:
-    """(B,) keys -> (B, *shape) standard normals, draw `step` of each row."""
-    return jax.vmap(lambda k: normal(jax.random.fold_in(k, step), tuple(shape)))(keys)
-
-
 def sample_rows(fn, sampler: SamplerConfig, keys, shape, schedule: D.Schedule | None = None) -> jax.Array:
     """Run `sampler` with denoiser fn(x_t, t) from per-row noise. keys (B,) -> x_0 (B, *shape).
 
-    Draw 0 of row b is its x_T, draw 1 + j the noise of loop step j (the top step first), which
-    is what `diffusion.ddim_sample` / `ddpm_sample` consume as (K, B, ...) explicit noise."""
+    Draw 0 of row b is its x_T, draw 1 + j the noise of loop step j (the top step first)."""
     s = sampler.schedule() if schedule is None else schedule
-    k = s.num_steps
-    x_T = _normal_rows(keys, 0, shape)
     noisy = sampler.kind == "ddpm" or sampler.eta != 0.0
-
-    def body(x, j):
-        i = k - 1 - j
-        out = fn(x, jnp.full((x.shape[0],), s.timestep_map[i]))
-        noise = _normal_rows(keys, 1 + j, shape) if noisy else jnp.zeros_like(x)
-        if sampler.kind == "ddim":
-            x_new, _ = D.ddim_step(s, out, x, i, sampler.eta, noise)
-        else:
-            x_new, _ = D.p_sample_step(s, out, x, i, noise)
-        return x_new, None
-
-    x, _ = jax.lax.scan(body, x_T, jnp.arange(k))
-    return x
+    return D.sample(fn, s, D.row_normals(keys, 0, shape), kind=sampler.kind, eta=sampler.eta,
+                    noise=D.row_noise(keys, shape) if noisy else None)
 
 
 def _broadcast_rel_t(rel_t, b: int, t: int) -> jax.Array:
@@ -237,22 +204,16 @@ def decode_frames(wm: WorldModel, latents) -> jax.Array:
 #          positions (N, L, 2), yaw (N,), goal (N, ...)) -> (N,)
 # `needs_image` says whether it wants the decoded terminal frames; `prepare(goal)` maps the
 # per-episode goals (E, ...) once to what the scorer compares against (goal features).
-# Scorers are pytrees (arrays as leaves), so they are arguments of the compiled planner.
-@jax.tree_util.register_pytree_node_class
+# Scorers are registered dataclass pytrees (arrays as leaves, settings static), so they are
+# arguments of the compiled planner.
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class LPIPSScorer:
     """−LPIPS(terminal frame, goal image); goals are (E, H, W, 3) images in [−1, 1]."""
 
     params: Any
-    cfg: L.LPIPSConfig = L.LPIPSConfig()
+    cfg: L.LPIPSConfig = dataclasses.field(default=L.LPIPSConfig(), metadata=dict(static=True))
     needs_image = True
-
-    def tree_flatten(self):
-        return (self.params,), self.cfg
-
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(children[0], aux)
 
     def prepare(self, goal):
         return L.features(self.params, self.cfg, jnp.clip(goal, -1.0, 1.0))
@@ -261,21 +222,14 @@ class LPIPSScorer:
         return -L.distance(self.params, L.features(self.params, self.cfg, images), goal_feats)
 
 
-@jax.tree_util.register_pytree_node_class
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PoseScorer:
     """Model-free: −(‖final position − goal xy‖ + yaw_weight·|wrap(final yaw − goal yaw)|), goals
     (E, 3) (x, y in spacing units, yaw) in the start frame, or (E, 2) positions (yaw ignored)."""
 
-    yaw_weight: float = 0.0
+    yaw_weight: float = dataclasses.field(default=0.0, metadata=dict(static=True))
     needs_image = False
-
-    def tree_flatten(self):
-        return (), self.yaw_weight
-
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(aux)
 
     def prepare(self, goal):
         return jnp.asarray(goal, jnp.float32)
@@ -288,20 +242,13 @@ class PoseScorer:
         return -d
 
 
-@jax.tree_util.register_pytree_node_class
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class PixelScorer:
     """−mean |terminal frame − goal image| over pixels: a model-free image baseline, much
     cheaper than LPIPS (and what the tests plan with). Goals (E, H, W, 3) in [−1, 1]."""
 
     needs_image = True
-
-    def tree_flatten(self):
-        return (), None
-
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls()
 
     def prepare(self, goal):
         return jnp.clip(goal, -1.0, 1.0)
@@ -310,21 +257,14 @@ class PixelScorer:
         return -jnp.mean(jnp.abs(images - goal), axis=(1, 2, 3))
 
 
-@jax.tree_util.register_pytree_node_class
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class FunctionScorer:
     """A plain function `fn(latents, images, positions, yaw, goal) -> (N,)` as a scorer (the
     function is static: pass arrays it needs through `goal`)."""
 
-    fn: Callable
-    needs_image: bool = True
-
-    def tree_flatten(self):
-        return (), (self.fn, self.needs_image)
-
-    @classmethod
-    def tree_unflatten(cls, aux, children):
-        return cls(*aux)
+    fn: Callable = dataclasses.field(metadata=dict(static=True))
+    needs_image: bool = dataclasses.field(default=True, metadata=dict(static=True))
 
     def prepare(self, goal):
         return goal
@@ -505,7 +445,7 @@ def _cem_core(wm: WorldModel, ctx, goal, key, mu0, std0, n_steps, scorer, cfg: C
     def iteration(carry, i):
         mu, std = carry[:2]
         ki = jax.random.fold_in(key, i)
-        samples = mu[:, None] + std[:, None] * normal(jax.random.fold_in(ki, 0), (e, S, 3))
+        samples = mu[:, None] + std[:, None] * D.normal(jax.random.fold_in(ki, 0), (e, S, 3))
         d, p, y = candidates(samples)
         rep = lambda a: jnp.broadcast_to(a[:, None], (e, R) + a.shape[1:]).reshape((e * R * S,) + a.shape[2:])  # noqa: E731
         ep = jnp.repeat(jnp.arange(e), R * S)
@@ -584,7 +524,7 @@ def _executable(args: tuple, cfg: "CEMConfig", goal_kind: str):
 
 def initial_distribution(wm: WorldModel, cfg: CEMConfig, e: int, mu=None, scale=None) -> tuple[jax.Array, jax.Array]:
     """(E, 3) initial mean and std: explicit arguments, else cfg.mu/scale, else the dataset's."""
-    spec = _spec(wm.dataset)
+    spec = wm.spec
     m = mu if mu is not None else cfg.mu if cfg.mu is not None else spec.cem_mu
     s = scale if scale is not None else cfg.scale if cfg.scale is not None else spec.cem_var_scale
     if m is None or s is None:

@@ -189,7 +189,7 @@ class PlanService:
         self.wm, self.cem, self.cfg = wm, dataclasses.replace(cem, keep_latents=False, final_rollout=True), cfg
         self.hw = P.model_image_hw(wm)
         self.ctx_n = wm.cfg.context_size
-        self.spacing = P._spec(wm.dataset).metric_waypoint_spacing
+        self.spacing = wm.spec.metric_waypoint_spacing
         t0 = time.perf_counter()
         img = jnp.zeros((1, self.ctx_n) + self.hw + (3,), jnp.float32)
         self._encode = jax.jit(lambda w, x: w.encode(x)).lower(wm, img).compile()

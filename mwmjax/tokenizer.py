@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from mwmjax import nn, vae
+from mwmjax import config, nn, vae
 from mwmjax.errors import MWMError
 
 KINDS = ("vae", "pixel")
@@ -24,7 +24,8 @@ KINDS = ("vae", "pixel")
 @dataclasses.dataclass(frozen=True)
 class TokenizerConfig:
     """kind "vae": `vae` is the VAE's architecture and latent scale; `vae_path` the diffusers
-    folder its weights were loaded from (the default of `load_tokenizer`).
+    folder its weights were loaded from (the default of `load_tokenizer`). A run config may give
+    `vae_path` alone: `resolve_tokenizer` reads the architecture from the folder.
     kind "pixel": images are average-pooled by `pool`, rearranged by `space_to_depth` s
     ((H, W, 3) -> (H/s, W/s, 3s²)) and multiplied by `scale`."""
 
@@ -38,28 +39,20 @@ class TokenizerConfig:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise MWMError(f"tokenizer kind must be one of {KINDS}, got {self.kind!r}")
-        if self.kind == "vae" and self.vae is None:
-            raise MWMError("a 'vae' tokenizer needs its VAE config (build it with vae_tokenizer(path))")
+        if self.kind == "vae" and self.vae is None and not self.vae_path:
+            raise MWMError("a 'vae' tokenizer needs its VAE config or vae_path, a diffusers AutoencoderKL folder "
+                           "(e.g. sd-vae-ft-ema); build it with vae_tokenizer(path)")
         if self.space_to_depth < 1 or self.pool < 1:
             raise MWMError(f"tokenizer space_to_depth and pool must be >= 1, got {self.space_to_depth}, {self.pool}")
         if self.scale == 0:
             raise MWMError("tokenizer scale must be non-zero")
 
     def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["vae"] = None if self.vae is None else self.vae.to_dict()
-        return d
+        return config.to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "TokenizerConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise MWMError(f"tokenizer config has unknown fields {unknown} (saved by a newer mwmjax?)")
-        kw = dict(d)
-        if kw.get("vae") is not None:
-            kw["vae"] = vae.VAEConfig.from_dict(kw["vae"])
-        return cls(**kw)
+        return config.from_dict(cls, d, "tokenizer")
 
 
 def pixel_tokenizer(space_to_depth: int = 1, pool: int = 1, scale: float = 1.0) -> TokenizerConfig:
@@ -72,6 +65,22 @@ def vae_tokenizer(path: str | Path) -> tuple[dict, TokenizerConfig]:
     return params, TokenizerConfig(kind="vae", vae=cfg, vae_path=str(Path(path).expanduser().resolve()))
 
 
+def resolve_tokenizer(tok_cfg: TokenizerConfig) -> tuple[dict | None, TokenizerConfig]:
+    """(params, complete config) of a tokenizer as a run config names it: the pixel tokenizer
+    has no parameters (None); a VAE given only by `vae_path` is read from that folder."""
+    if tok_cfg.kind == "pixel":
+        return None, tok_cfg
+    if tok_cfg.vae is None:
+        return vae_tokenizer(tok_cfg.vae_path)
+    return load_tokenizer(tok_cfg), tok_cfg
+
+
+def _vae(tok_cfg: TokenizerConfig) -> vae.VAEConfig:
+    if tok_cfg.vae is None:
+        raise MWMError(f"the VAE tokenizer at {tok_cfg.vae_path} is not loaded yet: use resolve_tokenizer(cfg)")
+    return tok_cfg.vae
+
+
 def load_tokenizer(tok_cfg: TokenizerConfig, vae_path: str | Path | None = None) -> dict:
     """The parameters `tok_cfg` needs: {} for pixels; the VAE's weights from `vae_path` (default
     `tok_cfg.vae_path`), checked to be the architecture the config records."""
@@ -81,13 +90,13 @@ def load_tokenizer(tok_cfg: TokenizerConfig, vae_path: str | Path | None = None)
     if not path:
         raise MWMError("this model uses the VAE tokenizer but records no VAE path: pass the diffusers VAE folder")
     params, cfg = vae.load_vae(path)
-    if cfg != tok_cfg.vae:
+    if cfg != _vae(tok_cfg):
         raise MWMError(f"the VAE at {path} is not the one this model was trained with ({cfg} != {tok_cfg.vae})")
     return params
 
 
 def latent_scale(tok_cfg: TokenizerConfig) -> float:
-    return tok_cfg.vae.scaling_factor if tok_cfg.kind == "vae" else tok_cfg.scale
+    return _vae(tok_cfg).scaling_factor if tok_cfg.kind == "vae" else tok_cfg.scale
 
 
 def _pixel_factor(tok_cfg: TokenizerConfig) -> int:
@@ -98,7 +107,7 @@ def latent_shape(tok_cfg: TokenizerConfig, image_hw: tuple[int, int]) -> tuple[i
     """(h, w, c) of the latents of (H, W) images."""
     h, w = image_hw
     if tok_cfg.kind == "vae":
-        f, c = tok_cfg.vae.downsample_factor, tok_cfg.vae.latent_channels
+        f, c = _vae(tok_cfg).downsample_factor, _vae(tok_cfg).latent_channels
     else:
         f, c = _pixel_factor(tok_cfg), 3 * tok_cfg.space_to_depth**2
     if h % f or w % f:
@@ -132,7 +141,7 @@ def tokenizer_encode(tok_params: dict, tok_cfg: TokenizerConfig, images: jax.Arr
     """
     latent_shape(tok_cfg, images.shape[1:3])
     if tok_cfg.kind == "vae":
-        v = tok_cfg.vae
+        v = _vae(tok_cfg)
         mean, logvar = vae.encode(tok_params, v, images)
         z = mean if key is None else vae.sample_latent(key, mean, logvar)
         if v.shift_factor is not None:
@@ -145,7 +154,7 @@ def tokenizer_encode(tok_params: dict, tok_cfg: TokenizerConfig, images: jax.Arr
 def tokenizer_decode(tok_params: dict, tok_cfg: TokenizerConfig, latents: jax.Array) -> jax.Array:
     """latents: (B, h, w, c), scaled -> images (B, H, W, 3) in [-1, 1], not clipped."""
     if tok_cfg.kind == "vae":
-        v = tok_cfg.vae
+        v = _vae(tok_cfg)
         z = latents / v.scaling_factor
         if v.shift_factor is not None:
             z = z + v.shift_factor

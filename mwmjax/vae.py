@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import nn
+from mwmjax import config, nn
 from mwmjax.errors import MWMError
 
 # Stable Diffusion 1.x's latent scale (sd-vae-ft-ema / sd-vae-ft-mse); the default of
@@ -60,9 +60,7 @@ class VAEConfig:
         return 2 ** (len(self.block_out_channels) - 1)
 
     def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["block_out_channels"] = list(self.block_out_channels)
-        return d
+        return config.to_dict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "VAEConfig":

@@ -29,9 +29,9 @@ def test_loss_matches_mwm_reference(fixtures):
     ctx, targets, tl = acc.prepare_batch({"ctx_latents": nhwc(d["x_cond"]), "target_latents": nhwc(d["target"])},
                                          tok_params, tok_cfg)
     start_noise = nhwc(d["noise"])[0::6]  # the frame's start draw; the 5 DDIM draws are multiplied by σ = 0
-    loss, (per, mse, _) = jax.jit(acc.rollout_loss, static_argnums=(2, 3, 4, 7))(
-        adapters, params, cfg, c, tok_cfg, tok_params, lp, lc, ctx, targets, tl, d["actions"], d["rel_t"],
-        int(d["truncation_index"]), start_noise, None, schedule)
+    loss, (per, mse, _) = jax.jit(acc.rollout_loss, static_argnums=(2,))(
+        adapters, acc.Frozen(params, tok_params, lp), acc.ACCSetup(cfg, tok_cfg, c, lc),
+        acc.RolloutBatch(ctx, targets, tl, d["actions"], d["rel_t"]), int(d["truncation_index"]), start_noise, None, schedule)
     np.testing.assert_allclose(np.asarray(per), d["loss"], atol=1e-4)
     np.testing.assert_allclose(np.asarray(mse), d["mse"], rtol=1e-4)
 
@@ -64,13 +64,13 @@ def test_one_compile_every_k_and_frozen_backbone(tiny):
     cfg, params, tok, lc, lp = tiny
     c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, alpha=4, dropout=0.1), lr=1e-2)
     state = acc.init_state(jax.random.PRNGKey(1), params, c)
-    frozen = {"params": params, "tok_params": None, "lpips": lp}
+    frozen = acc.Frozen(params, None, lp)
     before = jax.tree_util.tree_map(lambda a: np.asarray(a).tobytes(), params)
     traces = []
 
     def counted(state, batch, key, frozen):
         traces.append(1)
-        return acc.acc_step(state, batch, key, frozen, model_cfg=cfg, cfg=c, tok_cfg=tok, lpips_cfg=lc)
+        return acc.acc_step(state, batch, key, frozen, acc.ACCSetup(cfg, tok, c, lc))
 
     step = jax.jit(counted)
     ks, losses = set(), []
@@ -94,8 +94,9 @@ def test_gradient_only_for_lora_leaves(tiny):
     b = _batch(jax.random.PRNGKey(5))
     ctx, targets, tl = acc.prepare_batch(b, None, tok)
     noise = jax.random.normal(jax.random.PRNGKey(6), (3, 2, 8, 8, 3))
-    f = lambda ad: acc.rollout_loss(ad, params, cfg, c, tok, None, lp, lc, ctx, targets, tl, b["actions"], b["rel_t"],
-                                    jnp.asarray(2), noise, None)[0]
+    f = lambda ad: acc.rollout_loss(ad, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c, lc),
+                                    acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"]), jnp.asarray(2), noise,
+                                    None)[0]
     g = jax.grad(f)(adapters)
     assert sorted(g) == sorted(adapters)
     gb = np.asarray(g["blocks.adaLN_modulation"]["B"])
@@ -115,11 +116,11 @@ def test_truncation_extremes_agree_with_plain_ddim(tiny):
     y, r = jnp.zeros((2, 3)), jnp.full((2,), 1 / 128)
     fn = lambda x, t: cdit.apply(params, cfg, x, t, y, xc, r)
     full = D.ddim_sample(fn, s, x_T)
-    x_k = acc._ddim_range(fn, s, x_T, s.num_steps - 1, 1)
+    x_k = D.sample(fn, s, x_T, start=s.num_steps - 1, stop=1)
     eps = fn(x_k, jnp.full((2,), s.timestep_map[0]))[..., :3]
     x0 = D.predict_xstart(s, x_k, 0, eps)
     np.testing.assert_allclose(D.ddim_step_from_x0(s, x0, x_k, 0), full, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(acc._ddim_range(fn, s, x_T, s.num_steps - 1, 0), full, rtol=1e-6)
+    np.testing.assert_allclose(D.sample(fn, s, x_T, start=s.num_steps - 1, stop=0), full, rtol=1e-6)
 
 
 @pytest.mark.parametrize("k", [0, 2, 4])
@@ -133,8 +134,9 @@ def test_icsd_context_is_the_five_step_inference_state(tiny, k):
     ctx, targets, tl = acc.prepare_batch(b, None, tok)
     noise = jax.random.normal(jax.random.PRNGKey(8), (3, 2, 8, 8, 3))
     s = c.schedule()
-    _, (_, _, states) = acc.rollout_loss(adapters, params, cfg, c, tok, None, lp, lc, ctx, targets, tl, b["actions"],
-                                         b["rel_t"], jnp.asarray(k), noise, None)
+    data = acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"])
+    _, (_, _, states) = acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c, lc), data,
+                                         jnp.asarray(k), noise, None)
     context = ctx
     for tau in range(3):
         fn = lambda x, t: cdit.apply(params, cfg, x, t, b["actions"][:, tau], context, b["rel_t"][:, tau])
@@ -142,7 +144,7 @@ def test_icsd_context_is_the_five_step_inference_state(tiny, k):
         np.testing.assert_allclose(states[:, tau], want, rtol=1e-4, atol=1e-5)
         context = jnp.concatenate([context[:, 1:], want[:, None]], axis=1)
     c0 = acc.ACCConfig(loss="l2", context_state="x0", lora=c.lora)
-    _, (_, _, states_x0) = acc.rollout_loss(adapters, params, cfg, c0, tok, None, lp, lc, ctx, targets, tl,
-                                            b["actions"], b["rel_t"], jnp.asarray(k), noise, None)
+    _, (_, _, states_x0) = acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c0, lc), data,
+                                            jnp.asarray(k), noise, None)
     same = np.allclose(states_x0, states, atol=1e-5)
     assert same == (k == 0)  # at k = 0 the chain ends at x̂0 itself

@@ -51,8 +51,8 @@ def test_sample_rows_equals_diffusion_samplers(sampler):
     shape = (2, 2, 3)
     s = sampler.schedule()
     got = P.sample_rows(_linear_denoiser, sampler, keys, shape)
-    x_T = P._normal_rows(keys, 0, shape)
-    noise = jnp.stack([P._normal_rows(keys, 1 + j, shape) for j in range(s.num_steps)])
+    x_T = D.row_normals(keys, 0, shape)
+    noise = jnp.stack([D.row_normals(keys, 1 + j, shape) for j in range(s.num_steps)])
     if sampler.kind == "ddim":
         want = D.ddim_sample(_linear_denoiser, s, x_T, eta=sampler.eta, noise=noise)
     else:

@@ -12,9 +12,11 @@ import pytest
 
 from mwmjax.checkpoints import load_tree
 from mwmjax.cli import main
+from mwmjax.config import override, with_value
 from mwmjax.errors import MWMError
 from mwmjax.model import load_model
 from mwmjax.train import loop
+from mwmjax.train.config import load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "experiments" / "configs" / "tiny_stage1.yaml"
@@ -49,13 +51,12 @@ def test_resume_is_bit_for_bit(tmp_path):
 def test_bad_checkpoints_are_refused(tmp_path):
     run = tmp_path / "run"
     loop.run_stage1(TINY, run, max_steps=2, progress=False)
-    cfg = loop.C.load_config(TINY)
-    cfg["train"]["lr"] = 1.0
+    cfg = override(load_config(TINY), "train.lr=1.0")
     with pytest.raises(MWMError, match="different config"):
         loop.run_stage1(cfg, run, max_steps=4, resume=True, progress=False)
     with pytest.raises(MWMError, match="stage1"):
-        loop.run_acc({**loop.C.load_config(TINY), "init": {"world_model": str(run / "model.safetensors")},
-                      "acc": {"loss": "l2", "steps": 2}}, run, resume=True, progress=False)
+        loop.run_acc(override(with_value(load_config(TINY), "init.world_model", str(run / "model.safetensors")),
+                              "acc.loss=l2", "acc.steps=2"), run, resume=True, progress=False)
     ck = run / "checkpoint.safetensors"
     good = ck.read_bytes()
     ck.write_bytes(good[: len(good) // 2])
@@ -68,11 +69,10 @@ def test_bad_checkpoints_are_refused(tmp_path):
 def test_acc_runner_end_to_end_and_resume(tmp_path):
     base = tmp_path / "base"
     loop.run_stage1(TINY, base, max_steps=2, progress=False)
-    cfg = {**loop.C.load_config(TINY), "init": {"world_model": str(base / "model.safetensors")}}
-    cfg["data"] = {**cfg["data"], "num_future": 3, "window": 4}
-    cfg["acc"] = {"batch_size": 2, "steps": 4, "loss": "l2", "lr": 1e-3}
-    cfg["lora"] = {"r": 4, "alpha": 4, "dropout": 0.1}
-    cfg["log"] = {"every": 1, "ckpt_every": 2, "sample_every": 4}
+    cfg = with_value(load_config(TINY), "init.world_model", str(base / "model.safetensors"))
+    cfg = override(cfg, "data.num_future=3", "data.window=4", "acc.batch_size=2", "acc.steps=4", "acc.loss=l2",
+                   "acc.lr=1e-3", "acc.lora.r=4", "acc.lora.alpha=4", "acc.lora.dropout=0.1", "log.every=1",
+                   "log.ckpt_every=2", "log.sample_every=4")
     straight, split = tmp_path / "acc", tmp_path / "acc_split"
     out = loop.run_acc(cfg, straight, progress=False)
     assert out["step"] == 4 and np.isfinite(out["last"]["loss"])
@@ -102,12 +102,14 @@ SHARDED = r"""
 import os, sys, json
 os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
 import jax, numpy as np
+from mwmjax.config import override
 from mwmjax.train import loop
+from mwmjax.train.config import load_config
 assert len(jax.devices()) == 4
-cfg = loop.C.load_config(sys.argv[1])
+cfg = load_config(sys.argv[1])
 outs = {}
 for devices, fsdp in ((1, False), (4, False), (4, True)):
-    c = {**cfg, "train": {**cfg["train"], "devices": devices, "fsdp": fsdp}}
+    c = override(cfg, f"train.devices={devices}", f"train.fsdp={fsdp}")
     r = loop.run_stage1(c, sys.argv[2] + f"/d{devices}{fsdp}", max_steps=3, progress=False)
     outs[(devices, fsdp)] = jax.tree_util.tree_leaves(jax.device_get(r["state"]["params"]))
 for k in ((4, False), (4, True)):

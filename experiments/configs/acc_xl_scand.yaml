@@ -4,10 +4,10 @@ stage: acc
 seed: 0
 model: {preset: CDiT-XL/2, context_size: 4, dtype: bfloat16}
 init: {nwm: /path/to/cdit_xl_100000.pth.tar, which: ema}   # or {world_model: runs/stage1_xl/model.safetensors}
-tokenizer: {kind: vae, path: /path/to/sd-vae-ft-ema}
+tokenizer: {kind: vae, vae_path: /path/to/sd-vae-ft-ema}
 data: {source: nwm, root: /data/scand, split: train, dataset: scand, image_size: 224, num_future: 8, window: 16,
        num_workers: 4, on_bad: skip}
-acc: {batch_size: 2, steps: 1500, lr: 2.0e-4, clip_norm: 10.0, train_steps: 5, context_state: ic, loss: lpips, devices: 0}
-lora: {r: 64, alpha: 16, dropout: 0.1, target_modules: [adaLN_modulation.1]}
+acc: {batch_size: 2, steps: 1500, lr: 2.0e-4, clip_norm: 10.0, train_steps: 5, context_state: ic, loss: lpips, devices: 0,
+      lora: {r: 64, alpha: 16, dropout: 0.1, target_modules: [adaLN_modulation.1]}}
 lpips: {net: alex}
 log: {every: 10, sample_every: 250, ckpt_every: 250}

@@ -64,11 +64,7 @@ def load_model(a):
     from mwmjax.model import load_model as _load
 
     wm, _ = _load(a.model)
-    if a.dataset:
-        from mwmjax.data.nwm_format import load_dataset_spec
-
-        wm = wm.replace(dataset=load_dataset_spec(a.dataset).name)
-    return wm
+    return wm.replace(spec=a.dataset) if a.dataset else wm
 
 
 def load_lpips(a):
@@ -99,11 +95,10 @@ def load_lpips(a):
 
 
 def _open_data(a, wm):
-    from mwmjax.data.nwm_format import NWMFolderDataset, load_dataset_spec
+    from mwmjax.data.nwm_format import NWMFolderDataset
     from mwmjax.plan import model_image_hw
 
-    spec = load_dataset_spec(a.dataset or wm.dataset)
-    return NWMFolderDataset(a.data, a.split, spec, image_size=model_image_hw(wm), on_bad="skip"), spec
+    return NWMFolderDataset(a.data, a.split, wm.spec, image_size=model_image_hw(wm), on_bad="skip"), wm.spec
 
 
 def register(sub):

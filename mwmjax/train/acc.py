@@ -1,4 +1,4 @@
-"""Stage II: ACC post-training with ICSD (DESIGN §4), one jitted step.
+"""Stage II: ACC post-training with ICSD (docs/design.md §4), one jitted step.
 
 Per training sample: ground-truth context latents, N future targets with their actions and
 relative times. One truncation index k is drawn per step from the training step subset (the
@@ -15,11 +15,17 @@ k is traced: one compilation serves every k.
 Batch: ctx_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H, W, 3) images
 or target_latents (B, N, h, w, c) (decoded through the tokenizer, as the reference does);
 actions (B, N, 3); rel_t (B, N).
+
+The step's inputs come in three bundles: `ACCSetup` (the static configs it is compiled for),
+`Frozen` (the parameters it never changes) and `RolloutBatch` (one batch, latents and images).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 
@@ -34,15 +40,20 @@ LOSSES = ("lpips", "l1", "l2")
 
 @dataclasses.dataclass(frozen=True)
 class ACCConfig:
+    """Stage II (the `acc:` section of a run config). Paper: 1.5k steps, lr 2e-4, batch 2, grad
+    clip 10, LoRA r 64 α 16 dropout 0.1 on every adaLN modulation."""
+
+    batch_size: int = 2
+    steps: int = 1500
     lr: float = 2e-4
     weight_decay: float = 0.0
     clip_norm: float | None = 10.0
-    total_steps: int = 1500
     train_steps: int = 5  # the training step subset: NWM's respacing str(train_steps) (DDIM 5 inference)
-    context_state: str = "ic"
-    loss: str = "lpips"
+    context_state: str = "ic"  # "ic": ICSD's inference-consistent state; "x0": x̂0 (MWM's code)
+    loss: str = "lpips"  # "lpips" on decoded frames; "l1" / "l2" on latents
     lpips_scale: str = "[-1,1]"  # "[0,255]" reproduces the MWM reference's decode scale (parity only)
     lora: lora.LoRAConfig = lora.LoRAConfig()
+    devices: int = 1  # data-parallel devices (0: all)
 
     def __post_init__(self):
         if self.context_state not in CONTEXT_STATES:
@@ -60,14 +71,39 @@ class ACCConfig:
         return D.make_schedule(str(self.train_steps))
 
 
-def _ddim_range(fn, s: D.Schedule, x, hi, lo):
-    """Deterministic DDIM steps at respaced indices hi, hi−1, …, lo (none when hi < lo); traced bounds."""
-    def body(j, x):
-        i = hi - j
-        t = jnp.full((x.shape[0],), s.timestep_map[i])
-        return D.ddim_step(s, fn(x, t), x, i)[0]
+@dataclasses.dataclass(frozen=True)
+class ACCSetup:
+    """The static configs a compiled ACC step is specialised on."""
 
-    return jax.lax.fori_loop(0, jnp.maximum(hi - lo + 1, 0), body, x)
+    model: cdit.CDiTConfig
+    tokenizer: TokenizerConfig
+    acc: ACCConfig
+    lpips: LPIPSConfig = LPIPSConfig()
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Frozen:
+    """What ACC reads but never differentiates or changes: the backbone, the tokenizer and the
+    LPIPS parameters (None when unused)."""
+
+    params: dict
+    tok_params: Any = None
+    lpips: Any = None
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class RolloutBatch:
+    """One batch of self-rollout targets. ctx: (B, ctx, h, w, c) true context latents ·
+    targets: (B, N, H, W, 3) images in [−1, 1] · target_latents: (B, N, h, w, c) ·
+    actions: (B, N, 3) · rel_t: (B, N)."""
+
+    ctx: jax.Array
+    targets: jax.Array
+    target_latents: jax.Array
+    actions: jax.Array
+    rel_t: jax.Array
 
 
 def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_params, lpips_cfg: LPIPSConfig):
@@ -91,46 +127,45 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
     return lpips(lpips_params, lpips_cfg, pred_img, target_img), mse
 
 
-def rollout_loss(lora_params, base_params, model_cfg: cdit.CDiTConfig, cfg: ACCConfig, tok_cfg: TokenizerConfig,
-                 tok_params, lpips_params, lpips_cfg, ctx, targets, target_latents, actions, rel_t, k, start_noise,
-                 dropout_key,
+def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBatch, k, start_noise, dropout_key,
                  schedule: D.Schedule | None = None):
     """The ACC objective for one batch at truncation index k.
 
-    ctx: (B, ctx, h, w, c) · targets: (B, N, H, W, 3) · target_latents (B, N, h, w, c) · actions (B, N, 3) · rel_t (B, N) ·
-    start_noise: (N, B, h, w, c) · k: () int respaced index. Returns (mean loss, (loss (B,), latent
-    mse (B,), the states pushed into the context (B, N, h, w, c))).
+    start_noise: (N, B, h, w, c) · k: () int respaced index · dropout_key: None (no dropout) or a
+    key. Returns (mean loss, (loss (B,), latent mse (B,), the states pushed into the context
+    (B, N, h, w, c))).
     """
+    cfg, model_cfg = setup.acc, setup.model
     s = cfg.schedule() if schedule is None else schedule
     top = s.num_steps - 1
-    frozen = jax.tree_util.tree_map(jax.lax.stop_gradient, lora_params)
+    fixed_lora = jax.tree_util.tree_map(jax.lax.stop_gradient, lora_params)
 
     def step(context, inp):
         tau, noise, y, r, target, target_latent = inp
         dk = None if dropout_key is None else jax.random.fold_in(dropout_key, tau)
-        live = lora.inject(base_params, lora_params, cfg.lora, dk)
-        fixed = lora.inject(base_params, frozen, cfg.lora, dk)
+        live = lora.inject(frozen.params, lora_params, cfg.lora, dk)
+        fixed = lora.inject(frozen.params, fixed_lora, cfg.lora, dk)
         fn_live = lambda x, t: cdit.apply(live, model_cfg, x, t, y, context, r)  # noqa: E731
         fn_fixed = lambda x, t: cdit.apply(fixed, model_cfg, x, t, y, context, r)  # noqa: E731
-        x_k = jax.lax.stop_gradient(_ddim_range(fn_fixed, s, noise, top, k + 1))
+        x_k = jax.lax.stop_gradient(D.sample(fn_fixed, s, noise, start=top, stop=k + 1))
         t_k = jnp.full((x_k.shape[0],), s.timestep_map[k])
         eps, _ = D.split_output(fn_live(x_k, t_k), x_k.shape[-1])
         x0 = D.predict_xstart(s, x_k, k, eps)
         if cfg.context_state == "ic":
             x0_sg = jax.lax.stop_gradient(x0)
             x_prev = D.ddim_step_from_x0(s, x0_sg, x_k, k)
-            state = jax.lax.stop_gradient(_ddim_range(fn_fixed, s, x_prev, k - 1, 0))
+            state = jax.lax.stop_gradient(D.sample(fn_fixed, s, x_prev, start=k - 1, stop=0))
         else:
             state = jax.lax.stop_gradient(x0)
-        pred_img = tokenizer_decode(tok_params, tok_cfg, x0)
-        loss, mse = frame_loss(x0, target_latent, pred_img, target, cfg, lpips_params, lpips_cfg)
+        pred_img = tokenizer_decode(frozen.tok_params, setup.tokenizer, x0)
+        loss, mse = frame_loss(x0, target_latent, pred_img, target, cfg, frozen.lpips, setup.lpips)
         context = jnp.concatenate([context[:, 1:], state[:, None]], axis=1)
         return context, (loss, mse, state)
 
-    n = actions.shape[1]
-    xs = (jnp.arange(n), start_noise, jnp.swapaxes(actions, 0, 1), jnp.swapaxes(rel_t, 0, 1), jnp.swapaxes(targets, 0, 1),
-          jnp.swapaxes(target_latents, 0, 1))
-    _, (losses, mses, states) = jax.lax.scan(step, ctx, xs)
+    b = batch
+    xs = (jnp.arange(b.actions.shape[1]), start_noise, jnp.swapaxes(b.actions, 0, 1), jnp.swapaxes(b.rel_t, 0, 1),
+          jnp.swapaxes(b.targets, 0, 1), jnp.swapaxes(b.target_latents, 0, 1))
+    _, (losses, mses, states) = jax.lax.scan(step, b.ctx, xs)
     per_sample, mse = jnp.mean(losses, axis=0), jnp.mean(mses, axis=0)
     return jnp.mean(per_sample), (per_sample, mse, jnp.swapaxes(states, 0, 1))
 
@@ -155,23 +190,20 @@ def init_state(key, base_params: dict, cfg: ACCConfig) -> dict:
     return {"lora": adapters, "opt": optim.adamw_init(adapters)}
 
 
-def acc_step(state: dict, batch: dict, key: jax.Array, frozen: dict, *, model_cfg: cdit.CDiTConfig, cfg: ACCConfig,
-             tok_cfg: TokenizerConfig, lpips_cfg: LPIPSConfig) -> tuple[dict, dict]:
-    """One ACC + ICSD update of the LoRA adapters.
-
-    frozen: {"params": backbone, "tok_params": tokenizer, "lpips": LPIPS params} — never
-    differentiated or modified. The truncation index, start noises and dropout masks come from key.
-    """
+def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: ACCSetup) -> tuple[dict, dict]:
+    """One ACC + ICSD update of the LoRA adapters. The truncation index, start noises and
+    dropout masks come from key."""
+    cfg = setup.acc
     s = cfg.schedule()
     kk, kn, kd = jax.random.split(key, 3)
-    ctx, targets, target_latents = prepare_batch(batch, frozen["tok_params"], tok_cfg)
+    ctx, targets, target_latents = prepare_batch(batch, frozen.tok_params, setup.tokenizer)
     k = jax.random.randint(kk, (), 0, s.num_steps)
     n = batch["actions"].shape[1]
     noise = jax.random.normal(kn, (n,) + ctx.shape[:1] + ctx.shape[2:], jnp.float32)
     dropout_key = kd if cfg.lora.dropout > 0 else None
+    data = RolloutBatch(ctx, targets, target_latents, batch["actions"], batch["rel_t"])
     (loss, (per, mse, _)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(
-        state["lora"], frozen["params"], model_cfg, cfg, tok_cfg, frozen["tok_params"], frozen["lpips"], lpips_cfg,
-        ctx, targets, target_latents, batch["actions"], batch["rel_t"], k, noise, dropout_key, s,
+        state["lora"], frozen, setup, data, k, noise, dropout_key, s
     )
     lr = optim.constant(state["opt"].step, cfg.lr)
     new_lora, opt, stats = optim.adamw_update(grads, state["opt"], state["lora"], cfg.adamw, lr=lr)
@@ -179,12 +211,9 @@ def acc_step(state: dict, batch: dict, key: jax.Array, frozen: dict, *, model_cf
     return {"lora": new_lora, "opt": opt}, metrics
 
 
-def make_acc_step(model_cfg, cfg: ACCConfig, tok_cfg, lpips_cfg, donate: bool = True):
-    """jit(acc_step) with configs bound: f(state, batch, key, frozen) -> (state, metrics)."""
-    def step(state, batch, key, frozen):
-        return acc_step(state, batch, key, frozen, model_cfg=model_cfg, cfg=cfg, tok_cfg=tok_cfg, lpips_cfg=lpips_cfg)
-
-    return jax.jit(step, donate_argnums=(0,) if donate else ())
+def make_acc_step(setup: ACCSetup, donate: bool = True):
+    """jit(acc_step) with `setup` bound: f(state, batch, key, frozen) -> (state, metrics)."""
+    return jax.jit(functools.partial(acc_step, setup=setup), donate_argnums=(0,) if donate else ())
 
 
 def merged_params(base_params: dict, lora_params: dict, cfg: ACCConfig) -> dict:

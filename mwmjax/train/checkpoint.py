@@ -48,9 +48,10 @@ def save(run_dir, *, stage: str, step: int, state, key, iterator_state: dict, co
     return path
 
 
-def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "lora", "data")):
+def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "data")):
     """-> (state, key, step, iterator_state). Refuses a checkpoint of another stage or whose config
-    differs in the sections that define the computation (`check_keys`)."""
+    (`mwmjax.config.to_dict` of the run's RunConfig) differs in the sections that define the
+    computation (`check_keys`)."""
     path = Path(run_dir) / FILENAME
     if not path.exists():
         raise MWMError(f"no checkpoint to resume at {path}: run without --resume first")

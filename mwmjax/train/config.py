@@ -1,114 +1,173 @@
-"""Run configs (YAML) and the objects they describe: model, tokenizer, datasets, sample builders.
+"""The run config: one typed value for a training run, read from YAML, saved in its checkpoints.
 
-A run config is a plain dict with sections `model`, `init`, `tokenizer`, `data`, `train` (Stage I)
-or `acc` + `lora` (Stage II), `log`, `seed`. `experiments/configs/*.yaml` hold the paper's
-settings and small CPU variants; `load_config` fills defaults so that the saved config (part of
-every checkpoint) is complete.
+Sections (YAML key: dataclass):
+    stage      "stage1" | "acc": which `mwm train` command the file is for (optional)
+    seed       the run's seed: initialisation, data order and every per-step key
+    model      cdit.CDiTConfig (`preset: CDiT-XL/2` may stand for its size fields)
+    init       InitConfig: from scratch, NWM's checkpoint or a world model of an earlier run
+    tokenizer  tokenizer.TokenizerConfig (an SD-VAE by its folder: kind vae, vae_path)
+    data       DataConfig, with the built-in world's recordings in `data.sim` (SimDataConfig)
+    train      stage1.Stage1Config (Stage I)
+    acc        acc.ACCConfig (Stage II; its LoRA adapters in `acc.lora`)
+    lpips      lpips.LPIPSWeights (the ACC loss, and the planner's scorer in `mwm demo`)
+    log        LogConfig
+    cem        plan.CEMConfig (planning when the run is evaluated, e.g. by `mwm demo`)
+
+A setting is one field of one of these dataclasses, with its default written there only; YAML,
+`mwm train --set section.key=value` (`mwmjax.config.override`), the demo and the tests read it
+from there. experiments/configs holds the paper's and CPU-sized runs, mwmjax/configs the configs
+the package itself runs (`mwm demo`). `config.to_dict` writes the whole tree into every
+checkpoint; resuming compares the sections that define the computation.
 """
 
 from __future__ import annotations
 
-import copy
+import dataclasses
+from importlib import resources
 from pathlib import Path
 
-import yaml
-
-from mwmjax import cdit
+from mwmjax import config
+from mwmjax.cdit import CDiTConfig
+from mwmjax.data import ArrayDataset, NWMFolderDataset, load_dataset_spec
+from mwmjax.data.nwm_format import ON_BAD
 from mwmjax.errors import MWMError
+from mwmjax.lpips import LPIPSWeights
+from mwmjax.plan import CEMConfig
+from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer
+from mwmjax.train.acc import ACCConfig
+from mwmjax.train.stage1 import Stage1Config
 
-DEFAULTS = {
-    "seed": 0,
-    "model": {"preset": None, "context_size": 4, "dtype": "float32"},
-    "init": None,
-    "tokenizer": {"kind": "pixel", "space_to_depth": 1, "pool": 1, "scale": 1.0, "path": None},
-    "data": {"source": "nwm", "root": None, "split": "train", "dataset": "scand", "image_size": 224, "goals_per_obs": 4,
-             "num_workers": 2, "on_bad": "skip", "num_future": 8, "window": 16,
-             "min_goal_offset": -64, "max_goal_offset": 64, "len_traj_pred": 64,
-             "sim": {"seed": 0, "world_seed": None, "num_traj": 32, "traj_len": 96}},
-    "train": {"batch_size": 12, "steps": 1000, "lr": 6e-5, "weight_decay": 0.0, "clip_norm": 10.0, "warmup": 0,
-              "lr_schedule": "constant", "ema_decay": 0.9999, "devices": 1, "fsdp": False},
-    "acc": {"batch_size": 2, "steps": 1500, "lr": 2e-4, "weight_decay": 0.0, "clip_norm": 10.0, "train_steps": 5,
-            "context_state": "ic", "loss": "lpips", "devices": 1},
-    "lora": {"r": 64, "alpha": 16.0, "dropout": 0.1, "target_modules": ["adaLN_modulation.1"]},
-    "lpips": {"net": "alex", "path": None, "lin_path": None},
-    "log": {"every": 10, "sample_every": 0, "ckpt_every": 100, "eval_every": 0, "sample_steps": 5},
-}
+STAGES = ("stage1", "acc")
+SOURCES = ("nwm", "sim")
 
 
-def _merge(base: dict, over: dict, where: str = "") -> dict:
-    out = copy.deepcopy(base)
-    for k, v in (over or {}).items():
-        if k not in base and base:
-            raise MWMError(f"unknown config key {where}{k!r}; known: {sorted(base)}")
-        if isinstance(base.get(k), dict) and isinstance(v, dict) and base.get(k):
-            out[k] = _merge(base[k], v, f"{where}{k}.")
-        else:
-            out[k] = v
-    return out
+@dataclasses.dataclass(frozen=True)
+class InitConfig:
+    """Where the model starts: from scratch (nothing set), NWM's published checkpoint (`nwm`,
+    its `which` weights: "ema" or "model") or a world model saved by an earlier run."""
+
+    nwm: str | None = None
+    which: str = "ema"
+    world_model: str | None = None
+
+    def __post_init__(self):
+        if self.nwm and self.world_model:
+            raise ValueError("init takes nwm or world_model, not both")
+        if self.which not in ("ema", "model"):
+            raise ValueError(f"init.which must be 'ema' or 'model', got {self.which!r}")
 
 
-def load_config(path_or_dict) -> dict:
-    """Read a YAML run config (or take a dict) and fill every default."""
-    if isinstance(path_or_dict, dict):
-        raw = path_or_dict
-    else:
-        path = Path(path_or_dict)
-        if not path.exists():
-            raise MWMError(f"config {path} does not exist (see experiments/configs/)")
-        try:
-            raw = yaml.safe_load(path.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise MWMError(f"config {path} is not valid YAML: {e}") from None
-    raw = dict(raw)
-    raw.pop("stage", None)
-    model_over = raw.pop("model", {}) or {}
-    cfg = _merge({k: v for k, v in DEFAULTS.items() if k != "model"}, raw)
-    cfg["model"] = {**DEFAULTS["model"], **model_over}  # free-form CDiTConfig fields
-    return cfg
+@dataclasses.dataclass(frozen=True)
+class SimDataConfig:
+    """Training data recorded on the fly in the built-in world (`data.source: sim`)."""
+
+    seed: int = 0  # operator seed; the test split drives with seed + 10000 in the same world
+    world_seed: int | None = None  # the procedural world (default: seed)
+    num_traj: int = 32  # train trajectories (test: max(4, num_traj // 4))
+    traj_len: int = 96  # frames per trajectory (4 Hz)
+
+    @property
+    def world(self) -> int:
+        return self.seed if self.world_seed is None else self.world_seed
 
 
-def model_config(cfg: dict) -> cdit.CDiTConfig:
-    m = dict(cfg["model"])
-    preset = m.pop("preset", None)
-    try:
-        return cdit.CDiTConfig.preset(preset, **m) if preset else cdit.CDiTConfig(**m)
-    except (TypeError, ValueError) as e:
-        raise MWMError(f"model config {cfg['model']} is invalid: {e}") from None
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where training samples come from and how they are cut (NWM's sample builders)."""
+
+    source: str = "nwm"  # "nwm": an NWM-format folder at `root`; "sim": the built-in world (`sim`)
+    root: str | None = None
+    split: str = "train"
+    dataset: str = "scand"  # dataset spec (name or YAML): action bounds, frame rate, CEM defaults
+    image_size: int = 224
+    on_bad: str = "skip"  # a bad trajectory or frame is skipped (and logged) or an error
+    num_workers: int = 2  # prefetching threads
+    goals_per_obs: int = 4  # Stage I: goals per observation ...
+    min_goal_offset: int = -64  # ... at frame offsets drawn from [min, max]
+    max_goal_offset: int = 64
+    len_traj_pred: int = 64  # Stage I's index stops this many frames before a trajectory's end
+    num_future: int = 8  # ACC: future targets per sample ...
+    window: int = 16  # ... chosen within this many frames
+    sim: SimDataConfig = SimDataConfig()
+
+    def __post_init__(self):
+        if self.source not in SOURCES:
+            raise ValueError(f"data.source must be one of {SOURCES}, got {self.source!r}")
+        if self.on_bad not in ON_BAD:
+            raise ValueError(f"data.on_bad must be one of {ON_BAD}, got {self.on_bad!r}")
 
 
-def tokenizer(cfg: dict):
-    """-> (tok_params, TokenizerConfig)."""
-    from mwmjax import tokenizer as T
-
-    t = cfg["tokenizer"]
-    if t["kind"] == "vae":
-        if not t.get("path"):
-            raise MWMError("tokenizer.kind 'vae' needs tokenizer.path: a diffusers AutoencoderKL folder (e.g. sd-vae-ft-ema)")
-        return T.vae_tokenizer(t["path"])
-    if t["kind"] == "pixel":
-        return None, T.pixel_tokenizer(space_to_depth=t["space_to_depth"], pool=t["pool"], scale=t["scale"])
-    raise MWMError(f"tokenizer.kind must be 'vae' or 'pixel', got {t['kind']!r}")
+@dataclasses.dataclass(frozen=True)
+class LogConfig:
+    every: int = 10  # a metrics.jsonl row every N steps (and at the last)
+    sample_every: int = 0  # a context | prediction | truth PNG every N steps (0: never)
+    ckpt_every: int = 100  # a resumable checkpoint every N steps (and at the last)
+    eval_every: int = 0  # call the runner's eval_fn every N steps (0: never)
+    sample_steps: int = 5  # DDIM steps of Stage I's sample grids (ACC uses acc.train_steps)
 
 
-def dataset(cfg: dict, split: str | None = None):
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    stage: str | None = None
+    seed: int = 0
+    model: CDiTConfig = CDiTConfig()
+    init: InitConfig = InitConfig()
+    tokenizer: TokenizerConfig = TokenizerConfig()
+    data: DataConfig = DataConfig()
+    train: Stage1Config = Stage1Config()
+    acc: ACCConfig = ACCConfig()
+    lpips: LPIPSWeights = LPIPSWeights()
+    log: LogConfig = LogConfig()
+    cem: CEMConfig = CEMConfig()
+
+    def __post_init__(self):
+        if self.stage is not None and self.stage not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {self.stage!r}")
+
+
+def shipped_config(name: str) -> Path:
+    """The path of a config that ships inside the package (mwmjax/configs/<name>.yaml)."""
+    stem = name[:-5] if name.endswith(".yaml") else name
+    path = Path(str(resources.files("mwmjax") / "configs" / f"{stem}.yaml"))
+    if not path.is_file():
+        names = sorted(p.stem for p in path.parent.glob("*.yaml"))
+        raise MWMError(f"config {name!r} is neither a file nor a shipped config ({', '.join(names)})")
+    return path
+
+
+def load_config(source) -> RunConfig:
+    """A RunConfig from a RunConfig, a mapping, a YAML path or the name of a shipped config."""
+    if isinstance(source, RunConfig):
+        return source
+    if isinstance(source, dict):
+        return config.from_dict(RunConfig, source)
+    path = Path(source)
+    if not path.exists() and path.parent == Path("."):
+        path = shipped_config(str(source))
+    if not path.exists():
+        raise MWMError(f"config {path} does not exist (see experiments/configs/ and mwmjax/configs/)")
+    return config.from_dict(RunConfig, config.read_yaml(path))
+
+
+def tokenizer(cfg: RunConfig):
+    """-> (tok_params, TokenizerConfig), the VAE read from its folder if the config names one."""
+    return resolve_tokenizer(cfg.tokenizer)
+
+
+def dataset(cfg: RunConfig, split: str | None = None):
     """-> (TrajectoryDataset, DatasetSpec) for data.source "nwm" (a folder) or "sim" (built-in world)."""
-    from mwmjax.data import ArrayDataset, NWMFolderDataset, load_dataset_spec
-
-    d = cfg["data"]
-    split = split or d["split"]
-    if d["source"] == "nwm":
-        if not d.get("root"):
+    d = cfg.data
+    split = split or d.split
+    if d.source == "nwm":
+        if not d.root:
             raise MWMError("data.source 'nwm' needs data.root: an NWM-format dataset folder (see `mwm data ingest`)")
-        spec = load_dataset_spec(d["dataset"])
-        return NWMFolderDataset(d["root"], split, spec, image_size=d["image_size"], on_bad=d["on_bad"]), spec
-    if d["source"] == "sim":
-        from mwmjax.sim.synth import synth_arrays
+        spec = load_dataset_spec(d.dataset)
+        return NWMFolderDataset(d.root, split, spec, image_size=d.image_size, on_bad=d.on_bad), spec
+    from mwmjax.sim.synth import synth_arrays
 
-        s = d["sim"]
-        # test trajectories come from a different operator seed in the same world
-        seed = s["seed"] + (0 if split == "train" else 10_000)
-        world_seed = s["world_seed"] if s["world_seed"] is not None else s["seed"]
-        n = s["num_traj"] if split == "train" else max(4, s["num_traj"] // 4)
-        frames, poses = synth_arrays(seed, n, s["traj_len"], d["image_size"], world_seed=world_seed)
-        return ArrayDataset(frames, poses, on_bad=d["on_bad"]), load_dataset_spec("sim")
-    raise MWMError(f"data.source must be 'nwm' or 'sim', got {d['source']!r}")
+    s = d.sim
+    # test trajectories come from a different operator seed in the same world
+    seed = s.seed + (0 if split == "train" else 10_000)
+    n = s.num_traj if split == "train" else max(4, s.num_traj // 4)
+    frames, poses = synth_arrays(seed, n, s.traj_len, d.image_size, world_seed=s.world)
+    return ArrayDataset(frames, poses, on_bad=d.on_bad), load_dataset_spec("sim")

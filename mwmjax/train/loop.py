@@ -12,23 +12,24 @@ plan with: Stage I's EMA weights; Stage II's backbone with the adapters merged) 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import cdit, lora
+from mwmjax import cdit, config, lora
 from mwmjax.data import AccSamples, BatchIterator, Stage1Samples
 from mwmjax.data.transforms import encode_image, to_uint8
 from mwmjax.errors import MWMError
 from mwmjax.files import write_bytes
 from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
 from mwmjax.train import acc, checkpoint, parallel, stage1
-from mwmjax.train import config as C
+from mwmjax.train.config import RunConfig, dataset, load_config, tokenizer
 
 
 def _progress(total: int, initial: int, desc: str, enabled: bool):
@@ -64,7 +65,7 @@ def write_grid(path: Path, rows: list[list[np.ndarray]]) -> None:
     write_bytes(path, encode_image(canvas, ".png"))
 
 
-def sample_rows(wm: WorldModel, obs, actions, rel_t, truth, key, steps: int, n: int = 4):
+def grid_rows(wm: WorldModel, obs, actions, rel_t, truth, key, steps: int, n: int = 4):
     """Rows of context | DDIM-`steps` prediction | truth for the first n samples of a batch."""
     n = min(n, obs.shape[0])
     ctx = wm.encode(jnp.asarray(obs[:n]))
@@ -72,163 +73,177 @@ def sample_rows(wm: WorldModel, obs, actions, rel_t, truth, key, steps: int, n: 
     return [[*np.asarray(obs[i]), np.asarray(pred[i]), np.asarray(truth[i])] for i in range(n)]
 
 
-def _initial_params(cfg: dict, model_cfg: cdit.CDiTConfig, key):
-    init = cfg.get("init") or {}
-    if not init:
-        return cdit.init(key, model_cfg)
-    if "nwm" in init:
+def _initial_params(cfg: RunConfig, model_cfg: cdit.CDiTConfig, key):
+    init = cfg.init
+    if init.nwm:
         from mwmjax.checkpoints.nwm import load_nwm
 
-        params, loaded = load_nwm(init["nwm"], which=init.get("which", "ema"), num_heads=model_cfg.num_heads)
+        params, loaded = load_nwm(init.nwm, which=init.which, num_heads=model_cfg.num_heads)
         if loaded.to_dict() | {"dtype": model_cfg.dtype} != model_cfg.to_dict():
-            raise MWMError(f"NWM checkpoint {init['nwm']} is a {loaded} but the config asks for {model_cfg}")
+            raise MWMError(f"NWM checkpoint {init.nwm} is a {loaded} but the config asks for {model_cfg}")
         return params
-    if "world_model" in init:
-        wm, _ = load_model(init["world_model"])
+    if init.world_model:
+        wm, _ = load_model(init.world_model)
         return wm.params
-    raise MWMError(f"init must be empty, {{nwm: PATH}} or {{world_model: PATH}}, got {init}")
+    return cdit.init(key, model_cfg)
 
 
-def _drive(stage: str, run_dir: Path, cfg: dict, ds, builder, batch_size: int, num_workers: int, *, state, base_key,
-           step: int, it_state, total: int, mesh, step_call, world_model, truth_key: str, sample_steps: int,
-           prepare=lambda hb: hb, progress: bool, eval_fn):
+def _identity(batch: dict) -> dict:
+    return batch
+
+
+@dataclasses.dataclass(frozen=True)
+class StageRun:
+    """What the loop needs from a stage: its data, its compiled step and its world model."""
+
+    stage: str  # "stage1" | "acc": the checkpoint's tag and the progress bar's label
+    dataset: Any
+    builder: Any  # a sample builder (mwmjax.data.samples)
+    batch_size: int
+    total: int  # run until this many steps in all
+    step: Callable  # (state, device batch, key) -> (state, metrics)
+    world_model: Callable  # state -> WorldModel, for sample grids and evaluation
+    truth_key: str  # the batch field sample grids show as the truth
+    sample_steps: int  # DDIM steps of the sample grids
+    prepare: Callable = _identity  # host batch -> the batch `step` takes
+
+
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """Where a run starts: a fresh state at step 0, or a checkpoint's state and iterator."""
+
+    state: Any
+    key: jax.Array  # the run's base key; step i uses fold_in(key, i)
+    step: int = 0
+    iterator: dict | None = None
+
+
+def _start(cfg: RunConfig, run_dir: Path, stage: str, resume: bool, fresh: Callable) -> Start:
+    key = jax.random.PRNGKey(cfg.seed)
+    if resume:
+        state, key, step, it_state = checkpoint.load(run_dir, stage=stage, config=config.to_dict(cfg))
+        return Start(state, key, step, it_state)
+    return Start(fresh(key), key)
+
+
+def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, progress: bool, eval_fn):
     """The loop both stages share: batches -> compiled step -> metrics, sample grids, evaluation
-    hook and checkpoints. step_call(state, device_batch, key) -> (state, metrics);
-    world_model(state) -> WorldModel for samples / evaluation. Returns (state, step, last metrics)."""
-    lg, last = cfg["log"], {}
-    with BatchIterator(ds, builder, batch_size, seed=cfg["seed"], num_workers=num_workers) as it:
-        if it_state is not None:
-            it.load_state_dict(it_state)
-        bar = _progress(total, step, stage, progress)
+    hook and checkpoints. Returns (state, step, last metrics)."""
+    lg, last, state, step = cfg.log, {}, start.state, start.step
+    saved = config.to_dict(cfg)
+    with BatchIterator(run.dataset, run.builder, run.batch_size, seed=cfg.seed, num_workers=cfg.data.num_workers) as it:
+        if start.iterator is not None:
+            it.load_state_dict(start.iterator)
+        bar = _progress(run.total, step, run.stage, progress)
         t0, n0 = time.perf_counter(), step
-        while step < total:
-            hb = prepare(next(it))
-            state, m = step_call(state, _to_device(hb, mesh), jax.random.fold_in(base_key, step))
+        while step < run.total:
+            hb = run.prepare(next(it))
+            state, m = run.step(state, _to_device(hb, mesh), jax.random.fold_in(start.key, step))
             step += 1
-            if step % lg["every"] == 0 or step == total:
+            if step % lg.every == 0 or step == run.total:
                 last = {k: float(v) for k, v in m.items()}
                 rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
                 _append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
                 bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
             bar.update(1)
             wm = None
-            if lg["sample_every"] and (step % lg["sample_every"] == 0 or step == total):
-                wm = world_model(state)
-                rows = sample_rows(wm, np.asarray(hb["obs"]), np.asarray(hb["actions"][:, 0]), np.asarray(hb["rel_t"][:, 0]),
-                                   np.asarray(hb[truth_key][:, 0]), jax.random.PRNGKey(step), sample_steps)
+            if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
+                wm = run.world_model(state)
+                rows = grid_rows(wm, np.asarray(hb["obs"]), np.asarray(hb["actions"][:, 0]), np.asarray(hb["rel_t"][:, 0]),
+                                 np.asarray(hb[run.truth_key][:, 0]), jax.random.PRNGKey(step), run.sample_steps)
                 write_grid(run_dir / "samples" / f"step_{step:06d}.png", rows)
-            if eval_fn is not None and lg["eval_every"] and step % lg["eval_every"] == 0:
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(wm or world_model(state), step)})
-            if step % lg["ckpt_every"] == 0 or step == total:
-                checkpoint.save(run_dir, stage=stage, step=step, state=state, key=base_key,
-                                iterator_state=it.state_dict(), config=cfg)
+            if eval_fn is not None and lg.eval_every and step % lg.eval_every == 0:
+                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(wm or run.world_model(state), step)})
+            if step % lg.ckpt_every == 0 or step == run.total:
+                checkpoint.save(run_dir, stage=run.stage, step=step, state=state, key=start.key,
+                                iterator_state=it.state_dict(), config=saved)
         bar.close()
     return state, step, last
 
 
-def run_stage1(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
+def _mesh(devices: int):
+    return parallel.make_mesh(devices) if devices != 1 else None
+
+
+def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
                eval_fn: Callable | None = None) -> dict:
-    """Stage I pretraining. Returns {"step", "last": last metrics, "model": path}."""
-    cfg = C.load_config(cfg)
+    """Stage I pretraining (cfg: a RunConfig, a YAML path or a mapping).
+    Returns {"step", "last": last metrics, "model": path, "state"}."""
+    cfg = load_config(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    model_cfg = C.model_config(cfg)
-    tok_params, tok_cfg = C.tokenizer(cfg)
-    ds, spec = C.dataset(cfg, "train")
-    d, t = cfg["data"], cfg["train"]
-    builder = Stage1Samples(spec, context_size=model_cfg.context_size, goals_per_obs=d["goals_per_obs"],
-                            min_goal_offset=d["min_goal_offset"], max_goal_offset=d["max_goal_offset"],
-                            len_traj_pred=d["len_traj_pred"])
-    train_cfg = stage1.Stage1Config(lr=t["lr"], weight_decay=t["weight_decay"], clip_norm=t["clip_norm"],
-                                    warmup=t["warmup"], total_steps=t["steps"], lr_schedule=t["lr_schedule"],
-                                    ema_decay=t["ema_decay"])
-    base_key = jax.random.PRNGKey(cfg["seed"])
-    if resume:
-        state, base_key, step, it_state = checkpoint.load(run_dir, stage="stage1", config=cfg)
-    else:
-        state, step, it_state = stage1.init_state(_initial_params(cfg, model_cfg, jax.random.fold_in(base_key, 1_000_003))), 0, None
-    mesh = parallel.make_mesh(t["devices"]) if t["devices"] != 1 else None
+    model_cfg, t, d = cfg.model, cfg.train, cfg.data
+    tok_params, tok_cfg = tokenizer(cfg)
+    ds, spec = dataset(cfg, "train")
+    builder = Stage1Samples(spec, context_size=model_cfg.context_size, goals_per_obs=d.goals_per_obs,
+                            min_goal_offset=d.min_goal_offset, max_goal_offset=d.max_goal_offset,
+                            len_traj_pred=d.len_traj_pred)
+    start = _start(cfg, run_dir, "stage1", resume,
+                   lambda key: stage1.init_state(_initial_params(cfg, model_cfg, jax.random.fold_in(key, 1_000_003))))
+    mesh = _mesh(t.devices)
     if mesh is not None:
-        state = parallel.put_tree(state, parallel.param_shardings(state, mesh, fsdp=t["fsdp"]))
-    step_fn = stage1.make_train_step(model_cfg, train_cfg, tok_cfg)
-    total = t["steps"] if max_steps is None else min(t["steps"], max_steps)
-    state, step, last = _drive(
-        "stage1", run_dir, cfg, ds, builder, t["batch_size"], d["num_workers"], state=state, base_key=base_key,
-        step=step, it_state=it_state, total=total, mesh=mesh,
-        step_call=lambda st, batch, key: step_fn(st, batch, key, tok_params),
-        world_model=lambda st: WorldModel(st["ema"], model_cfg, tok_params, tok_cfg, spec.name),
-        truth_key="goals", sample_steps=cfg["log"]["sample_steps"], progress=progress, eval_fn=eval_fn)
-    wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec.name)
-    save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": cfg})
+        start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(
+            start.state, mesh, fsdp=t.fsdp)))
+    step_fn = stage1.make_train_step(stage1.Stage1Setup(model_cfg, tok_cfg, t))
+    run = StageRun("stage1", ds, builder, t.batch_size, t.steps if max_steps is None else min(t.steps, max_steps),
+                   step=lambda st, batch, key: step_fn(st, batch, key, tok_params),
+                   world_model=lambda st: WorldModel(st["ema"], model_cfg, tok_params, tok_cfg, spec),
+                   truth_key="goals", sample_steps=cfg.log.sample_steps)
+    state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
+    wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec)
+    save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": config.to_dict(cfg)})
     return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
 
 
-def _lpips_for(cfg: dict):
-    from mwmjax.lpips import LPIPSConfig, load_lpips
+def _lpips_for(cfg: RunConfig):
+    from mwmjax.lpips import LPIPSConfig, canonical_net
 
-    if cfg["acc"]["loss"] != "lpips":
-        return None, LPIPSConfig(cfg["lpips"]["net"])
-    lp = cfg["lpips"]
-    return load_lpips(lp["net"], lp.get("path"), lp.get("lin_path"))
-
-
-def acc_config(cfg: dict) -> acc.ACCConfig:
-    a, lc = cfg["acc"], cfg["lora"]
-    return acc.ACCConfig(lr=a["lr"], weight_decay=a["weight_decay"], clip_norm=a["clip_norm"], total_steps=a["steps"],
-                         train_steps=a["train_steps"], context_state=a["context_state"], loss=a["loss"],
-                         lora=lora.LoRAConfig(r=lc["r"], alpha=float(lc["alpha"]), dropout=lc["dropout"],
-                                              target_modules=tuple(lc["target_modules"])))
+    if cfg.acc.loss != "lpips":
+        return None, LPIPSConfig(canonical_net(cfg.lpips.net))
+    return cfg.lpips.load()
 
 
-def _base_model(cfg: dict) -> WorldModel:
-    init = cfg.get("init") or {}
-    if "world_model" in init:
-        return load_model(init["world_model"])[0]
-    if "nwm" in init:
-        model_cfg = C.model_config(cfg)
-        tok_params, tok_cfg = C.tokenizer(cfg)
-        return WorldModel(_initial_params(cfg, model_cfg, None), model_cfg, tok_params, tok_cfg, cfg["data"]["dataset"])
+def _base_model(cfg: RunConfig) -> WorldModel:
+    if cfg.init.world_model:
+        return load_model(cfg.init.world_model)[0]
+    if cfg.init.nwm:
+        tok_params, tok_cfg = tokenizer(cfg)
+        return WorldModel(_initial_params(cfg, cfg.model, None), cfg.model, tok_params, tok_cfg, cfg.data.dataset)
     raise MWMError("ACC post-training needs a base model: init: {world_model: runs/stage1/model.safetensors} "
                    "or init: {nwm: PATH_TO_NWM_CHECKPOINT} (+ tokenizer)")
 
 
-def run_acc(cfg: dict, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
+def _rename_deltas(hb: dict) -> dict:
+    hb["actions"] = hb.pop("deltas")
+    return hb
+
+
+def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
             eval_fn: Callable | None = None) -> dict:
     """Stage II ACC + ICSD post-training of LoRA adapters on a frozen base model."""
-    cfg = C.load_config(cfg)
+    cfg = load_config(cfg)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     base = _base_model(cfg)
-    ds, spec = C.dataset(cfg, "train")
-    d, a = cfg["data"], cfg["acc"]
-    acfg = acc_config(cfg)
+    ds, spec = dataset(cfg, "train")
+    a, d = cfg.acc, cfg.data
     lpips_params, lpips_cfg = _lpips_for(cfg)
-    builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d["num_future"], window=d["window"])
-    base_key = jax.random.PRNGKey(cfg["seed"])
-    if resume:
-        state, base_key, step, it_state = checkpoint.load(run_dir, stage="acc", config=cfg)
-    else:
-        state, step, it_state = acc.init_state(jax.random.fold_in(base_key, 7), base.params, acfg), 0, None
-    frozen = {"params": base.params, "tok_params": base.tok_params, "lpips": lpips_params}
-    mesh = parallel.make_mesh(a["devices"]) if a["devices"] != 1 else None
+    builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d.num_future, window=d.window)
+    start = _start(cfg, run_dir, "acc", resume,
+                   lambda key: acc.init_state(jax.random.fold_in(key, 7), base.params, a))
+    frozen = acc.Frozen(base.params, base.tok_params, lpips_params)
+    mesh = _mesh(a.devices)
     if mesh is not None:
-        state = parallel.put_tree(state, parallel.param_shardings(state, mesh))
+        start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(start.state, mesh)))
         frozen = parallel.put_tree(frozen, parallel.param_shardings(frozen, mesh))
-    step_fn = acc.make_acc_step(base.cfg, acfg, base.tok_cfg, lpips_cfg)
-    total = a["steps"] if max_steps is None else min(a["steps"], max_steps)
-
-    def rename(hb):
-        hb["actions"] = hb.pop("deltas")
-        return hb
-
-    state, step, last = _drive(
-        "acc", run_dir, cfg, ds, builder, a["batch_size"], d["num_workers"], state=state, base_key=base_key,
-        step=step, it_state=it_state, total=total, mesh=mesh,
-        step_call=lambda st, batch, key: step_fn(st, batch, key, frozen),
-        world_model=lambda st: base.replace(params=acc.merged_params(base.params, st["lora"], acfg)),
-        truth_key="targets", sample_steps=acfg.train_steps, prepare=rename, progress=progress, eval_fn=eval_fn)
+    step_fn = acc.make_acc_step(acc.ACCSetup(base.cfg, base.tok_cfg, a, lpips_cfg))
+    run = StageRun("acc", ds, builder, a.batch_size, a.steps if max_steps is None else min(a.steps, max_steps),
+                   step=lambda st, batch, key: step_fn(st, batch, key, frozen),
+                   world_model=lambda st: base.replace(params=acc.merged_params(base.params, st["lora"], a)),
+                   truth_key="targets", sample_steps=a.train_steps, prepare=_rename_deltas)
+    state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     adapters = jax.device_get(state["lora"])
-    lora.save_peft(run_dir / "adapter", adapters, acfg.lora, base.params)
-    merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, acfg)))
-    save_model(run_dir / "model.safetensors", merged, extra={"stage": "acc", "step": step, "config": cfg})
+    lora.save_peft(run_dir / "adapter", adapters, a.lora, base.params)
+    merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, a)))
+    save_model(run_dir / "model.safetensors", merged, extra={"stage": "acc", "step": step, "config": config.to_dict(cfg)})
     return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}

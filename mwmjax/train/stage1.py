@@ -9,6 +9,7 @@ flattened into the batch, each paired with its observation's context.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -19,16 +20,29 @@ from mwmjax import diffusion as D
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_encode
 
 
+LR_SCHEDULES = ("constant", "warmup_constant", "warmup_cosine")
+
+
 @dataclasses.dataclass(frozen=True)
 class Stage1Config:
+    """Stage I (the `train:` section of a run config). NWM: lr 6e-5, batch 12 observations with
+    4 goals each, AdamW without weight decay, EMA 0.9999."""
+
+    batch_size: int = 12  # observations per step (each with data.goals_per_obs goals)
+    steps: int = 100_000  # optimiser steps (also the horizon of warmup_cosine)
     lr: float = 6e-5
     weight_decay: float = 0.0
     clip_norm: float | None = 10.0
     warmup: int = 0
-    total_steps: int = 100_000
-    lr_schedule: str = "constant"  # "constant" | "warmup_constant" | "warmup_cosine"
+    lr_schedule: str = "constant"  # one of LR_SCHEDULES
     ema_decay: float = 0.9999
     num_diffusion_steps: int = 1000
+    devices: int = 1  # data-parallel devices (0: all)
+    fsdp: bool = False  # also shard parameters and optimiser moments over the devices
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
 
     @property
     def adamw(self) -> optim.AdamWConfig:
@@ -42,7 +56,7 @@ def learning_rate(cfg, step):
     if cfg.lr_schedule == "warmup_constant":
         return optim.warmup_constant(step, cfg.lr, cfg.warmup)
     if cfg.lr_schedule == "warmup_cosine":
-        return optim.warmup_cosine(step, cfg.lr, cfg.warmup, cfg.total_steps)
+        return optim.warmup_cosine(step, cfg.lr, cfg.warmup, cfg.steps)
     raise ValueError(f"unknown lr_schedule {cfg.lr_schedule!r}")
 
 
@@ -81,15 +95,24 @@ def loss_fn(params, model_cfg: cdit.CDiTConfig, schedule: D.Schedule, x_cond, x_
     return jnp.mean(terms["loss"]), {"mse": jnp.mean(terms["mse"]), "vb": jnp.mean(terms["vb"])}
 
 
-def train_step(state: dict, batch: dict, key: jax.Array, *, model_cfg: cdit.CDiTConfig, train_cfg: Stage1Config,
-               tok_cfg: TokenizerConfig, tok_params: Any = None) -> tuple[dict, dict]:
-    """One Stage I update (jit with the keyword configs static via `make_train_step`)."""
+@dataclasses.dataclass(frozen=True)
+class Stage1Setup:
+    """The static configs a compiled Stage I step is specialised on."""
+
+    model: cdit.CDiTConfig
+    tokenizer: TokenizerConfig
+    train: Stage1Config
+
+
+def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup: Stage1Setup) -> tuple[dict, dict]:
+    """One Stage I update (jit it with `setup` static: `make_train_step`)."""
+    train_cfg = setup.train
     schedule = D.make_schedule(None, train_cfg.num_diffusion_steps)
     kenc, kloss = jax.random.split(key)
-    ctx, goals = encode_batch(batch, tok_params, tok_cfg)
+    ctx, goals = encode_batch(batch, tok_params, setup.tokenizer)
     x_cond, x_start, y, rel_t = flatten_goals(ctx, goals, batch["actions"], batch["rel_t"])
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state["params"], model_cfg, schedule, x_cond, x_start, y, rel_t, kloss
+        state["params"], setup.model, schedule, x_cond, x_start, y, rel_t, kloss
     )
     lr = learning_rate(train_cfg, state["opt"].step)
     params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], train_cfg.adamw, lr=lr)
@@ -98,10 +121,6 @@ def train_step(state: dict, batch: dict, key: jax.Array, *, model_cfg: cdit.CDiT
     return {"params": params, "ema": ema, "opt": opt}, metrics
 
 
-def make_train_step(model_cfg, train_cfg, tok_cfg, donate: bool = True):
-    """jit(train_step) with the configs bound: f(state, batch, key, tok_params) -> (state, metrics)."""
-    def step(state, batch, key, tok_params):
-        return train_step(state, batch, key, model_cfg=model_cfg, train_cfg=train_cfg, tok_cfg=tok_cfg,
-                          tok_params=tok_params)
-
-    return jax.jit(step, donate_argnums=(0,) if donate else ())
+def make_train_step(setup: Stage1Setup, donate: bool = True):
+    """jit(train_step) with `setup` bound: f(state, batch, key, tok_params) -> (state, metrics)."""
+    return jax.jit(functools.partial(train_step, setup=setup), donate_argnums=(0,) if donate else ())

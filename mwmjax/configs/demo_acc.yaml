@@ -11,7 +11,16 @@ data:
   window: 16
   num_workers: 2
   sim: {seed: 0, num_traj: 64, traj_len: 128}
-acc: {batch_size: 4, steps: 400, lr: 1.0e-4, clip_norm: 10.0, train_steps: 5, context_state: ic, loss: lpips}
-lora: {r: 16, alpha: 4, dropout: 0.1}   # α/r = 0.25 as the paper's r 64 α 16
+acc:
+  batch_size: 4
+  steps: 400
+  lr: 1.0e-4
+  clip_norm: 10.0
+  train_steps: 5
+  context_state: ic
+  loss: lpips
+  lora: {r: 16, alpha: 4, dropout: 0.1}   # α/r = 0.25 as the paper's r 64 α 16
 lpips: {net: alex}
 log: {every: 5, sample_every: 100, ckpt_every: 50}
+# The demo's planner (every row): CEM sized for a CPU, scored by −LPIPS to the goal image.
+cem: {num_samples: 16, topk: 4, iterations: 1, repeats: 1, aggregate: best, len_traj: 8}
