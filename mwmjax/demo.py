@@ -236,9 +236,9 @@ def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettin
             save_model(path, init)
         cfg = with_value(cfg, "init.world_model", str(path))
         log(f"demo ablation: {name}")
-        r = loop.run_acc(cfg, out / E._slug(name), progress=progress)
+        r = loop.run_acc(cfg, out / E.slug(name), progress=progress)
         wm = load_model(r["model"])[0]
-        res[name] = evaluate_row(wm, "ddim5", test_ds, None, lp, st, cfg.cem, out / E._slug(name), log=log, nav=False)["lpips"]
+        res[name] = evaluate_row(wm, "ddim5", test_ds, None, lp, st, cfg.cem, out / E.slug(name), log=log, nav=False)["lpips"]
     res["Stage I only"] = evaluate_row(base, "ddim5", test_ds, None, lp, st, acc_cfg.cem, out / "stage1_only", log=log,
                                        nav=False)["lpips"]
     return res
@@ -274,7 +274,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     for model_name, sampler in ROWS:
         name = f"{model_name} · {'DDIM ' + sampler[4:] if sampler.startswith('ddim') else sampler.upper()}"
         log(f"demo: evaluating {name}")
-        sub = out / E._slug(name)
+        sub = out / E.slug(name)
         rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log)
         for pattern in ("rollout_*.png", "nav_map_0.png", "nav_candidates_0.png", "plan_candidates_0.png"):
             figures += [str(p.relative_to(out)) for p in sorted(sub.glob(pattern))[:1]]

@@ -84,6 +84,9 @@ class WorldModel:
         return self.spec.name
 
     def replace(self, **kw) -> "WorldModel":
+        """A copy with fields changed; `dataset=` (a spec name or YAML) sets `spec`."""
+        if "dataset" in kw:
+            kw["spec"] = kw.pop("dataset")
         return dataclasses.replace(self, **kw)
 
     # ------------------------------------------------------------------ maths

@@ -122,7 +122,7 @@ def test_eval_plan(wm, ds, tmp_path):
     assert r["num_episodes"] == 3 and r["cem"]["num_samples"] == 8
     # The reported numbers are the metrics of the reported plans against the true paths.
     b = PlanningSamples(SIM, context_size=4, goal_offset=4, len_traj_pred=4)
-    rows = E._select_rows(b.index(ds), 3)
+    rows = E.select_rows(b.index(ds), 3)
     gt = np.stack([b.sample(ds, row)["actions"] for row in rows])
     goal = np.stack([b.sample(ds, row)["goal_pose"] for row in rows])
     pos = np.asarray(r["per_episode"]["positions"])

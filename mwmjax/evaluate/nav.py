@@ -1,0 +1,206 @@
+"""Image-goal navigation in the built-in world with the chosen actions executed by the simulated
+robot: open loop (plan once, execute all L steps) and closed loop (MPC with a shrinking horizon:
+execute `replan_every` steps, render what the robot sees, replan for the rest); SR with a Wilson
+95 % interval, NE, collisions, time per plan. Writes nav.json, nav.md and top-down maps."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mwmjax import metrics as M
+from mwmjax import plan as P
+from mwmjax.data.transforms import from_uint8, to_uint8
+from mwmjax.errors import MWMError
+from mwmjax.evaluate.common import encode_jit, markdown_table, summary, timed
+from mwmjax.evaluate.figures import BLUE, GREEN, RED, candidates_figure, topdown_map, write_png
+from mwmjax.evaluate.planning import cem_dict
+from mwmjax.files import write_json, write_text
+from mwmjax.model import WorldModel
+from mwmjax.sim.render import render_poses
+from mwmjax.sim.robot import step_batch
+from mwmjax.sim.synth import simulate_poses
+
+
+@dataclasses.dataclass(frozen=True)
+class NavConfig:
+    """Image-goal navigation episodes in the built-in world.
+
+    Episodes are cut from the scripted operator's drives (mwmjax.sim.synth): the context is the
+    true frames at the last `context` poses, the goal is the frame `goal_offset` steps ahead
+    (at least `min_goal_distance` m away, no collision on the way). success_radius: metres.
+    closed loop replans every `replan_every` executed steps for the remaining steps."""
+
+    episodes: int = 16
+    modes: tuple[str, ...] = ("open", "closed")
+    replan_every: int = 2
+    success_radius: float = 0.5
+    min_goal_distance: float = 1.0
+    seed: int = 0
+    fov_deg: float = 90.0
+    figures: int = 3
+    traj_len: int = 48
+
+    def __post_init__(self):
+        for m in self.modes:
+            if m not in ("open", "closed"):
+                raise MWMError(f"nav mode must be 'open' or 'closed', got {m!r}")
+        if self.episodes < 1 or self.replan_every < 1:
+            raise MWMError("nav needs episodes >= 1 and replan_every >= 1")
+
+
+def nav_episodes(world, nav: NavConfig, context_size: int, goal_offset: int) -> dict:
+    """Episodes from operator drives: ctx_poses (E, ctx, 3), start (E, 3), goal (E, 3),
+    true_path (E, goal_offset + 1, 3), world poses."""
+    need = context_size - 1 + goal_offset + 1
+    if nav.traj_len < need:
+        raise MWMError(f"NavConfig.traj_len={nav.traj_len} is shorter than the {need} frames an episode needs")
+    rng = np.random.default_rng(nav.seed)
+    eps: list[tuple[np.ndarray, int]] = []
+    for round_ in range(8):
+        poses, hit = simulate_poses(world, nav.seed * 1000 + round_, max(2 * nav.episodes, 4), nav.traj_len)
+        for i in range(len(poses)):
+            ts = np.arange(context_size - 1, nav.traj_len - goal_offset)
+            for t in np.roll(ts, -int(rng.integers(len(ts)))):
+                a, b = t - context_size + 1, t + goal_offset
+                if hit[i, a:b].any():
+                    continue
+                if np.linalg.norm(poses[i, b, :2] - poses[i, t, :2]) < nav.min_goal_distance:
+                    continue
+                eps.append((poses[i], int(t)))
+                break
+            if len(eps) == nav.episodes:
+                break
+        if len(eps) == nav.episodes:
+            break
+    if len(eps) < nav.episodes:
+        raise MWMError(f"found only {len(eps)} of {nav.episodes} navigation episodes with a goal >= "
+                       f"{nav.min_goal_distance} m away; lower --min-goal-distance or the episode count")
+    ctx = np.stack([p[t - context_size + 1:t + 1] for p, t in eps])
+    true = np.stack([p[t:t + goal_offset + 1] for p, t in eps])
+    return {"ctx_poses": ctx, "start": true[:, 0], "goal": true[:, -1], "true_path": true}
+
+
+def execute(world, start: np.ndarray, waypoints: np.ndarray, steps: int):
+    """Drive each robot from start (E, 3) towards its world-frame waypoints (E, ≥steps, 3), one
+    `robot.step` per waypoint. -> (poses (E, steps + 1, 3), collided (E, steps))."""
+    poses, hits = [np.asarray(start, np.float32)], []
+    for j in range(steps):
+        a = P.action_to(jnp.asarray(poses[-1]), jnp.asarray(waypoints[:, j]))
+        q, h = step_batch(world, jnp.asarray(poses[-1]), a)
+        poses.append(np.asarray(q))
+        hits.append(np.asarray(h))
+    return np.stack(poses, 1), np.stack(hits, 1) if hits else np.zeros((len(start), 0), bool)
+
+
+def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig(), *, scorer, out_dir=None,
+             log=print) -> dict:
+    """Open- and closed-loop image-goal navigation in the built-in world (see the module doc)."""
+    spec = wm.spec
+    hw = P.model_image_hw(wm)
+    L_ = cem.len_traj
+    ep = nav_episodes(world, nav, wm.cfg.context_size, L_)
+    e = len(ep["start"])
+    scorer = P.as_scorer(scorer)
+    cem = dataclasses.replace(cem, keep_latents=nav.figures > 0)
+    encode = encode_jit(wm)
+    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    goal_img = jnp.asarray(from_uint8(render_poses(world, ep["goal"], hw, nav.fov_deg, chunk=64)))
+    ctx_img = from_uint8(render_poses(world, ep["ctx_poses"], hw, nav.fov_deg, chunk=64))
+    key = jax.random.PRNGKey(nav.seed)
+    planner = P.Planner(wm, cem, scorer, encode(wm, jnp.asarray(ctx_img)), goal_img)
+    compile_s = planner.compile_s
+    results: dict = {"protocol": "nav", "episodes": e, "goals": ep["goal"], "starts": ep["start"], "nav": dataclasses.asdict(nav), "cem": cem_dict(cem),
+                     "units": "metres, radians", "compile_s": compile_s,
+                     "start_distance": summary(np.linalg.norm(ep["goal"][:, :2] - ep["start"][:, :2], axis=-1)),
+                     "modes": {}}
+    figs: dict = {}
+    for mode in nav.modes:
+        every = L_ if mode == "open" else nav.replan_every
+        frames = list(np.swapaxes(ctx_img, 0, 1))
+        pose = ep["start"].astype(np.float32)
+        executed, collided, planned, plan_s, first = [pose], [], [], [], None
+        done, plans = 0, 0
+        while done < L_:
+            n = L_ - done
+            ctx = encode(wm, jnp.asarray(np.stack(frames[-wm.cfg.context_size:], 1)))
+            k = jax.random.fold_in(key, 1000 * (mode == "closed") + plans)
+            r, dt = timed(lambda: planner(wm, ctx, goal_img, k, n_steps=jnp.full((e,), n)))
+            plan_s.append(dt)
+            first = r if first is None else first
+            local = P.plan_poses(r.positions, r.deltas, spec.metric_waypoint_spacing)
+            wps = np.asarray(P.to_world(jnp.asarray(pose), local))
+            planned.append(wps[:, :n])
+            steps = min(every, n)
+            poses, hits = execute(world, pose, wps, steps)
+            executed += list(np.swapaxes(poses[:, 1:], 0, 1))
+            collided.append(hits)
+            pose = poses[:, -1]
+            done += steps
+            plans += 1
+            if done < L_:
+                new = render_poses(world, poses[:, 1:], hw, nav.fov_deg, chunk=64)
+                frames += list(np.swapaxes(from_uint8(new), 0, 1))
+        path = np.stack(executed, 1)
+        hits = np.concatenate(collided, 1)
+        ne = M.navigation_error(path[:, -1, :2], ep["goal"][:, :2])
+        succ = int(np.sum(ne <= nav.success_radius))
+        lo, hi = M.wilson_interval(succ, e)
+        steady = plan_s
+        results["modes"][mode] = {
+            "success_rate": succ / e, "success_ci95": [lo, hi], "successes": succ,
+            "navigation_error": summary(ne), "ne_per_episode": ne, "final_poses": path[:, -1],
+            "collisions": hits.sum(1),
+            "collisions_per_episode": summary(hits.sum(1)), "episodes_with_collision": float(np.mean(hits.any(1))),
+            "plans_per_episode": plans, "ms_per_plan_call": 1000 * float(np.mean(steady)),
+            "ms_per_episode_plan": 1000 * float(np.mean(steady)) / e,
+            "final_yaw_error": summary(np.abs(np.arctan2(np.sin(path[:, -1, 2] - ep["goal"][:, 2]),
+                                                          np.cos(path[:, -1, 2] - ep["goal"][:, 2])))),
+        }
+        figs[mode] = (path, planned, first)
+        log(f"nav eval ({mode} loop): SR {succ}/{e}, NE {float(np.mean(ne)):.3f} m")
+    if out_dir is not None:
+        out = Path(out_dir)
+        names = []
+        colors = {"true": GREEN, "open: planned": (120, 160, 255), "open: executed": BLUE,
+                  "closed: planned": (255, 170, 120), "closed: executed": RED}
+        for j in range(min(nav.figures, e)):
+            paths = {"true": ep["true_path"][j]}
+            for mode, (path, planned, _) in figs.items():
+                paths[f"{mode}: planned"] = np.concatenate([ep["start"][j:j + 1]] + [p[j] for p in planned[:1]])
+                paths[f"{mode}: executed"] = path[j]
+            pts = np.concatenate([p[:, :2] for p in paths.values()])
+            img = topdown_map(world, paths, colors, goal_xy=ep["goal"][j], crop_to=pts)
+            names.append(write_png(out / f"nav_map_{j}.png", img).name)
+            mode0 = next(iter(figs))
+            first = figs[mode0][2]
+            if first is not None and first.latents is not None:
+                scores = np.asarray(first.scores[j])
+                order = np.argsort(-scores)[:11]
+                imgs = np.asarray(decode(wm, first.latents[j, 0, jnp.asarray(order)]))
+                cand = candidates_figure(to_uint8(goal_img[j]), to_uint8(imgs), scores[order].tolist())
+                names.append(write_png(out / f"nav_candidates_{j}.png", cand).name)
+        results["figures"] = names
+        write_json(out / "nav.json", results)
+        write_text(out / "nav.md", nav_markdown(results))
+    return results
+
+
+def nav_markdown(results: dict) -> str:
+    rows = []
+    for mode, m in results["modes"].items():
+        lo, hi = m["success_ci95"]
+        rows.append([f"{mode} loop", m["success_rate"], f"[{lo:.2f}, {hi:.2f}]", m["navigation_error"]["mean"],
+                     m["collisions_per_episode"]["mean"], m["plans_per_episode"], m["ms_per_plan_call"],
+                     m["ms_per_episode_plan"]])
+    n = results["nav"]
+    return (f"# Navigation in the built-in world — {results['episodes']} episodes\n\n"
+            f"Goal {results['cem']['len_traj']} steps ahead on an operator's path (start distance "
+            f"{results['start_distance']['mean']:.2f} m on average); success within {n['success_radius']} m; "
+            f"closed loop replans every {n['replan_every']} steps. CEM compile {results['compile_s']:.2f} s.\n\n"
+            + markdown_table(["mode", "SR", "SR 95% CI", "NE (m)", "collisions / ep", "plans / ep",
+                              "ms / plan call", "ms / episode plan"], rows))

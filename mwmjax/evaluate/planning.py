@@ -1,0 +1,119 @@
+"""Planning quality, the paper's Table III protocol: CEM towards the frame `len_traj` ahead on a
+held-out split; ATE, RPE (translation), final position and yaw errors as NWM computes them
+(positions in the dataset's spacing units). Writes plan.json, plan.md, candidates and path plots."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mwmjax import metrics as M
+from mwmjax import plan as P
+from mwmjax.data.samples import PlanningSamples
+from mwmjax.data.transforms import to_uint8
+from mwmjax.evaluate.common import batches, encode_jit, markdown_table, select_rows, summary, timed
+from mwmjax.evaluate.figures import GREEN, RED, candidates_figure, trajectory_plot, write_png
+from mwmjax.files import write_json, write_text
+from mwmjax.model import WorldModel
+
+
+def plan_metrics(pred_positions, pred_yaw, gt_actions, goal_pose) -> dict:
+    """NWM's Table III numbers per episode: ATE and RPE (translation, delta 1 frame, identity
+    orientations, no alignment) of the planned vs true positions, final position error and
+    |wrapped yaw error| to the goal. pred_positions (E, L, 2), pred_yaw (E,), gt_actions (E, L, 3),
+    goal_pose (E, 3), xy in spacing units."""
+    pp, gt = np.asarray(pred_positions, np.float64), np.asarray(gt_actions, np.float64)
+    goal = np.asarray(goal_pose, np.float64)
+    e = np.asarray(pred_yaw, np.float64) - goal[:, 2]
+    return {"ate": M.ate(gt[..., :2], pp), "rpe_trans": M.rpe(gt[..., :2], pp)[0],
+            "final_pos_error": np.linalg.norm(pp[:, -1] - goal[:, :2], axis=-1),
+            "final_yaw_error": np.abs(np.arctan2(np.sin(e), np.cos(e)))}
+
+
+def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int = 8, max_samples: int | None = None,
+              seed: int = 0, figures: int = 3, out_dir=None, spec=None, log=print) -> dict:
+    """NWM's planning evaluation (Table III) on an NWM-format split (see the module doc)."""
+    spec = spec or getattr(ds, "spec", None) or wm.spec
+    builder = PlanningSamples(spec, context_size=wm.cfg.context_size, goal_offset=cem.len_traj, len_traj_pred=cem.len_traj)
+    skipped: list[str] = []
+    rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), max_samples)
+    cem = dataclasses.replace(cem, keep_latents=True)
+    scorer = P.as_scorer(scorer)
+    encode = encode_jit(wm)
+    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    per = {k: [] for k in ("ate", "rpe_trans", "final_pos_error", "final_yaw_error", "score", "positions", "yaw")}
+    call_s, planner, figs = [], None, []
+    key = jax.random.PRNGKey(seed)
+    for bi, (batch, n) in enumerate(batches(ds, builder, rows, batch_size)):
+        ctx = encode(wm, jnp.asarray(batch["obs"]))
+        goal = jnp.asarray(batch["goal"])
+        k = jax.random.fold_in(key, bi)
+        if planner is None:
+            planner = P.Planner(wm, cem, scorer, ctx, goal)
+        r, dt = timed(planner, wm, ctx, goal, k)
+        call_s.append(dt)
+        m = plan_metrics(r.positions[:n], r.yaw[:n], batch["actions"][:n], batch["goal_pose"][:n])
+        for name, v in m.items():
+            per[name] += np.asarray(v).tolist()
+        per["score"] += np.asarray(r.score[:n]).tolist()
+        per["positions"] += np.asarray(r.positions[:n]).tolist()
+        per["yaw"] += np.asarray(r.yaw[:n]).tolist()
+        for j in range(n):
+            if len(figs) < figures:
+                figs.append(_plan_figures(wm, decode, r, j, batch, cem, spec))
+        log(f"plan eval: batch {bi + 1}/{-(-len(rows) // batch_size)}")
+    steady = call_s
+    results = {"protocol": "plan", "dataset": spec.name, "num_episodes": int(len(rows)), "skipped": skipped,
+               "units": "xy in dataset spacing units (NWM's), yaw in radians", "cem": cem_dict(cem),
+               "metrics": {k: summary(v) for k, v in per.items() if k not in ("positions", "yaw")}, "per_episode": per,
+               "timing": {"compile_s": planner.compile_s, "ms_per_plan_call": 1000 * float(np.mean(steady)),
+                          "episodes_per_call": batch_size, "ms_per_episode": 1000 * float(np.mean(steady)) / batch_size}}
+    if out_dir is not None:
+        out = Path(out_dir)
+        results["figures"] = []
+        for i, (cand, traj) in enumerate(figs):
+            results["figures"].append(write_png(out / f"plan_candidates_{i}.png", cand).name)
+            results["figures"].append(write_png(out / f"plan_paths_{i}.png", traj).name)
+        write_json(out / "plan.json", results)
+        write_text(out / "plan.md", plan_markdown(results))
+    return results
+
+
+def cem_dict(cem: P.CEMConfig) -> dict:
+    d = dataclasses.asdict(cem)
+    d["sampler"] = cem.sampler.name
+    return d
+
+
+def _plan_figures(wm, decode, r: P.CEMResult, j: int, batch: dict, cem: P.CEMConfig, spec, show: int = 11):
+    """(candidates figure, start-frame path plot) for episode j of a CEM result."""
+    scores = np.asarray(r.scores[j])
+    order = np.argsort(-scores)[:show]
+    lat = r.latents[j]  # (R, S, h, w, c)
+    # The repeat that scored best for each shown candidate is the frame it was judged by (for "best").
+    imgs = np.asarray(decode(wm, lat[0, jnp.asarray(order)]))
+    cand = candidates_figure(to_uint8(batch["goal"][j]), to_uint8(imgs), scores[order].tolist(), ranks=list(range(len(order))))
+    amin, amax = tuple(spec.action_min), tuple(spec.action_max)
+    d = P.plan_deltas(r.samples[j], cem.len_traj, None, amin, amax)
+    pos, _ = P.plan_path(d, None, amin, amax)
+    elite = np.asarray(pos)[np.asarray(r.elite[j])]
+    traj = trajectory_plot({"true": batch["actions"][j][:, :2], "plan": np.asarray(r.positions[j])},
+                           {"true": GREEN, "plan": RED}, extra=list(elite), title="grey: elite candidates")
+    return cand, traj
+
+
+def plan_markdown(results: dict) -> str:
+    m = results["metrics"]
+    rows = [[k, v["mean"], v["std"], v["n"]] for k, v in m.items()]
+    c = results["cem"]
+    t = results["timing"]
+    return (f"# Planning evaluation — {results['dataset']}, {results['num_episodes']} episodes\n\n"
+            f"CEM: {c['num_samples']} samples, top-{c['topk']}, {c['iterations']} iteration(s), {c['repeats']} repeat(s) "
+            f"({c['aggregate']}), {c['len_traj']} steps, {c['sampler']}, refit {c['refit']}. Units: {results['units']}.\n\n"
+            + markdown_table(["metric", "mean", "std", "n"], rows)
+            + f"\nTime: compile {t['compile_s']:.2f} s, {t['ms_per_plan_call']:.1f} ms per plan call of "
+              f"{t['episodes_per_call']} episodes ({t['ms_per_episode']:.1f} ms per episode).\n")
