@@ -3,8 +3,8 @@
 The file mimics NWM's {model, ema, opt} layout: `model` and `ema` each hold 1/4 of the bytes, the
 AdamW state (exp_avg, exp_avg_sq) the other half. Each measurement runs in a fresh subprocess so
 its peak RSS is its own: "RSS +" is the peak resident set (VmHWM, reset through
-/proc/self/clear_refs just before the load) minus the resident set before the load. "cold" evicts the file from the page cache first
-(posix_fadvise DONTNEED on the clean, fsynced file), "warm" reads it from the cache. Each case
+/proc/self/clear_refs just before the load) minus the resident set before the load. "cold" evicts the file from
+the page cache first (posix_fadvise DONTNEED on the clean, fsynced file), "warm" reads it from the cache. Each case
 runs --repeat times; the table shows the fastest run (the machine is shared) and its peak RSS.
 
     python experiments/bench_checkpoints.py [--size-mb 1024] [--repeat 3] [--dir /tmp]

@@ -55,7 +55,7 @@ def main(argv=None) -> None:
         t0 = time.perf_counter()
         render(world, poses, s, s, fov).block_until_ready()
         compile_s = time.perf_counter() - t0
-        rate, cpu = _timed(lambda: render(world, poses, s, s, fov).block_until_ready(), args.seconds)
+        rate, cpu = _timed(lambda s=s: render(world, poses, s, s, fov).block_until_ready(), args.seconds)
         print(
             f"| {s}×{s} | {compile_s:.2f} | {1000.0 / rate:.1f} | {rate * args.batch:,.0f} | {1000 * cpu:.1f} "
             f"| {args.batch / cpu:,.0f} |"

@@ -93,20 +93,21 @@ def main(argv=None):
                 params, _ = L.load_lpips(net)
                 src = "pretrained"
             else:
-                params = random_like(jax.eval_shape(lambda: L.init_lpips(jax.random.PRNGKey(0), cfg)))
+                params = random_like(jax.eval_shape(lambda cfg=cfg: L.init_lpips(jax.random.PRNGKey(0), cfg)))
                 src = "random"
-            fwd = jax.jit(lambda p, a, b: L.lpips(p, cfg, a.astype(dtype), b.astype(dtype)))
-            grad = jax.jit(jax.grad(lambda a, p, b: jnp.sum(L.lpips(p, cfg, a.astype(dtype), b.astype(dtype)))))
+            fwd = jax.jit(lambda p, a, b, cfg=cfg: L.lpips(p, cfg, a.astype(dtype), b.astype(dtype)))
+            grad = jax.jit(jax.grad(lambda a, p, b, cfg=cfg: jnp.sum(L.lpips(p, cfg, a.astype(dtype), b.astype(dtype)))))
             for b in batches:
                 k1, k2 = jax.random.split(jax.random.PRNGKey(b))
                 a = jax.random.uniform(k1, (b, size, size, 3), jnp.float32, -1, 1)
                 c = jax.random.uniform(k2, (b, size, size, 3), jnp.float32, -1, 1)
                 first, t = timed(fwd, params, a, c, repeats=args.repeats)
                 rows.append((f"LPIPS-{net}", src, b, t, first))
-                first, t = timed(lambda p, a, c: grad(a, p, c), params, a, c, repeats=args.repeats)
+                first, t = timed(lambda p, a, c, grad=grad: grad(a, p, c), params, a, c, repeats=args.repeats)
                 rows.append((f"LPIPS-{net} + grad", src, b, t, first))
 
-    print(f"Backend: {backend}; images {size}x{size}; {args.dtype}; median of {args.repeats} calls after a warm-up call; items are images (VAE) or image pairs (LPIPS).\n")
+    print(f"Backend: {backend}; images {size}x{size}; {args.dtype}; median of {args.repeats} calls after a warm-up call; "
+          "items are images (VAE) or image pairs (LPIPS).\n")
     print("| computation | weights | batch | ms / call | items / s | first call (compile) s |")
     print("|---|---|---:|---:|---:|---:|")
     for name, src, b, t, first in rows:

@@ -13,11 +13,10 @@ import time
 import jax
 import jax.numpy as jnp
 
-from mwmjax import cdit
+from mwmjax import cdit, lora
 from mwmjax.lpips import LPIPSConfig, init_lpips
 from mwmjax.tokenizer import pixel_tokenizer
 from mwmjax.train import acc, stage1
-from mwmjax import lora
 
 
 def _peak_mb() -> float:
@@ -54,7 +53,8 @@ def bench(name, cfg: cdit.CDiTConfig, b: int, g: int, acc_b: int, n_future: int,
     rows = [(name, "Stage I", f"{b}×{g}", c1, s1, _peak_mb())]
     lc = LPIPSConfig("alex")
     acfg = acc.ACCConfig(lora=lora.LoRAConfig(r=64, alpha=16, dropout=0.1))
-    abatch = {"obs": batch["obs"][:acc_b], "targets": jax.random.uniform(k[5], (acc_b, n_future, img, img, 3), minval=-1, maxval=1),
+    abatch = {"obs": batch["obs"][:acc_b],
+              "targets": jax.random.uniform(k[5], (acc_b, n_future, img, img, 3), minval=-1, maxval=1),
               "actions": jax.random.normal(k[3], (acc_b, n_future, 3)), "rel_t": jnp.full((acc_b, n_future), 1 / 128)}
     frozen = acc.Frozen(params, None, init_lpips(k[0], lc))
     f2 = acc.make_acc_step(acc.ACCSetup(cfg, tok, acfg, lc), donate=False)

@@ -55,7 +55,7 @@ class CDiTConfig:
             raise ValueError(f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}")
 
     @staticmethod
-    def preset(name: str, **overrides) -> "CDiTConfig":
+    def preset(name: str, **overrides) -> CDiTConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown CDiT preset {name!r}; choose one of {sorted(PRESETS)}")
         return CDiTConfig(**{**PRESETS[name], **overrides})
@@ -92,7 +92,7 @@ class CDiTConfig:
         return config.to_dict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "CDiTConfig":
+    def from_dict(d: dict) -> CDiTConfig:
         return config.from_dict(CDiTConfig, d, "model")
 
 
@@ -213,7 +213,8 @@ def block_apply(p: dict, cfg: CDiTConfig, x: jax.Array, c: jax.Array, x_cond: ja
     xc = nn.modulate(nn.layer_norm(x_cond), shift_cx, scale_cx)
     q = nn.modulate(nn.layer_norm(x), shift_ca, scale_ca)
     x = x + gate_ca[:, None] * _cross_attention(p["cttn"], q, xc, cfg.num_heads)
-    hmlp = nn.linear(p["mlp"]["fc2"], nn.gelu_tanh(nn.linear(p["mlp"]["fc1"], nn.modulate(nn.layer_norm(x), shift_mlp, scale_mlp))))
+    h_in = nn.modulate(nn.layer_norm(x), shift_mlp, scale_mlp)
+    hmlp = nn.linear(p["mlp"]["fc2"], nn.gelu_tanh(nn.linear(p["mlp"]["fc1"], h_in)))
     return x + gate_mlp[:, None] * hmlp
 
 
@@ -240,7 +241,8 @@ def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t) -> jax.Array:
         _embed_scalar(params["t_embedder"], t, dt)
         + _embed_scalar(params["time_embedder"], rel_t, dt)
         + jnp.concatenate(
-            [_embed_scalar(ye["x_emb"], y[:, 0], dt), _embed_scalar(ye["y_emb"], y[:, 1], dt), _embed_scalar(ye["angle_emb"], y[:, 2], dt)],
+            [_embed_scalar(ye["x_emb"], y[:, 0], dt), _embed_scalar(ye["y_emb"], y[:, 1], dt),
+             _embed_scalar(ye["angle_emb"], y[:, 2], dt)],
             axis=-1,
         )
     )

@@ -36,7 +36,7 @@ from mwmjax.errors import MWMError
 _NONE = type(None)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _hints(cls) -> dict[str, Any]:
     return typing.get_type_hints(cls)
 

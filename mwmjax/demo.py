@@ -23,12 +23,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mwmjax import config, lora
 from mwmjax import evaluate as E
-from mwmjax import lora
 from mwmjax import plan as P
-from mwmjax.errors import MWMError
-from mwmjax import config
 from mwmjax.config import override, with_value
+from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
 from mwmjax.model import SamplerConfig, WorldModel, load_model
 from mwmjax.train.config import RunConfig, load_config

@@ -15,7 +15,8 @@ model's `predict`, the planner's rollouts and ACC's truncated chains all call it
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -43,7 +43,7 @@ class LoRAConfig:
         return config.to_dict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "LoRAConfig":
+    def from_dict(d: dict) -> LoRAConfig:
         return config.from_dict(LoRAConfig, d, "lora")
 
 

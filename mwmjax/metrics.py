@@ -9,8 +9,8 @@ library's convention, default), "[0,1]" or "[0,255]".
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

@@ -48,7 +48,7 @@ class SamplerConfig:
         return D.make_schedule(str(self.steps))
 
     @staticmethod
-    def parse(text: str) -> "SamplerConfig":
+    def parse(text: str) -> SamplerConfig:
         """"ddim5", "ddim25", "ddpm250", "ddim10:0.5" (η after a colon)."""
         t = text.strip().lower().replace(" ", "")
         eta = 0.0
@@ -83,7 +83,7 @@ class WorldModel:
         """The name of its dataset spec."""
         return self.spec.name
 
-    def replace(self, **kw) -> "WorldModel":
+    def replace(self, **kw) -> WorldModel:
         """A copy with fields changed; `dataset=` (a spec name or YAML) sets `spec`."""
         if "dataset" in kw:
             kw["spec"] = kw.pop("dataset")
@@ -136,7 +136,8 @@ def load_model(path) -> tuple[WorldModel, dict]:
         raise MWMError(f"world model {path} does not exist")
     tree, meta = checkpoints.load_tree(path)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise MWMError(f"{path} is not an mwmjax world model (format {meta.get('format') if isinstance(meta, dict) else None!r}); "
+        fmt = meta.get("format") if isinstance(meta, dict) else None
+        raise MWMError(f"{path} is not an mwmjax world model (format {fmt!r}); "
                        "NWM checkpoints load with mwmjax.checkpoints.load_nwm")
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     tok_params = to_jnp(tree.get("tok_params", {})) or None

@@ -32,7 +32,8 @@ import dataclasses
 import functools
 import math
 import time
-from typing import Any, Callable, NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -493,7 +494,7 @@ def _cem_core(wm: WorldModel, ctx, goal, key, mu0, std0, n_steps, scorer, cfg: C
 
 
 _cem_jit = jax.jit(_cem_core, static_argnames=("cfg", "goal_kind"))
-_EXECUTABLES: "collections.OrderedDict" = collections.OrderedDict()
+_EXECUTABLES: collections.OrderedDict = collections.OrderedDict()
 _MAX_EXECUTABLES = 32
 
 
@@ -517,7 +518,7 @@ def compiled(fn, args: tuple, **static):
     return _EXECUTABLES[sig]
 
 
-def _executable(args: tuple, cfg: "CEMConfig", goal_kind: str):
+def _executable(args: tuple, cfg: CEMConfig, goal_kind: str):
     """The planner compiled for these argument shapes and this config (see `compiled`)."""
     return compiled(_cem_jit, args, cfg=cfg, goal_kind=goal_kind)
 
@@ -593,7 +594,8 @@ class Planner:
         return self.ctx_shape[0]
 
     def __call__(self, wm: WorldModel, ctx_latents, goal, key, *, mu=None, scale=None, n_steps=None) -> CEMResult:
-        ctx_latents, goal, m, s, n = _prepare_call(wm, self.cfg, ctx_latents, goal, self.scorer, self.goal_kind, mu, scale, n_steps)
+        ctx_latents, goal, m, s, n = _prepare_call(wm, self.cfg, ctx_latents, goal, self.scorer, self.goal_kind, mu, scale,
+                                                   n_steps)
         if tuple(ctx_latents.shape) != self.ctx_shape:
             raise MWMError(f"this planner was compiled for context latents {self.ctx_shape}, got {tuple(ctx_latents.shape)}")
         got = jax.tree_util.tree_map(lambda a: tuple(a.shape), goal)

@@ -252,7 +252,8 @@ class PlanService:
         t0 = time.perf_counter()
         wm = self.wm
         ctx = self._encode(wm, jnp.asarray(req["context"][None]))
-        r = self.planner(wm, ctx, jnp.asarray(req["goal"][None]), jax.random.PRNGKey(req["seed"]), mu=req["mu"], scale=req["scale"])
+        r = self.planner(wm, ctx, jnp.asarray(req["goal"][None]), jax.random.PRNGKey(req["seed"]), mu=req["mu"],
+                         scale=req["scale"])
         frame = np.asarray(self._decode1(wm, r.terminal))[0]
         poses = P.plan_poses(r.positions, r.deltas, self.spacing)
         out = {"deltas": np.asarray(r.deltas[0]).tolist(), "waypoints": np.asarray(r.positions[0]).tolist(),
@@ -352,7 +353,7 @@ class Server:
         t["total"] = 1000 * (time.perf_counter() - job.t_queued)
         return out
 
-    def start(self) -> "Server":
+    def start(self) -> Server:
         self._thread = threading.Thread(target=self._http.serve_forever, name="mwm-serve-http", daemon=True)
         self._thread.start()
         return self

@@ -51,7 +51,7 @@ class TokenizerConfig:
         return config.to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TokenizerConfig":
+    def from_dict(cls, d: dict) -> TokenizerConfig:
         return config.from_dict(cls, d, "tokenizer")
 
 

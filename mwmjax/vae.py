@@ -63,7 +63,7 @@ class VAEConfig:
         return config.to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "VAEConfig":
+    def from_dict(cls, d: dict) -> VAEConfig:
         """From our own `to_dict` or a diffusers AutoencoderKL `config.json` (extra keys ignored,
         architecture variants this module does not implement rejected)."""
         cls_name = d.get("_class_name", "AutoencoderKL")
@@ -365,7 +365,8 @@ def find_vae_files(dir_or_file: str | Path) -> tuple[Path, Path]:
     or a weights file with config.json beside it."""
     p = Path(dir_or_file).expanduser()
     if not p.exists():
-        raise MWMError(f"VAE path {p} does not exist (point at a diffusers AutoencoderKL folder, e.g. a download of stabilityai/sd-vae-ft-ema)")
+        raise MWMError(f"VAE path {p} does not exist (point at a diffusers AutoencoderKL folder, "
+                       "e.g. a download of stabilityai/sd-vae-ft-ema)")
     if p.is_dir():
         if not (p / "config.json").exists() and (p / "vae" / "config.json").exists():
             p = p / "vae"

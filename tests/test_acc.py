@@ -7,8 +7,8 @@ import pytest
 
 from mwmjax import cdit, lora
 from mwmjax import diffusion as D
-from mwmjax.lpips import LPIPSConfig, init_lpips, load_lpips
 from mwmjax.checkpoints.nwm import load_nwm
+from mwmjax.lpips import LPIPSConfig, init_lpips, load_lpips
 from mwmjax.tokenizer import pixel_tokenizer, vae_tokenizer
 from mwmjax.train import acc
 

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 
 from mwmjax import cdit
-from mwmjax.checkpoints.nwm import load_nwm, save_nwm
+from mwmjax.checkpoints.nwm import from_params, load_nwm, save_nwm
 from mwmjax.errors import MWMError
-from mwmjax.checkpoints.nwm import from_params
 
 
 def nhwc(a):

@@ -21,7 +21,6 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from mwmjax import checkpoints as ck
-from mwmjax.checkpoints import torch_load, torch_save
 from mwmjax.checkpoints import (
     Placeholder,
     StorageView,
@@ -34,6 +33,8 @@ from mwmjax.checkpoints import (
     save_safetensors,
     save_torch_like,
     save_tree,
+    torch_load,
+    torch_save,
 )
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_write

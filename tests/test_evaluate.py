@@ -10,6 +10,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from models import random_lpips, tiny_model
 
 from mwmjax import evaluate as E
 from mwmjax import metrics as M
@@ -20,7 +21,6 @@ from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig
 from mwmjax.model import SamplerConfig, save_model
 from mwmjax.sim.world import WorldConfig, make_world
-from models import tiny_model, random_lpips
 
 SIM = load_dataset_spec("sim")
 S2 = SamplerConfig("ddim", 2)
@@ -165,7 +165,6 @@ def test_eval_nav_open_and_closed_loop(wm, tmp_path):
 # ============================================================================ the command
 def test_mwm_eval_rollout_command(wm, tmp_path):
     from data_tools.synth import synthesize
-
     from mwmjax.cli import main
 
     synthesize(tmp_path / "data", seed=1, num_traj=3, traj_len=20, image_size=32, world_config=WCFG)
@@ -184,7 +183,6 @@ def test_mwm_eval_rollout_command(wm, tmp_path):
 @pytest.mark.slow
 def test_mwm_eval_plan_and_nav_commands(wm, tmp_path):
     from data_tools.synth import synthesize
-
     from mwmjax.cli import main
 
     synthesize(tmp_path / "data", seed=1, num_traj=3, traj_len=24, image_size=32, world_config=WCFG)

@@ -17,8 +17,7 @@ from hypothesis import strategies as st
 
 from data_tools.bags import open_bag
 from data_tools.ingest import IngestConfig, choose_topics, ingest, ingest_bag, write_splits
-from data_tools.ingest_sync import (
-    REASONS, SyncConfig, interpolate_pose, plan_trajectories, quat_to_yaw, wrap_angle)
+from data_tools.ingest_sync import REASONS, SyncConfig, interpolate_pose, plan_trajectories, quat_to_yaw, wrap_angle
 from mwmjax.cli import main
 from mwmjax.errors import MWMError
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from mwmjax import cdit, lora
-from mwmjax.errors import MWMError
 from mwmjax.checkpoints.nwm import load_nwm
+from mwmjax.errors import MWMError
 
 
 def nhwc(a):

@@ -176,7 +176,7 @@ def test_fetch_rejects_a_wrong_archive(tmp_path, monkeypatch):
 def test_cli_fetch_uses_the_cache(tmp_path, monkeypatch, pretrained, capsys):
     home = tmp_path / "home"
     (home / "lpips").mkdir(parents=True)
-    for net, path in pretrained.items():
+    for path in pretrained.values():
         os.symlink(path, home / "lpips" / path.name)
     monkeypatch.setenv("MWM_HOME", str(home))
     assert cli.main(["weights", "fetch", "lpips"]) == 0

@@ -3,8 +3,6 @@
 import ast
 from pathlib import Path
 
-import pytest
-
 BANNED = {"flax", "optax", "equinox", "haiku", "torch", "torchvision"}
 PKG = Path(__file__).resolve().parents[1] / "mwmjax"
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from data_tools import synth
-from mwmjax.sim import synth as sim_synth
 from mwmjax.errors import MWMError
+from mwmjax.sim import synth as sim_synth
 from mwmjax.sim.render import render
 from mwmjax.sim.robot import is_free
 from mwmjax.sim.world import make_world

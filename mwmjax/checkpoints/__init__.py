@@ -14,7 +14,13 @@ Every file is written atomically (`mwmjax.files.atomic_write`). Nothing here imp
 
 from mwmjax.checkpoints.numpy_pickle import load_numpy_pickle
 from mwmjax.checkpoints.nwm import load_nwm, save_nwm
-from mwmjax.checkpoints.tensors import load_safetensors, load_tree, read_safetensors_metadata, save_safetensors, save_tree
+from mwmjax.checkpoints.tensors import (
+    load_safetensors,
+    load_tree,
+    read_safetensors_metadata,
+    save_safetensors,
+    save_tree,
+)
 from mwmjax.checkpoints.torch_load import Placeholder, flatten_state_dict, load_torch
 from mwmjax.checkpoints.torch_save import StorageView, save_torch_like
 

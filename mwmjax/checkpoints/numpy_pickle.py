@@ -12,6 +12,7 @@ import numpy as np
 from mwmjax.checkpoints.torch_load import _LEGACY_MAGIC, _SAFE_BUILTINS, _py3_name
 from mwmjax.errors import MWMError
 
+
 # ---------------------------------------------------------------------------- numpy pickles
 def _numpy_globals() -> dict[tuple, Any]:
     core = getattr(np, "_core", None) or np.core

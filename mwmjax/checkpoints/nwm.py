@@ -200,7 +200,7 @@ def from_params(params: dict, cfg: CDiTConfig) -> dict[str, np.ndarray]:
         put_lin(f"{name}.mlp.0", node["fc1"])
         put_lin(f"{name}.mlp.2", node["fc2"])
     for i in range(cfg.depth):
-        blk = jax.tree_util.tree_map(lambda a: a[i], params["blocks"])
+        blk = jax.tree_util.tree_map(lambda a, i=i: a[i], params["blocks"])
         b = f"blocks.{i}."
         for tname, path in _BLOCK_LINEARS.items():
             node = blk
@@ -238,7 +238,8 @@ def load_nwm(path, which: str = "ema", num_heads: int | None = None, **overrides
         elif isinstance(obj, dict) and "pos_embed" in strip_prefix(flatten_state_dict(obj)):
             sd = obj
         else:
-            raise MWMError(f"{path} holds no {which!r} state_dict (keys: {sorted(obj)[:8] if isinstance(obj, dict) else type(obj)})")
+            keys = sorted(obj)[:8] if isinstance(obj, dict) else type(obj)
+            raise MWMError(f"{path} holds no {which!r} state_dict (keys: {keys})")
         sd = flatten_state_dict(sd)
     sd = strip_prefix(sd)
     cfg = infer_config(sd, num_heads=num_heads, **overrides)

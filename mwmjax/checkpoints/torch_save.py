@@ -24,6 +24,7 @@ from mwmjax.checkpoints.torch_load import (
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_write
 
+
 # ---------------------------------------------------------------------------- save_torch_like
 class StorageView:
     """A tensor for `save_torch_like` that views a shared 1-D `base` storage like torch's

@@ -17,7 +17,8 @@ DATA_SUBCOMMANDS = [
 
 def register(sub):
     p = sub.add_parser("data", help="dataset tools: ingest robot logs into NWM-format trajectories",
-                       description="Dataset tools: ingest robot logs, synthesise recordings in the built-in world, check a dataset.")
+                       description="Dataset tools: ingest robot logs, synthesise recordings in the built-in world, "
+                                   "check a dataset.")
     data_sub = p.add_subparsers(dest="data_command", metavar="DATA_COMMAND")
     for name in DATA_SUBCOMMANDS:
         importlib.import_module(name).register(data_sub)

@@ -21,7 +21,7 @@ def register(sub):
 
 def run(a) -> int:
     from mwmjax.plan import LPIPSScorer
-    from mwmjax.serve import PlanService, Server, ServeConfig
+    from mwmjax.serve import PlanService, ServeConfig, Server
 
     wm = load_model(a)
     params, cfg, _ = load_lpips(a)

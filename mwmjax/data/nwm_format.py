@@ -29,10 +29,11 @@ import dataclasses
 import logging
 import os
 import pickle
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import yaml
@@ -104,7 +105,7 @@ def _spec_from_mapping(name: str, m: dict, source: str) -> DatasetSpec:
 
 def _read_yaml(path) -> dict:
     try:
-        with open(path, "r") as f:
+        with open(path) as f:
             data = yaml.safe_load(f)
     except OSError as e:
         raise MWMError(f"cannot read dataset spec file {path}: {e}") from e
@@ -134,7 +135,7 @@ def builtin_specs() -> dict[str, DatasetSpec]:
     return {k: _spec_from_mapping(k, v, "mwmjax/data/datasets.yaml") for k, v in table.items()}
 
 
-def load_dataset_spec(name_or_path: "str | os.PathLike | DatasetSpec", name: str | None = None) -> DatasetSpec:
+def load_dataset_spec(name_or_path: str | os.PathLike | DatasetSpec, name: str | None = None) -> DatasetSpec:
     """A DatasetSpec by name ("scand", "recon", "tartan_drive", "sacson", "go_stanford", "sim",
     or an alias) from the shipped datasets.yaml, or from a YAML file: either one spec's settings
     (its name is `name`, the file's `name` key or the file stem) or a table of specs (`name`
@@ -266,7 +267,7 @@ def find_split_file(root, split: str, spec: DatasetSpec, traj_names: str = "traj
 
 def read_traj_names(path) -> list[str]:
     """One trajectory name a line; blank lines ignored."""
-    with open(path, "r") as f:
+    with open(path) as f:
         return [ln.strip() for ln in f.read().splitlines() if ln.strip()]
 
 
@@ -285,7 +286,7 @@ class NWMFolderDataset:
         self,
         root,
         split: str | None = None,
-        spec: "DatasetSpec | str" = "scand",
+        spec: DatasetSpec | str = "scand",
         image_size=224,
         *,
         on_bad: str = "error",

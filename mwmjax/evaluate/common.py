@@ -4,7 +4,8 @@ Markdown tables."""
 from __future__ import annotations
 
 import time
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -12,6 +13,7 @@ import numpy as np
 from mwmjax import lpips as L
 from mwmjax.data.loader import stack_samples
 from mwmjax.model import WorldModel
+
 
 def summary(v) -> dict:
     a = np.asarray(v, np.float64).reshape(-1)
@@ -68,8 +70,8 @@ def slug(s: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in s.lower()).strip("_")
 
 
-def timed(fn, *args):
-    """(fn(*args) with every array ready, seconds it took)."""
+def timed(fn, *args, **kwargs):
+    """(fn(*args, **kwargs) with every array ready, seconds it took)."""
     t0 = time.perf_counter()
-    r = block(fn(*args))
+    r = block(fn(*args, **kwargs))
     return r, time.perf_counter() - t0

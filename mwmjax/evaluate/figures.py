@@ -4,8 +4,8 @@ start-frame trajectory plots and top-down maps of the built-in world. Images are
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -47,8 +47,8 @@ def _grid(tiles: list[np.ndarray], ncol: int, pad: int = 2) -> np.ndarray:
 def rollout_strip(context: np.ndarray, truth: np.ndarray, pred: np.ndarray, labels: Sequence[str], size: int = 128) -> np.ndarray:
     """One sample: the last context frame, then per horizon the true frame (top row) over the
     prediction (bottom row). context (H, W, 3), truth/pred (K, H, W, 3) uint8 -> RGB uint8."""
-    top = [_label(_tile(context, size), "context")] + [_label(_tile(t, size), f"true {l}") for t, l in zip(truth, labels)]
-    bot = [np.full((size, size, 3), 255, np.uint8)] + [_label(_tile(p, size), f"pred {l}") for p, l in zip(pred, labels)]
+    top = [_label(_tile(context, size), "context")] + [_label(_tile(t, size), f"true {h}") for t, h in zip(truth, labels)]
+    bot = [np.full((size, size, 3), 255, np.uint8)] + [_label(_tile(p, size), f"pred {h}") for p, h in zip(pred, labels)]
     return _grid(top + bot, len(top))
 
 
@@ -82,7 +82,8 @@ def trajectory_plot(paths: dict[str, np.ndarray], colors: dict[str, tuple], extr
                     size: int = 320, title: str = "") -> np.ndarray:
     """Start-frame paths (K, 2) (x forward, drawn upwards; y left) with the origin marked;
     `extra` paths (candidates) in light grey underneath."""
-    allp = np.concatenate([np.zeros((1, 2))] + [np.asarray(p, np.float64).reshape(-1, 2) for p in list(paths.values()) + list(extra)])
+    every = list(paths.values()) + list(extra)
+    allp = np.concatenate([np.zeros((1, 2))] + [np.asarray(p, np.float64).reshape(-1, 2) for p in every])
     lo, hi = allp.min(0), allp.max(0)
     span = max(float((hi - lo).max()), 1e-6) * 1.15
     mid = (lo + hi) / 2

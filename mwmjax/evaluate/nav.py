@@ -114,8 +114,8 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
     key = jax.random.PRNGKey(nav.seed)
     planner = P.Planner(wm, cem, scorer, encode(wm, jnp.asarray(ctx_img)), goal_img)
     compile_s = planner.compile_s
-    results: dict = {"protocol": "nav", "episodes": e, "goals": ep["goal"], "starts": ep["start"], "nav": dataclasses.asdict(nav), "cem": cem_dict(cem),
-                     "units": "metres, radians", "compile_s": compile_s,
+    results: dict = {"protocol": "nav", "episodes": e, "goals": ep["goal"], "starts": ep["start"],
+                     "nav": dataclasses.asdict(nav), "cem": cem_dict(cem), "units": "metres, radians", "compile_s": compile_s,
                      "start_distance": summary(np.linalg.norm(ep["goal"][:, :2] - ep["start"][:, :2], axis=-1)),
                      "modes": {}}
     figs: dict = {}
@@ -129,7 +129,7 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
             n = L_ - done
             ctx = encode(wm, jnp.asarray(np.stack(frames[-wm.cfg.context_size:], 1)))
             k = jax.random.fold_in(key, 1000 * (mode == "closed") + plans)
-            r, dt = timed(lambda: planner(wm, ctx, goal_img, k, n_steps=jnp.full((e,), n)))
+            r, dt = timed(planner, wm, ctx, goal_img, k, n_steps=jnp.full((e,), n))
             plan_s.append(dt)
             first = r if first is None else first
             local = P.plan_poses(r.positions, r.deltas, spec.metric_waypoint_spacing)

@@ -19,7 +19,6 @@ from mwmjax import cdit, optim
 from mwmjax import diffusion as D
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_encode
 
-
 LR_SCHEDULES = ("constant", "warmup_constant", "warmup_cosine")
 
 
