@@ -33,7 +33,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -66,17 +66,20 @@ MAX_SPAN_S = 24 * 3600.0  # longer stamp spans are corrupted stamps, not recordi
 
 @dataclass(frozen=True)
 class IngestConfig:
+    """`mwm data ingest`'s settings (its options default to these); the cutting rules are
+    SyncConfig's (`sync()`), with their defaults taken from there."""
+
     out: str
-    rate: float = 4.0
+    rate: float = SyncConfig.rate
     image_topic: str | None = None
     pose_topic: str | None = None
-    min_length: int = 8
+    min_length: int = SyncConfig.min_length
     test_ratio: float = 0.1
     seed: int = 0
     image_size: tuple[int, int] | None = None  # (W, H); None keeps the recorded size
-    max_gap: float = 0.5
-    stop_speed: float = 0.05
-    stop_duration: float = 1.0
+    max_gap: float = SyncConfig.max_gap
+    stop_speed: float = SyncConfig.stop_speed
+    stop_duration: float = SyncConfig.stop_duration
     jpeg_quality: int = 95
     workers: int = 0  # 0: one per available CPU
     stamps: str = "auto"  # auto | header | log
@@ -534,28 +537,30 @@ def register(data_sub) -> None:
         description="Convert ROS 2 bags (folder with metadata.yaml, or .mcap) and ROS 1 .bag files "
                     "into NWM-format trajectories: <out>/<name>_<k>/<i>.jpg + traj_data.pkl, "
                     "<out>/{train,test}/traj_names.txt and <out>/ingest/<name>.json.")
+    d = {f.name: f.default for f in fields(IngestConfig)}  # the defaults live in the dataclass
     p.add_argument("bags", nargs="+", metavar="BAG", help="ROS 2 bag folder, .mcap or ROS 1 .bag")
     p.add_argument("--out", required=True, metavar="DIR", help="dataset folder to write into")
-    p.add_argument("--rate", type=float, default=4.0, help="output frame rate in Hz (default 4)")
+    p.add_argument("--rate", type=float, default=d["rate"], help="output frame rate in Hz (default %(default)s)")
     p.add_argument("--image-topic", metavar="T", help="camera topic (default: auto-detect)")
     p.add_argument("--pose-topic", metavar="T", help="Odometry/PoseStamped topic (default: auto-detect)")
-    p.add_argument("--min-length", type=int, default=8, metavar="N",
-                   help="drop trajectories shorter than N frames (default 8)")
-    p.add_argument("--test-ratio", type=float, default=0.1, help="fraction of trajectories in the test split")
-    p.add_argument("--seed", type=int, default=0, help="seed of the train/test split")
+    p.add_argument("--min-length", type=int, default=d["min_length"], metavar="N",
+                   help="drop trajectories shorter than N frames (default %(default)s)")
+    p.add_argument("--test-ratio", type=float, default=d["test_ratio"],
+                   help="fraction of trajectories in the test split (default %(default)s)")
+    p.add_argument("--seed", type=int, default=d["seed"], help="seed of the train/test split")
     p.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"),
                    help="resize frames to W x H (default: keep the recorded size and JPEG bytes)")
-    p.add_argument("--max-gap", type=float, default=0.5, metavar="S",
-                   help="cut where the camera or pose topic is silent for more than S seconds (0.5)")
-    p.add_argument("--stop-speed", type=float, default=0.05, metavar="M_S",
-                   help="below this speed (m/s) the robot is stopped; below minus it, reversing (0.05)")
-    p.add_argument("--stop-duration", type=float, default=1.0, metavar="S",
-                   help="cut out stops lasting at least S seconds (default 1)")
-    p.add_argument("--jpeg-quality", type=int, default=95, help="quality of re-encoded frames (95)")
-    p.add_argument("--stamps", choices=("auto", "header", "log"), default="auto",
+    p.add_argument("--max-gap", type=float, default=d["max_gap"], metavar="S",
+                   help="cut where the camera or pose topic is silent for more than S seconds (%(default)s)")
+    p.add_argument("--stop-speed", type=float, default=d["stop_speed"], metavar="M_S",
+                   help="below this speed (m/s) the robot is stopped; below minus it, reversing (%(default)s)")
+    p.add_argument("--stop-duration", type=float, default=d["stop_duration"], metavar="S",
+                   help="cut out stops lasting at least S seconds (default %(default)s)")
+    p.add_argument("--jpeg-quality", type=int, default=d["jpeg_quality"], help="quality of re-encoded frames (%(default)s)")
+    p.add_argument("--stamps", choices=("auto", "header", "log"), default=d["stamps"],
                    help="message times: header stamps, log times, or auto = header stamps when every "
                         "camera and pose message has a non-zero one, else log times")
-    p.add_argument("--workers", type=int, default=0, help="image threads (default: one per CPU)")
+    p.add_argument("--workers", type=int, default=d["workers"], help="image threads (default: one per CPU)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace trajectories an earlier ingest of the same bag wrote")
     p.add_argument("--keep-going", action="store_true",

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mwmjax.data.actions import wrap_angle
+from mwmjax.geometry import wrap_angle
 
 REASONS = ("kept", "no_pose", "pose_gap", "image_gap", "reversing", "stationary", "short")
 KEPT, NO_POSE, POSE_GAP, IMAGE_GAP, REVERSING, STATIONARY, SHORT = range(len(REASONS))

@@ -13,18 +13,18 @@ CLI: `mwm data synth --out DIR [--seed 0] [--num-traj 32] [--traj-len 64] [--ima
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 from pathlib import Path
 
 import numpy as np
 
-from mwmjax.data.actions import wrap_angle
-from mwmjax.data.transforms import encode_image
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_dir
-from mwmjax.sim.render import render_poses
+from mwmjax.geometry import wrap_angle
 from mwmjax.sim.synth import META_FILE, SynthConfig, simulate_poses, split_names, traj_names, write_dataset
-from mwmjax.sim.world import WorldConfig, make_world, world_summary
+
+# JAX-heavy modules are imported inside the functions: `mwm --help` imports this module.
 
 CAMERA_TOPIC = "/camera/rgb/image_raw/compressed"
 ODOM_TOPIC = "/odom"
@@ -35,6 +35,8 @@ __all__ = ["META_FILE", "encode_jpeg", "synthesize", "write_bag", "write_bags"]
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
     """A stored frame: (H, W, 3) uint8 RGB as JPEG bytes."""
+    from mwmjax.data.transforms import encode_image
+
     return encode_image(rgb, ".jpg", quality)
 
 
@@ -194,6 +196,9 @@ def synthesize(
     overwrite: bool = False,
 ) -> dict:
     """Simulate, render and write the NWM dataset (and bags if `mcap`). Returns the metadata written."""
+    from mwmjax.sim.render import render_poses
+    from mwmjax.sim.world import WorldConfig, make_world, world_summary
+
     if image_size < 8:
         raise MWMError(f"--image-size {image_size} is too small; use at least 8 pixels")
     wcfg = world_config or WorldConfig()
@@ -233,19 +238,23 @@ def register(data_subparsers):
         description="Drive a scripted operator through a procedural indoor world and write the frames and poses "
         "in NWM's format (and, with --mcap, as ROS 2 MCAP bags, one per trajectory).",
     )
+    d = {k: v.default for k, v in inspect.signature(synthesize).parameters.items()}  # defaults live there ...
     p.add_argument("--out", required=True, help="dataset folder to create (NWM format)")
-    p.add_argument("--seed", type=int, default=0, help="world and trajectory seed (default 0)")
-    p.add_argument("--num-traj", type=int, default=32, help="number of trajectories (default 32)")
-    p.add_argument("--traj-len", type=int, default=64, help="frames per trajectory at 4 Hz (default 64)")
-    p.add_argument("--image-size", type=int, default=64, help="square frame side in pixels (default 64)")
+    p.add_argument("--seed", type=int, default=d["seed"], help="world and trajectory seed (default %(default)s)")
+    p.add_argument("--num-traj", type=int, default=d["num_traj"], help="number of trajectories (default %(default)s)")
+    p.add_argument("--traj-len", type=int, default=d["traj_len"], help="frames per trajectory at 4 Hz (default %(default)s)")
+    p.add_argument("--image-size", type=int, default=d["image_size"], help="square frame side in pixels (default %(default)s)")
     p.add_argument("--mcap", default=None, help="also write ROS 2 MCAP bags, one folder per trajectory, under this folder")
-    p.add_argument("--world-size", type=int, default=20, help="grid cells per side of the world (default 20)")
-    p.add_argument("--fov-deg", type=float, default=90.0, help="horizontal field of view in degrees (default 90)")
+    p.add_argument("--world-size", type=int, help="grid cells per side of the world (default: WorldConfig's)")
+    p.add_argument("--fov-deg", type=float, default=SynthConfig.fov_deg,  # ... and in SynthConfig
+                   help="horizontal field of view in degrees (default %(default)s)")
     p.add_argument("--overwrite", action="store_true", help="replace existing output folders")
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from mwmjax.sim.world import WorldConfig
+
     meta = synthesize(
         args.out,
         seed=args.seed,
@@ -253,7 +262,7 @@ def run(args) -> int:
         traj_len=args.traj_len,
         image_size=args.image_size,
         mcap=args.mcap,
-        world_config=WorldConfig(size=args.world_size),
+        world_config=WorldConfig() if args.world_size is None else WorldConfig(size=args.world_size),
         cfg=SynthConfig(fov_deg=args.fov_deg),
         overwrite=args.overwrite,
     )

@@ -19,7 +19,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 from mwmjax.errors import MWMError
@@ -106,7 +105,7 @@ def jsonable(x: Any) -> Any:
         return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [jsonable(v) for v in x]
-    if isinstance(x, (jax.Array, np.ndarray)):
+    if isinstance(x, np.ndarray) or type(x).__module__.split(".")[0] in ("jax", "jaxlib"):  # no jax import here
         return jsonable(np.asarray(x).tolist())
     if isinstance(x, (np.floating, float)):
         f = float(x)

@@ -346,6 +346,11 @@ class CEMConfig:
         return self.num_samples * self.repeats
 
 
+# The paper's two settings: the defaults are the benchmark's (Table III); on the robot CEM runs
+# 3 iterations of single rollouts, averaged.
+ROBOT_CEM = CEMConfig(iterations=3, repeats=1, aggregate="mean")
+
+
 class CEMResult(NamedTuple):
     """Per episode e (E rows). Positions are NWM's: cumulative unnormalised steps in the start
     frame, in the dataset's spacing units; yaw is the summed yaw delta (radians)."""

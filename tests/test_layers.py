@@ -4,6 +4,8 @@ imports the tools beside the package (data_tools/, experiments/) — only the co
 
 import ast
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -103,6 +105,13 @@ def test_library_does_not_import_the_tools_beside_it():
     bad = [f"{p.relative_to(PKG.parent)}:{line} imports {t}" for m, p in MODULES.items() if not m.startswith(CLI)
            for t, line in imports(p) if t.split(".")[0] in TOOLS]
     assert not bad, "only mwmjax.cli / mwmjax.commands may import data_tools or experiments:\n" + "\n".join(bad)
+
+
+def test_building_the_command_line_imports_no_jax():
+    """`mwm --help` builds every sub-command's parser: it must not pay for importing JAX."""
+    code = "import sys; from mwmjax.cli import build_parser; build_parser(); print(sorted(m for m in sys.modules if m == 'jax'))"
+    r = subprocess.run([sys.executable, "-c", code], cwd=PKG.parent, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr[-2000:]
 
 
 def escapes_package(text: str, depth: int) -> list[str]:

@@ -1,4 +1,9 @@
-"""`mwm eval rollout|plan|nav`: the paper's evaluation programs (mwmjax.evaluate) from the shell."""
+"""`mwm eval rollout|plan|nav`: the paper's evaluation programs (mwmjax.evaluate) from the shell.
+
+Options left out take the defaults of the dataclasses they set (`plan.CEMConfig` or
+`plan.ROBOT_CEM`, `evaluate.RolloutEvalConfig`, `evaluate.NavConfig`): each option's argparse
+default is None, so the numbers live in one place and building the parser imports no JAX.
+"""
 
 from __future__ import annotations
 
@@ -32,32 +37,50 @@ def add_model_args(p):
     p.add_argument("--seed", type=int, default=0)
 
 
-def add_cem_args(p, *, samples=120, iterations=1, repeats=3, aggregate="best", refit="samples"):
-    g = p.add_argument_group("CEM planner")
-    g.add_argument("--num-samples", type=int, default=samples)
-    g.add_argument("--topk", type=int, default=5)
-    g.add_argument("--iterations", type=int, default=iterations)
-    g.add_argument("--repeats", type=int, default=repeats, help="rollouts per candidate (the model is stochastic)")
-    g.add_argument("--aggregate", choices=("best", "mean"), default=aggregate, help="score of a candidate over its repeats")
-    g.add_argument("--len-traj", type=int, default=8, help="plan steps")
-    g.add_argument("--sampler", default="ddim5", help="diffusion sampler per predicted frame: ddim5, ddim25, ddpm250, ddim10:0.5")
-    g.add_argument("--refit", choices=("samples", "nwm"), default=refit,
+def given(a, options: dict[str, str]) -> dict:
+    """{field: value} for each option ({option dest: dataclass field}) given on the command line."""
+    return {field: getattr(a, dest) for dest, field in options.items() if getattr(a, dest) is not None}
+
+
+# option dest -> CEMConfig field
+CEM_OPTIONS = {"num_samples": "num_samples", "topk": "topk", "iterations": "iterations", "repeats": "repeats",
+               "aggregate": "aggregate", "len_traj": "len_traj", "sampler": "sampler", "refit": "refit",
+               "select": "select", "chunk": "chunk", "context": "context", "cem_mu": "mu", "cem_scale": "scale"}
+
+
+def add_cem_args(p, preset: str = "benchmark"):
+    """CEM options; `preset` names the defaults: "benchmark" (plan.CEMConfig(), the paper's Table III)
+    or "robot" (plan.ROBOT_CEM: the paper's on-robot setting)."""
+    g = p.add_argument_group("CEM planner", f"defaults: the paper's {preset} setting (mwmjax.plan)")
+    g.add_argument("--num-samples", type=int)
+    g.add_argument("--topk", type=int)
+    g.add_argument("--iterations", type=int)
+    g.add_argument("--repeats", type=int, help="rollouts per candidate (the model is stochastic)")
+    g.add_argument("--aggregate", choices=("best", "mean"), help="score of a candidate over its repeats")
+    g.add_argument("--len-traj", type=int, help="plan steps")
+    g.add_argument("--sampler", help="diffusion sampler per predicted frame: ddim5, ddim25, ddpm250, ddim10:0.5")
+    g.add_argument("--refit", choices=("samples", "nwm"),
                    help="'nwm' reproduces NWM's refit of the yaw coordinate exactly (see README)")
-    g.add_argument("--select", choices=("mean", "best"), default="mean", help="plan = refit mean (NWM) or best candidate")
-    g.add_argument("--chunk", type=int, default=0, help="candidates per model call (bounds memory; 0 = all)")
-    g.add_argument("--context", choices=("latent", "pixel"), default="latent",
+    g.add_argument("--select", choices=("mean", "best"), help="plan = refit mean (NWM) or best candidate")
+    g.add_argument("--chunk", type=int, help="candidates per model call (bounds memory; 0 = all)")
+    g.add_argument("--context", choices=("latent", "pixel"),
                    help="rollout context: latents, or decode-clip-re-encode each prediction (NWM)")
-    g.add_argument("--cem-mu", type=_floats(3), default=None, help="initial mean dx,dy,yaw (default: the dataset's)")
-    g.add_argument("--cem-scale", type=_floats(3), default=None, help="initial std dx,dy,yaw (default: the dataset's)")
+    g.add_argument("--cem-mu", type=_floats(3), help="initial mean dx,dy,yaw (default: the dataset's)")
+    g.add_argument("--cem-scale", type=_floats(3), help="initial std dx,dy,yaw (default: the dataset's)")
+    p.set_defaults(cem_preset=preset)
 
 
 def cem_config(a):
-    from mwmjax.model import SamplerConfig
-    from mwmjax.plan import CEMConfig
+    """The CEMConfig of the preset with the options given on the command line."""
+    import dataclasses
 
-    return CEMConfig(num_samples=a.num_samples, topk=a.topk, iterations=a.iterations, repeats=a.repeats,
-                     aggregate=a.aggregate, len_traj=a.len_traj, sampler=SamplerConfig.parse(a.sampler), refit=a.refit,
-                     select=a.select, chunk=a.chunk, context=a.context, mu=a.cem_mu, scale=a.cem_scale)
+    from mwmjax.model import SamplerConfig
+    from mwmjax.plan import ROBOT_CEM, CEMConfig
+
+    kw = given(a, CEM_OPTIONS)
+    if "sampler" in kw:
+        kw["sampler"] = SamplerConfig.parse(kw["sampler"])
+    return dataclasses.replace(ROBOT_CEM if a.cem_preset == "robot" else CEMConfig(), **kw)
 
 
 def load_model(a):
@@ -109,14 +132,14 @@ def register(sub):
     add_model_args(r)
     r.add_argument("--data", required=True, help="NWM-format dataset folder")
     r.add_argument("--split", default="test")
-    r.add_argument("--samplers", type=_list(), default=("ddim25", "ddim5", "ddpm250"))
-    r.add_argument("--modes", type=_list(), default=("rollout", "time"))
-    r.add_argument("--rollout-fps", type=_list(int), default=(1,), help="rollout-mode frame rates (NWM: 1,4)")
-    r.add_argument("--horizons", type=_list(float), default=(1, 2, 4, 8, 16), help="seconds")
-    r.add_argument("--num-future", type=int, default=64, help="future frames per sample (64 = 16 s at 4 Hz)")
-    r.add_argument("--batch-size", type=int, default=8)
-    r.add_argument("--max-samples", type=int, default=None)
-    r.add_argument("--context", choices=("latent", "pixel"), default="latent")
+    r.add_argument("--samplers", type=_list(), help="e.g. ddim25,ddim5,ddpm250")
+    r.add_argument("--modes", type=_list(), help="rollout and/or time")
+    r.add_argument("--rollout-fps", type=_list(int), help="rollout-mode frame rates (NWM: 1,4)")
+    r.add_argument("--horizons", type=_list(float), help="seconds")
+    r.add_argument("--num-future", type=int, help="future frames per sample (64 = 16 s at 4 Hz)")
+    r.add_argument("--batch-size", type=int)
+    r.add_argument("--max-samples", type=int, help="default: every sample of the split")
+    r.add_argument("--context", choices=("latent", "pixel"))
     r.add_argument("--inception-weights", default=None, help="pytorch-fid's Inception .pth for FID (else unavailable)")
     r.add_argument("--out", required=True)
     r.set_defaults(func=run_rollout)
@@ -125,11 +148,11 @@ def register(sub):
     add_model_args(pl)
     pl.add_argument("--data", required=True)
     pl.add_argument("--split", default="test")
-    pl.add_argument("--batch-size", type=int, default=8)
-    pl.add_argument("--max-samples", type=int, default=None)
-    pl.add_argument("--figures", type=int, default=3)
+    pl.add_argument("--batch-size", type=int, help="episodes per plan call")
+    pl.add_argument("--max-samples", type=int, help="default: every sample of the split")
+    pl.add_argument("--figures", type=int)
     pl.add_argument("--out", required=True)
-    add_cem_args(pl)
+    add_cem_args(pl, "benchmark")
     pl.set_defaults(func=run_plan)
 
     n = s.add_parser("nav", help="image-goal navigation in the built-in world, open and closed loop")
@@ -137,15 +160,15 @@ def register(sub):
     w = n.add_mutually_exclusive_group()
     w.add_argument("--synth-data", default=None, help="a `mwm data synth` folder: navigate in the world it was recorded in")
     w.add_argument("--world-seed", type=int, default=0, help="else this procedural world")
-    n.add_argument("--world-size", type=int, default=20)
-    n.add_argument("--episodes", type=int, default=16)
-    n.add_argument("--modes", type=_list(), default=("open", "closed"))
-    n.add_argument("--replan-every", type=int, default=2)
-    n.add_argument("--success-radius", type=float, default=0.5, help="metres")
-    n.add_argument("--min-goal-distance", type=float, default=1.0, help="metres")
-    n.add_argument("--figures", type=int, default=3)
+    n.add_argument("--world-size", type=int, help="grid cells per side (default: WorldConfig's)")
+    n.add_argument("--episodes", type=int)
+    n.add_argument("--modes", type=_list(), help="open and/or closed")
+    n.add_argument("--replan-every", type=int, help="closed loop: executed steps between plans")
+    n.add_argument("--success-radius", type=float, help="metres")
+    n.add_argument("--min-goal-distance", type=float, help="metres")
+    n.add_argument("--figures", type=int)
     n.add_argument("--out", required=True)
-    add_cem_args(n, iterations=3, repeats=1, aggregate="mean")
+    add_cem_args(n, "robot")
     n.set_defaults(func=run_nav)
     p.set_defaults(func=lambda a: (p.print_help(), 0)[1])
 
@@ -167,9 +190,9 @@ def run_rollout(a) -> int:
         from mwmjax.metrics import load_inception
 
         inception = load_inception(a.inception_weights)
-    rc = E.RolloutEvalConfig(samplers=a.samplers, modes=a.modes, rollout_fps=a.rollout_fps, horizons_s=a.horizons,
-                             num_future=a.num_future, batch_size=a.batch_size, max_samples=a.max_samples, seed=a.seed,
-                             context=a.context)
+    rc = E.RolloutEvalConfig(seed=a.seed, **given(a, {
+        "samplers": "samplers", "modes": "modes", "rollout_fps": "rollout_fps", "horizons": "horizons_s",
+        "num_future": "num_future", "batch_size": "batch_size", "max_samples": "max_samples", "context": "context"}))
     res = E.eval_rollout(wm, ds, rc, lpips=(params, cfg), inception=inception, out_dir=a.out, spec=spec)
     res["lpips_weights"] = src
     E.write_json(f"{a.out}/rollout.json", res)
@@ -183,8 +206,8 @@ def run_plan(a) -> int:
     wm = load_model(a)
     ds, spec = _open_data(a, wm)
     params, cfg, src = load_lpips(a)
-    res = E.eval_plan(wm, ds, cem_config(a), scorer=LPIPSScorer(params, cfg), batch_size=a.batch_size,
-                      max_samples=a.max_samples, seed=a.seed, figures=a.figures, out_dir=a.out, spec=spec)
+    res = E.eval_plan(wm, ds, cem_config(a), scorer=LPIPSScorer(params, cfg), seed=a.seed, out_dir=a.out, spec=spec,
+                      **given(a, {"batch_size": "batch_size", "max_samples": "max_samples", "figures": "figures"}))
     res["lpips_weights"] = src
     E.write_json(f"{a.out}/plan.json", res)
     return _done(res, a.out, "plan")
@@ -195,19 +218,20 @@ def run_nav(a) -> int:
     from mwmjax.plan import LPIPSScorer
 
     wm = load_model(a)
-    fov = 90.0
+    kw = given(a, {"episodes": "episodes", "modes": "modes", "replan_every": "replan_every",
+                   "success_radius": "success_radius", "min_goal_distance": "min_goal_distance", "figures": "figures"})
     if a.synth_data:
         from mwmjax.sim.synth import load_world
 
         world, meta = load_world(a.synth_data)
-        fov = float(meta.get("fov_deg", fov))  # render what the recorded camera saw
+        if "fov_deg" in meta:
+            kw["fov_deg"] = float(meta["fov_deg"])  # render what the recorded camera saw
     else:
         from mwmjax.sim.world import WorldConfig, make_world
 
-        world = make_world(a.world_seed, WorldConfig(size=a.world_size))
+        world = make_world(a.world_seed, WorldConfig(**given(a, {"world_size": "size"})))
     params, cfg, src = load_lpips(a)
-    nav = E.NavConfig(episodes=a.episodes, modes=a.modes, replan_every=a.replan_every, success_radius=a.success_radius,
-                      min_goal_distance=a.min_goal_distance, seed=a.seed, figures=a.figures, fov_deg=fov)
+    nav = E.NavConfig(seed=a.seed, **kw)
     res = E.eval_nav(wm, world, cem_config(a), nav, scorer=LPIPSScorer(params, cfg), out_dir=a.out)
     res["lpips_weights"] = src
     E.write_json(f"{a.out}/nav.json", res)

@@ -40,12 +40,6 @@ def _float_dtype(xp, x):
     return dt if xp.issubdtype(dt, xp.floating) else xp.float64 if xp is np else xp.float32
 
 
-def wrap_angle(a):
-    """Angles → [−π, π) as (a + π) mod 2π − π: numpy in, numpy out; JAX in, JAX out."""
-    xp = _xp(a)
-    return (xp.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
 def angle_difference(theta1, theta2):
     """theta2 − theta1 wrapped to [-π, π) (broadcasting)."""
     xp = _xp(theta1, theta2)

@@ -22,8 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax.data.actions import wrap_angle
 from mwmjax.errors import MWMError
+from mwmjax.geometry import wrap_angle
 from mwmjax.sim.world import World
 
 

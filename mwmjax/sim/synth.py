@@ -26,14 +26,13 @@ import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_dir
-from mwmjax.sim.render import render_poses
-from mwmjax.sim.robot import RobotConfig, bfs_distances, cell_of, shortest_path, step_batch
-from mwmjax.sim.world import WorldConfig, make_world
+
+# The simulator modules (and so JAX) are imported inside the functions: `mwm --help` imports this
+# module through `mwm data synth` and must stay quick.
 
 META_FILE = "synth_meta.json"
 
@@ -72,6 +71,8 @@ class SynthConfig:
 class _Operator:
     """One trajectory's scripted driver. `act(pose, collided)` -> action (dx, dy, dyaw) for the next frame."""
     def __init__(self, world, rng: np.random.Generator, cfg: SynthConfig):
+        from mwmjax.sim.robot import RobotConfig
+
         self.world, self.rng, self.cfg = world, rng, cfg
         self.wall = np.asarray(world.wall)
         self.radius = RobotConfig().radius
@@ -87,6 +88,8 @@ class _Operator:
         return np.array([ix + off[0], iy + off[1], self.rng.uniform(-np.pi, np.pi)], np.float32)
 
     def _new_goal(self, pose):
+        from mwmjax.sim.robot import bfs_distances, cell_of, shortest_path
+
         here = cell_of(pose)
         dist = bfs_distances(self.world, here)
         far = np.argwhere(np.isfinite(dist) & (dist >= self.cfg.min_goal_distance))
@@ -160,6 +163,10 @@ def simulate_poses(world, seed: int, n_traj: int, traj_len: int, cfg: SynthConfi
     Returns poses (n_traj, traj_len, 3) float32 (yaw in [−π, π)) and collided (n_traj, traj_len − 1) bool.
     Trajectory i depends only on (seed, i), not on n_traj.
     """
+    import jax.numpy as jnp
+
+    from mwmjax.sim.robot import step_batch
+
     if n_traj < 1 or traj_len < 1:
         raise MWMError(f"need at least one trajectory of one frame, got num_traj={n_traj}, traj_len={traj_len}")
     ops = [_Operator(world, np.random.default_rng(np.random.SeedSequence([int(seed), 1, i])), cfg) for i in range(n_traj)]
@@ -192,6 +199,9 @@ def synth_arrays(
 
     The world is `make_world(world_seed or seed, world_config)`.
     """
+    from mwmjax.sim.render import render_poses
+    from mwmjax.sim.world import WorldConfig, make_world
+
     world = make_world(seed if world_seed is None else world_seed, world_config or WorldConfig())
     poses, _ = simulate_poses(world, seed, n_traj, traj_len, cfg)
     frames = render_poses(world, poses, (image_size, image_size), cfg.fov_deg)
@@ -235,6 +245,8 @@ def write_dataset(out, names, frames_jpeg, poses, train, test, meta: dict, overw
 
 def load_world(dataset_root):
     """Rebuild the world a synthetic dataset was recorded in (from its synth_meta.json)."""
+    from mwmjax.sim.world import WorldConfig, make_world
+
     path = Path(dataset_root) / META_FILE
     if not path.exists():
         raise MWMError(f"{path} not found: {dataset_root} is not a dataset written by `mwm data synth`")
