@@ -1,8 +1,8 @@
 """Package the demo's trained models into `mwmjax/assets/demo/` with a manifest of how they were made.
 
-    mwm train stage1 --config experiments/configs/demo_stage1.yaml --out runs/demo/stage1
-    mwm train acc    --config experiments/configs/demo_acc.yaml    --out runs/demo/acc
-    mwm train acc    --config experiments/configs/demo_acc.yaml    --out runs/demo/acc_l2 --set acc.loss=l2
+    mwm train stage1 --config demo_stage1 --out runs/demo/stage1
+    mwm train acc    --config demo_acc    --out runs/demo/acc
+    mwm train acc    --config demo_acc    --out runs/demo/acc_l2 --set acc.loss=l2
     python experiments/make_demo_assets.py --runs runs/demo
 
 (`mwm demo --retrain` runs the same two trainings itself.)
@@ -46,9 +46,9 @@ def main():
     wm, extra = load_model(ASSETS / "stage1.safetensors")
     _, acc_extra = load_model(acc / "model.safetensors")
     manifest = {
-        "command": "mwm train stage1 --config experiments/configs/demo_stage1.yaml --out runs/demo/stage1 && "
-                   "mwm train acc --config experiments/configs/demo_acc.yaml --out runs/demo/acc && "
-                   "mwm train acc --config experiments/configs/demo_acc.yaml --out runs/demo/acc_l2 --set acc.loss=l2",
+        "command": "mwm train stage1 --config demo_stage1 --out runs/demo/stage1 && "
+                   "mwm train acc --config demo_acc --out runs/demo/acc && "
+                   "mwm train acc --config demo_acc --out runs/demo/acc_l2 --set acc.loss=l2",
         "stage1": {"config": extra["config"], "steps": extra["step"], "final_metrics": _last(s1 / "metrics.jsonl"),
                    "data_seed": extra["config"]["data"]["sim"], "sha256": _sha(ASSETS / "stage1.safetensors")},
         "acc": {"config": acc_extra["config"], "steps": acc_extra["step"], "final_metrics": _last(acc / "metrics.jsonl"),

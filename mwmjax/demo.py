@@ -1,14 +1,15 @@
 """`mwm demo`: the paper's comparison in miniature, in the built-in world, on a CPU.
 
-Three rows, all measured in this run on held-out episodes of the built-in world:
+Four rows, all measured in this run on held-out episodes of the built-in world:
   Stage I, DDIM 25 · Stage I, DDIM 5 (the NWM-style baseline) · Stage I + ACC + ICSD, DDIM 5 (MWM)
+  · the same post-training with the latent L2 loss (MWM (L2))
 with rollout LPIPS at 1/2/4/8/16 model steps (NWM's 1-fps rollout protocol), open- and
 closed-loop image-goal navigation with the chosen actions executed by the simulated robot
 (SR with a Wilson interval, NE, collisions), planning ATE/RPE (NWM's Table III protocol on the
 held-out split) and milliseconds per plan.
 
 Models: by default the small checkpoints shipped in `mwmjax/assets/demo/` (trained by this
-project's own pipeline from `experiments/configs/demo_*.yaml`, see the manifest beside them);
+project's own pipeline from `mwmjax/configs/demo_*.yaml`, see the manifest beside them);
 `retrain=True` rebuilds them from nothing; `quick=True` runs the whole pipeline at toy size.
 """
 

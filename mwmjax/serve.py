@@ -49,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import plan as P
-from mwmjax.data.transforms import decode_bgr, preprocess_bgr, to_unit_range
+from mwmjax.data.transforms import decode_bgr, encode_image, preprocess_bgr, to_uint8, to_unit_range
 from mwmjax.errors import MWMError
 from mwmjax.model import WorldModel
 
@@ -152,13 +152,7 @@ def decode_image(v, what: str, hw: tuple[int, int], preprocess: bool) -> np.ndar
 
 def encode_jpeg(img, quality: int) -> str:
     """(H, W, 3) in [−1, 1] -> base64 JPEG."""
-    import cv2
-
-    u8 = np.clip((np.clip(np.asarray(img, np.float32), -1, 1) + 1) * 127.5 + 0.5, 0, 255).astype(np.uint8)
-    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(u8[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
-    if not ok:
-        raise MWMError("OpenCV could not encode a JPEG")
-    return base64.b64encode(buf.tobytes()).decode("ascii")
+    return base64.b64encode(encode_image(to_uint8(img), ".jpg", quality)).decode("ascii")
 
 
 def _vec3(v, name: str):
