@@ -10,7 +10,6 @@ import math
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from models import random_lpips, tiny_model
 
 from mwmjax import evaluate as E
 from mwmjax import metrics as M
@@ -21,6 +20,8 @@ from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig
 from mwmjax.model import SamplerConfig, save_model
 from mwmjax.sim.world import WorldConfig, make_world
+
+from models import random_lpips, tiny_model
 
 SIM = load_dataset_spec("sim")
 S2 = SamplerConfig("ddim", 2)

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from models import random_lpips, tiny_model
 
 from mwmjax import diffusion as D
 from mwmjax import plan as P
@@ -23,6 +22,8 @@ from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, lpips
 from mwmjax.model import SamplerConfig
 from mwmjax.sim.robot import world_displacement
+
+from models import random_lpips, tiny_model
 
 S1 = SamplerConfig("ddim", 2)  # NWM respacing "2": steps 999 and 0 ("1" would be step 0 only)
 

@@ -13,11 +13,12 @@ import urllib.request
 import cv2
 import numpy as np
 import pytest
-from models import tiny_model
 
 from mwmjax import plan as P
 from mwmjax.model import SamplerConfig
 from mwmjax.serve import PlanService, ServeConfig, Server
+
+from models import tiny_model
 
 CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=1, len_traj=3, sampler=SamplerConfig("ddim", 2))
 
