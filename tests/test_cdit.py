@@ -43,10 +43,20 @@ def test_forward_matches_nwm(model, io):
     np.testing.assert_allclose(np.asarray(out), nhwc(io["out"]), rtol=1e-4, atol=1e-5)
 
 
-def test_model_weights_differ_from_ema(fixtures):
-    p_ema, _ = load_nwm(fixtures / "cdit_nwm.pth.tar", which="ema", num_heads=4)
-    p_model, _ = load_nwm(fixtures / "cdit_nwm.pth.tar", which="model", num_heads=4)
-    assert jax.tree_util.tree_structure(p_ema) == jax.tree_util.tree_structure(p_model)
+def test_which_model_and_which_ema_load_their_own_weights(fixtures, io):
+    """The checkpoint's "model" weights are "ema" + N(0, 0.01): each must reproduce its own
+    reference forward (cdit_io_model.npz / cdit_io.npz), and not the other's."""
+    p_ema, cfg = load_nwm(fixtures / "cdit_nwm.pth.tar", which="ema", num_heads=4)
+    p_model, cfg_m = load_nwm(fixtures / "cdit_nwm.pth.tar", which="model", num_heads=4)
+    assert cfg_m == cfg and jax.tree_util.tree_structure(p_ema) == jax.tree_util.tree_structure(p_model)
+    args = (nhwc(io["x"]), io["t"], io["y"], nhwc(io["x_cond"]), io["rel_t"])
+    f = jax.jit(cdit.apply, static_argnums=1)
+    out_ema, out_model = np.asarray(f(p_ema, cfg, *args)), np.asarray(f(p_model, cfg, *args))
+    want_model = nhwc(np.load(fixtures / "cdit_io_model.npz")["out"])
+    np.testing.assert_allclose(out_model, want_model, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out_ema, nhwc(io["out"]), rtol=1e-4, atol=1e-5)
+    # the two references are far apart compared with the tolerance, so a swapped `which` fails
+    assert np.abs(want_model - nhwc(io["out"])).max() > 100 * 1e-4 * np.abs(want_model).max()
 
 
 def test_vmap_and_bf16(model, io):

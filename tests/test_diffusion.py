@@ -93,6 +93,63 @@ def test_ddpm_loop_with_recorded_noise(ref, denoiser, r):
     np.testing.assert_allclose(nchw(x), ref[f"{k}/ddpm_final"], atol=1e-3)
 
 
+# ---------------------------------------------------------------------------- near-ideal denoiser
+# diffusion_nwm_unit.npz: the same samplers driven by model(x, t) = [√(1−ᾱ_t)·x + δ·ε_cdit, v_cdit]
+# (the Bayes-optimal ε for unit-Gaussian data plus a small CDiT term, the CDiT's variance channels
+# as they are), so every sample and x̂0 is O(1) and absolute tolerances mean something.
+@pytest.fixture(scope="module")
+def unit(fixtures):
+    return dict(np.load(fixtures / "diffusion_nwm_unit.npz"))
+
+
+@pytest.fixture(scope="module")
+def unit_denoiser(fixtures, unit):
+    params, cfg = load_nwm(fixtures / "cdit_nwm.pth.tar", which="ema", num_heads=4)
+    io = np.load(fixtures / "cdit_io.npz")
+    y, xc, rel_t = io["y"], nhwc(io["x_cond"]), io["rel_t"]
+    root = jnp.asarray(np.sqrt(1.0 - np.cumprod(1.0 - D.linear_betas(1000))), jnp.float32)  # √(1−ᾱ_t), original t
+    delta = float(unit["delta"])
+
+    def fn(x, t):
+        out = cdit.apply(params, cfg, x, t, y, xc, rel_t)
+        return jnp.concatenate([root[t].reshape(-1, 1, 1, 1) * x + delta * out[..., :4], out[..., 4:]], axis=-1)
+
+    return fn
+
+
+def _x0_atol(s: D.Schedule) -> np.ndarray:
+    """Per-step tolerance of x̂0 = a·x_t − b·ε with a = √(1/ᾱ), b = √(1/ᾱ − 1): at the top step
+    a ≈ b ≈ 157, so x̂0 is the difference of two O(500) float32 products, and the float32
+    rounding of x_t and ε (~1e-7 each) comes back ×157 — about 1e-4 there, 1e-5 where ᾱ ≈ 1."""
+    return 1e-5 + 6e-7 * np.asarray(s.sqrt_recip_alphas_cumprod)[::-1]
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_ddim_loop_every_step_unit_scale(unit, unit_denoiser, r):
+    k = r.replace(",", "_")
+    s = D.make_schedule(r)
+    x, (samples, x0s) = jax.jit(lambda z: D.ddim_sample(unit_denoiser, s, z, return_all=True))(nhwc(unit["z"]))
+    assert np.abs(unit[f"{k}/ddim_pred_xstart"]).max() < 10  # O(1): absolute tolerances are meaningful
+    np.testing.assert_allclose(nchw(samples), unit[f"{k}/ddim_samples"], rtol=0, atol=1e-5)
+    err = np.abs(nchw(x0s) - unit[f"{k}/ddim_pred_xstart"]).max(axis=(1, 2, 3, 4))  # per loop step, top first
+    tol = _x0_atol(s)
+    assert np.all(err <= tol), f"x̂0 off at loop steps {np.flatnonzero(err > tol)}: {err[err > tol]} > {tol[err > tol]}"
+    np.testing.assert_allclose(nchw(x), unit[f"{k}/ddim_samples"][-1], rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("r", RESPACINGS)
+def test_ddpm_loop_and_eta05_step_unit_scale(unit, unit_denoiser, r):
+    k = r.replace(",", "_")
+    s = D.make_schedule(r)
+    z = nhwc(unit["z"])
+    x = jax.jit(lambda z, n: D.ddpm_sample(unit_denoiser, s, z, noise=n))(z, nhwc(unit[f"{k}/ddpm_noise"]))
+    np.testing.assert_allclose(nchw(x), unit[f"{k}/ddpm_final"], rtol=0, atol=1e-5)
+    top = s.num_steps - 1
+    out, _ = D.ddim_step(s, unit_denoiser(z, jnp.full((3,), s.timestep_map[top])), z, top, eta=0.5,
+                         noise=nhwc(unit[f"{k}/ddim_eta05_step_noise"]))
+    np.testing.assert_allclose(nchw(out), unit[f"{k}/ddim_eta05_step_sample"], rtol=0, atol=1e-5)
+
+
 def test_training_losses(ref, denoiser):
     s = D.make_schedule(None)
     out = D.training_losses(denoiser, s, nhwc(ref["train/x_start"]), ref["train/t"], nhwc(ref["train/noise"]))
