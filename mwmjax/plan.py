@@ -12,8 +12,10 @@ plan for a batch of episodes — iterations × samples × repeats × rollout ste
 is one jitted function; `CEMConfig.chunk` bounds how many candidates run through the model at
 once (`lax.map` over chunks).
 
-Keys: every rollout row has its own key and every draw is `fold_in(row_key, step)`, so a
-candidate's prediction does not depend on its chunk or its position in the batch.
+Keys: every episode has its own key (one key is split into E), every rollout row has its own key
+derived from its episode's, and every draw is `fold_in(row_key, step)`, so a candidate's prediction
+does not depend on its chunk or its position in the batch, and permuting the episodes (with their
+keys) permutes the plans.
 
 Differences from NWM, on purpose (see the README):
 - the context window holds latents (the prediction is appended as a latent). NWM decodes, clips
@@ -476,7 +478,8 @@ def _std(x, axis):
     return jnp.std(x, axis=axis, ddof=1)
 
 
-def _cem_core(wm: WorldModel, ctx, goal, key, mu0, std0, n_steps, scorer, cfg: CEMConfig, goal_kind: str):
+def _cem_core(wm: WorldModel, ctx, goal, keys, mu0, std0, n_steps, scorer, cfg: CEMConfig, goal_kind: str):
+    """keys: (E,) episode keys; every draw of episode e derives from keys[e] alone."""
     TRACE_COUNT["cem"] += 1
     e = ctx.shape[0]
     S, R, K, Lt = cfg.num_samples, cfg.repeats, cfg.topk, cfg.len_traj
@@ -504,14 +507,16 @@ def _cem_core(wm: WorldModel, ctx, goal, key, mu0, std0, n_steps, scorer, cfg: C
 
     def iteration(carry, i):
         mu, std = carry[:2]
-        ki = jax.random.fold_in(key, i)
-        samples = mu[:, None] + std[:, None] * normal(jax.random.fold_in(ki, 0), (e, S, 3))
+        ki = jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)  # (E,) this iteration's episode keys
+        samples = mu[:, None] + std[:, None] * jax.vmap(lambda k: normal(jax.random.fold_in(k, 0), (S, 3)))(ki)
         d, p, y = candidates(samples)
         rep = lambda a: jnp.broadcast_to(a[:, None], (e, R) + a.shape[1:]).reshape((e * R * S,) + a.shape[2:])  # noqa: E731
         ep = jnp.repeat(jnp.arange(e), R * S)
-        keys = jax.random.split(jax.random.fold_in(ki, 1), e * R * S)
+        # R·S independent row keys per episode, in the (E, R, S) order of `ep` and `rep`
+        rows = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), R * S))(ki)
+        rows = rows.reshape((e * R * S,) + rows.shape[2:])
         n = jnp.repeat(n_steps, R * S)
-        out = chunked_map(evaluate, (ep, rep(d), rep(p), rep(y), keys, n), cfg.chunk)
+        out = chunked_map(evaluate, (ep, rep(d), rep(p), rep(y), rows, n), cfg.chunk)
         raw = out[0].reshape(e, R, S)
         scores = jnp.max(raw, axis=1) if cfg.aggregate == "best" else jnp.mean(raw, axis=1)
         top, idx = jax.lax.top_k(scores, K)
@@ -541,8 +546,8 @@ def _cem_core(wm: WorldModel, ctx, goal, key, mu0, std0, n_steps, scorer, cfg: C
     deltas = plan_deltas(chosen, Lt, n_steps, amin, amax)
     positions, yaw = plan_path(deltas, n_steps, amin, amax)
     if cfg.final_rollout:
-        keys = jax.random.split(jax.random.fold_in(key, cfg.iterations), e)
-        term = rollout(wm, ctx, deltas, rel, keys, cfg.sampler, context=cfg.context, return_all=False, n_active=n_steps)
+        final = jax.vmap(lambda k: jax.random.fold_in(k, cfg.iterations))(keys)
+        term = rollout(wm, ctx, deltas, rel, final, cfg.sampler, context=cfg.context, return_all=False, n_active=n_steps)
         img = decode_frames(wm, term) if scorer.needs_image else None
         score = jnp.asarray(scorer(term, img, positions, yaw, goal_state), jnp.float32)
     else:
@@ -594,6 +599,14 @@ def initial_distribution(wm: WorldModel, cfg: CEMConfig, e: int, mu=None, scale=
     return jnp.broadcast_to(m, (e, 3)), jnp.broadcast_to(s, (e, 3))
 
 
+def episode_keys(key, e: int):
+    """One key -> E episode keys (`jax.random.split`); E episode keys pass through."""
+    keys = row_keys(key, e)
+    if keys.shape[0] != e:
+        raise MWMError(f"CEM: {keys.shape[0]} episode keys for {e} episodes (pass one key or one per episode)")
+    return keys
+
+
 def _prepare_call(wm, cfg: CEMConfig, ctx_latents, goal, scorer, goal_kind, mu, scale, n_steps):
     if goal_kind not in ("image", "latent"):
         raise MWMError(f"goal_kind must be 'image' or 'latent', got {goal_kind!r}")
@@ -618,15 +631,16 @@ def cem_plan(wm: WorldModel, ctx_latents, goal, key, cfg: CEMConfig = CEMConfig(
 
     ctx_latents: (E, ctx, h, w, c) · goal: what the scorer compares against, per episode — for
     the default −LPIPS scorer goal images (E, H, W, 3) in [−1, 1], or goal latents
-    (E, h, w, c) with goal_kind="latent" (decoded first) · key: PRNG key · scorer: None (−LPIPS
-    with the cached pretrained AlexNet weights), a scorer object or a callable (see
+    (E, h, w, c) with goal_kind="latent" (decoded first) · key: one PRNG key (split into E
+    episode keys) or (E,) episode keys; episode e's plan depends only on its own inputs and key ·
+    scorer: None (−LPIPS with the cached pretrained AlexNet weights), a scorer object or a callable (see
     `FunctionScorer`) · mu, scale: (3,) or (E, 3) initial distribution (default: cfg, then the
     dataset's) · n_steps: None or (E,) int remaining horizon in 1..L (closed-loop replanning).
     A second call with the same shapes and config reuses the compilation.
     """
     scorer = as_scorer(default_scorer() if scorer is None else scorer)
     ctx_latents, goal, m, s, n = _prepare_call(wm, cfg, ctx_latents, goal, scorer, goal_kind, mu, scale, n_steps)
-    args = (wm, ctx_latents, goal, key, m, s, n, scorer)
+    args = (wm, ctx_latents, goal, episode_keys(key, ctx_latents.shape[0]), m, s, n, scorer)
     exe, _ = _executable(args, dataclasses.replace(cfg, mu=None, scale=None), goal_kind)  # mu, scale are traced
     return exe(*args)
 
@@ -644,8 +658,8 @@ class Planner:
         e = self.ctx_shape[0]
         m, s = initial_distribution(wm, cfg, e)
         f32 = lambda a: jax.ShapeDtypeStruct(a.shape, jnp.float32)  # noqa: E731
-        args = (wm, f32(ctx_example), jax.tree_util.tree_map(f32, goal_example), jax.random.PRNGKey(0), m, s,
-                jnp.full((e,), cfg.len_traj, jnp.int32), self.scorer)
+        args = (wm, f32(ctx_example), jax.tree_util.tree_map(f32, goal_example), episode_keys(jax.random.PRNGKey(0), e),
+                m, s, jnp.full((e,), cfg.len_traj, jnp.int32), self.scorer)
         self._exe, self.compile_s = _executable(args, dataclasses.replace(cfg, mu=None, scale=None), goal_kind)
 
     @property
@@ -659,7 +673,7 @@ class Planner:
         got = jax.tree_util.tree_map(lambda a: tuple(a.shape), goal)
         if got != self.goal_shape:
             raise MWMError(f"this planner was compiled for goals {self.goal_shape}, got {got}")
-        return self._exe(wm, ctx_latents, goal, key, m, s, n, self.scorer)
+        return self._exe(wm, ctx_latents, goal, episode_keys(key, self.episodes), m, s, n, self.scorer)
 
 
 # ============================================================================ executing a plan

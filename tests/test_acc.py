@@ -77,6 +77,8 @@ def test_one_compile_every_k_and_frozen_backbone(tiny):
     for i in range(20):
         state, m = step(state, _batch(jax.random.PRNGKey(100 + i)), jax.random.PRNGKey(i), frozen)
         ks.add(int(m["k"]))
+        # the step's k is the named draw on its key's first split (whose law test_learning checks)
+        assert int(m["k"]) == int(acc.truncation_index(jax.random.split(jax.random.PRNGKey(i), 3)[0], 5))
         losses.append(float(m["loss"]))
     assert len(traces) == 1, "acc_step retraced"
     assert len(ks) >= 3, ks

@@ -339,3 +339,128 @@ def test_plan_poses_to_world(x, y, a, dx, dy):
     # Every waypoint faces the direction of travel (the heading of the repeated step).
     head = a + math.atan2(float(A.unnormalize_data(np.array([dx, dy]))[1]), float(A.unnormalize_data(np.array([dx, dy]))[0]))
     assert np.allclose(np.cos(w[:, 2]), math.cos(head), atol=1e-4) and np.allclose(np.sin(w[:, 2]), math.sin(head), atol=1e-4)
+
+
+# ============================================================================ CEM branches
+# One small config per branch (each config is one compilation); the goal images are random.
+BRANCH = P.CEMConfig(num_samples=6, topk=2, iterations=1, repeats=3, aggregate="best", select="best", len_traj=2,
+                     sampler=S1, keep_latents=True, final_rollout=False)
+
+
+@pytest.fixture(scope="module")
+def branch_goal():
+    return jnp.asarray(np.random.default_rng(11).uniform(-1, 1, (2, 32, 32, 3)), jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def best_and_mean(wm, ctx, branch_goal):
+    key = jax.random.PRNGKey(21)
+    best = P.cem_plan(wm, ctx, branch_goal, key, BRANCH, P.PixelScorer())
+    mean = P.cem_plan(wm, ctx, branch_goal, key, dataclasses.replace(BRANCH, aggregate="mean", select="mean"),
+                      P.PixelScorer())
+    return best, mean
+
+
+def _raw_scores(wm, latents, goal):
+    """Per-repeat PixelScorer scores of kept terminal latents (E, R, S, h, w, c) -> (E, R, S)."""
+    e, r, s = latents.shape[:3]
+    img = np.asarray(jnp.clip(wm.decode(latents.reshape((-1,) + latents.shape[3:])), -1, 1)).reshape(e, r, s, -1)
+    return -np.mean(np.abs(img - np.asarray(goal).reshape(e, 1, 1, -1)), axis=-1)
+
+
+def test_cem_repeats_draw_independent_noise(best_and_mean):
+    """The R repeats of one candidate (same actions) are rolled out from different noise: their
+    terminal frames all differ, so "best of 3" is not "best of 1"."""
+    lat = np.asarray(best_and_mean[0].latents)  # (E, R, S, h, w, c)
+    for a in range(3):
+        for b in range(a + 1, 3):
+            gap = np.abs(lat[:, a] - lat[:, b]).reshape(2, 6, -1).max(-1)
+            assert gap.min() > 1e-2, (a, b, gap)
+
+
+def test_cem_aggregate_best_and_mean_over_repeats(wm, best_and_mean, branch_goal):
+    """Same key, same candidates: "best" is the max over repeats of the raw scores, "mean" their
+    mean, so best >= mean everywhere and > wherever the repeats differ."""
+    best, mean = best_and_mean
+    np.testing.assert_array_equal(np.asarray(best.samples), np.asarray(mean.samples))
+    np.testing.assert_allclose(np.asarray(best.latents), np.asarray(mean.latents), rtol=1e-6, atol=1e-6)
+    raw = _raw_scores(wm, np.asarray(best.latents), branch_goal)
+    np.testing.assert_allclose(np.asarray(best.scores), raw.max(axis=1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(mean.scores), raw.mean(axis=1), rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(best.scores) > np.asarray(mean.scores) + 1e-5)
+
+
+def test_cem_select_best_and_mean(best_and_mean):
+    """select="best" returns the last iteration's best candidate; select="mean" the refit mean."""
+    best, mean = best_and_mean
+    i = np.argmax(np.asarray(best.scores), axis=1)
+    np.testing.assert_array_equal(np.asarray(best.best_sample), np.asarray(best.samples)[np.arange(2), i])
+    np.testing.assert_array_equal(np.asarray(best.best_score), np.asarray(best.scores).max(axis=1))
+    np.testing.assert_allclose(np.asarray(best.deltas), np.asarray(P.plan_deltas(best.best_sample, 2)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(mean.deltas), np.asarray(P.plan_deltas(mean.mu, 2)), rtol=1e-6, atol=1e-7)
+    assert not np.allclose(np.asarray(best.deltas), np.asarray(mean.deltas))
+
+
+@jax.jit
+def _pixel_by_hand(wm, ctx, acts, rel, keys):
+    c, out = ctx, []
+    for j in range(acts.shape[1]):
+        sk = jax.vmap(lambda k: jax.random.fold_in(k, j))(keys)
+        z = P.sample_rows(wm.denoiser(c, acts[:, j], rel[:, j]), S1, sk, ctx.shape[2:])
+        out.append(z)
+        c = jnp.concatenate([c[:, 1:], wm.encode(jnp.clip(wm.decode(z), -1, 1))[:, None]], axis=1)
+    return jnp.stack(out, 1)
+
+
+def test_rollout_pixel_context_is_the_clipped_decode_re_encoded(wm, ctx):
+    """context="pixel" pushes encode(clip(decode(z))) into the window; "latent" pushes z."""
+    acts = jnp.asarray(np.random.default_rng(12).uniform(-0.5, 0.5, (2, 3, 3)), jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(13), 2)
+    rel = jnp.full((2, 3), 1 / 128, jnp.float32)
+    got = P.rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="pixel")
+    latent = P.rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="latent")
+    np.testing.assert_allclose(np.asarray(got), np.asarray(_pixel_by_hand(wm, ctx, acts, rel, keys)), rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(latent).max()) > 1.5  # predictions leave [−1, 1], so the clip matters ...
+    assert not np.allclose(np.asarray(got[:, 1:]), np.asarray(latent[:, 1:]), atol=1e-3)  # ... from step 2 on
+    np.testing.assert_allclose(np.asarray(got[:, 0]), np.asarray(latent[:, 0]), rtol=1e-6)  # not before
+
+
+def test_cem_context_mode_reaches_the_rollouts(wm, ctx, branch_goal, best_and_mean):
+    """With context="pixel" the same candidates and keys give different terminal (second-step)
+    frames (the rollout test above shows what the pixel context is)."""
+    best, _ = best_and_mean
+    pix = P.cem_plan(wm, ctx, branch_goal, jax.random.PRNGKey(21), dataclasses.replace(BRANCH, context="pixel"),
+                     P.PixelScorer())
+    np.testing.assert_array_equal(np.asarray(pix.samples), np.asarray(best.samples))
+    assert not np.allclose(np.asarray(pix.latents), np.asarray(best.latents), atol=1e-3)
+
+
+def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged):
+    """refit="nwm" with n < L active steps refits to the elites' deltas at step n − 1 (the last
+    active one; the steps after it are zero), yaw = heading + sample·π."""
+    cfg = dataclasses.replace(CONVERGE, chunk=5, refit="nwm")  # the chunking test's compilation
+    n = np.array([2, 3])
+    r = P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(4), cfg, P.PoseScorer(yaw_weight=1.0), n_steps=jnp.asarray(n))
+    samples = np.asarray(r.samples)
+    d = np.asarray(P.plan_deltas(samples.reshape(-1, 3), 4, np.repeat(n, 48))).reshape(2, 48, 4, 3)
+    last = d[np.arange(2), :, n - 1]  # (E, S, 3)
+    elite = np.take_along_axis(last, np.asarray(r.elite)[..., None], axis=1)
+    np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
+    assert np.all(np.abs(np.asarray(r.mu[:, :2])) > 1e-3)  # not the zero deltas after the horizon
+    assert np.all(np.asarray(r.deltas)[0, 2:] == 0) and np.all(np.asarray(r.deltas)[1, 3:] == 0)
+
+
+def test_cem_permuting_episodes_permutes_the_plans(wm, ctx, converged):
+    """Each episode's plan depends only on its own context, goal and key: swapping the episodes
+    (with their keys) swaps the results; one key equals the E keys it splits into."""
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    r0, _ = converged
+    same = P.cem_plan(wm, ctx, TARGET, keys, CONVERGE, P.PoseScorer(yaw_weight=1.0))
+    np.testing.assert_array_equal(np.asarray(same.positions), np.asarray(r0.positions))
+    swapped = P.cem_plan(wm, ctx[::-1], TARGET[::-1].copy(), keys[::-1], CONVERGE, P.PoseScorer(yaw_weight=1.0))
+    for name in ("deltas", "positions", "mu", "std", "samples", "scores", "history_best"):
+        np.testing.assert_allclose(np.asarray(getattr(swapped, name)), np.asarray(getattr(r0, name))[::-1],
+                                   rtol=1e-5, atol=1e-6, err_msg=name)
+    with pytest.raises(MWMError, match="episode keys"):
+        P.cem_plan(wm, ctx, TARGET, jax.random.split(jax.random.PRNGKey(0), 3), CONVERGE, P.PoseScorer())

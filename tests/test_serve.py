@@ -1,6 +1,7 @@
 """mwmjax.serve driven by a real HTTP client (urllib) on 127.0.0.1: /health, /plan (JSON and
 multipart), /rollout, every kind of bad request, a busy worker not blocking /health, a full
-queue, and the server still serving afterwards."""
+queue, and the server still serving afterwards; served plans and rollouts equal the direct
+`cem_plan` / `rollout` on the same decoded images (context oldest first), rel_t and preprocess."""
 
 from __future__ import annotations
 
@@ -11,12 +12,14 @@ import urllib.error
 import urllib.request
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from mwmjax import plan as P
 from mwmjax.model import SamplerConfig
-from mwmjax.serve import PlanService, Server, ServeConfig
+from mwmjax.serve import PlanService, Server, ServeConfig, encode_jpeg
 from models import tiny_model
 
 CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=1, len_traj=3, sampler=SamplerConfig("ddim", 2))
@@ -205,3 +208,133 @@ def test_service_errors_do_not_kill_the_worker(server):
         svc.rollout = real
     code, r = call(server, "/rollout", {"context": [b64(jpeg(i)) for i in range(4)], "actions": [[0, 0, 0]]})
     assert code == 200 and len(r["frames"]) == 1
+
+
+# ============================================================================ served = direct
+def rgb_unit(data: bytes) -> np.ndarray:
+    """JPEG bytes -> (H, W, 3) RGB float32 in [−1, 1] (torchvision's (x/255 − 0.5)/0.5), by hand."""
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return ((bgr[..., ::-1].astype(np.float32) / np.float32(255)) - np.float32(0.5)) / np.float32(0.5)
+
+
+def direct_plan(wm, context: list[bytes], goal: bytes, seed: int, cfg=CEM, **kw):
+    ctx = wm.encode(jnp.asarray(np.stack([rgb_unit(c) for c in context])[None]))
+    return P.cem_plan(wm, ctx, jnp.asarray(rgb_unit(goal)[None]), jax.random.PRNGKey(seed), cfg, P.PixelScorer(), **kw)
+
+
+def assert_same_plan(served: dict, r):
+    np.testing.assert_allclose(served["deltas"], np.asarray(r.deltas[0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(served["waypoints"], np.asarray(r.positions[0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(served["mu"], np.asarray(r.mu[0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(served["score"], float(r.score[0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(served["best_score"], float(r.best_score[0]), rtol=1e-5, atol=1e-6)
+
+
+def ramp_frames(n: int = 4) -> list[bytes]:
+    """Context frames a model tells apart: each its own brightness and stripe phase."""
+    out = []
+    for i in range(n):
+        img = np.full((32, 32, 3), 40 + 50 * i, np.uint8)
+        img[:, (4 * i) % 32 : (4 * i) % 32 + 6] = 250 - 40 * i
+        out.append(cv2.imencode(".png", img)[1].tobytes())  # lossless: the decode is exact
+    return out
+
+
+def test_served_plan_equals_cem_plan_on_the_same_images(server):
+    """/plan is cem_plan on the decoded context (oldest first) and goal, with the request's seed,
+    mu and the service's settings; the same frames in the reverse order plan differently, so a
+    service that reversed (or shuffled) the context could not pass."""
+    wm = server.service.wm
+    frames, goal = ramp_frames(), jpeg(9)
+    code, r = call(server, "/plan", {"context": [b64(f) for f in frames], "goal": b64(goal), "seed": 5,
+                                     "mu": [-0.2, 0.1, 0.0]})
+    assert code == 200, r
+    want = direct_plan(wm, frames, goal, 5, mu=jnp.array([-0.2, 0.1, 0.0]))
+    assert_same_plan(r, want)
+    # The reversed context changes the plan's score by ~4e-4, over 30x the 1e-5 the comparison allows.
+    rev = direct_plan(wm, frames[::-1], goal, 5, mu=jnp.array([-0.2, 0.1, 0.0]))
+    assert abs(float(rev.score[0]) - r["score"]) > 10 * (1e-6 + 1e-5 * abs(r["score"]))
+    # the default seed and mu are the service's (ServeConfig.seed, the dataset's cem_mu)
+    code, d = call(server, "/plan", {"context": [b64(f) for f in frames], "goal": b64(goal)})
+    assert code == 200
+    assert_same_plan(d, direct_plan(wm, frames, goal, ServeConfig().seed))
+
+
+_encode = jax.jit(lambda w, x: w.encode(x))
+_decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+
+
+def direct_rollout(wm, frames: list[bytes], actions, rel_t, seed: int, steps: int = 3) -> list[str]:
+    """The rollout the service promises, as JPEGs: T = `steps` padded actions, rel_t padded with its
+    last value, the frames of the given actions."""
+    n = len(actions)
+    acts = np.zeros((1, steps, 3), np.float32)
+    acts[0, :n] = actions
+    rel = np.full((1, steps), np.asarray(rel_t, np.float32).reshape(-1)[-1], np.float32)
+    rel[0, :n] = rel_t
+    ctx = _encode(wm, jnp.asarray(np.stack([rgb_unit(f) for f in frames])[None]))
+    z = P.rollout_jit(wm, ctx, jnp.asarray(acts), jnp.asarray(rel), jax.random.PRNGKey(seed), sampler=CEM.sampler,
+                      context=CEM.context, return_all=True)
+    return [encode_jpeg(f, 90) for f in np.asarray(_decode(wm, z))[0, :n]]
+
+
+def _pixels(frames: list[str]) -> np.ndarray:
+    return np.stack([cv2.imdecode(np.frombuffer(base64.b64decode(f), np.uint8), cv2.IMREAD_COLOR) for f in frames]).astype(int)
+
+
+@pytest.mark.parametrize("rel_t", [None, 0.25, [0.25, 0.5]])
+def test_served_rollout_equals_the_rollout_with_its_rel_t(server, rel_t):
+    """/rollout with the default rel_t (1/128), a scalar, or one per action equals the direct
+    rollout with those values; the context order and rel_t both change the frames."""
+    wm = server.service.wm
+    frames, acts = ramp_frames(), [[0.3, 0.1, 0.0], [0.2, -0.1, 0.2]]
+    body = {"context": [b64(f) for f in frames], "actions": acts, "seed": 2}
+    if rel_t is not None:
+        body["rel_t"] = rel_t
+    code, r = call(server, "/rollout", body)
+    assert code == 200, r
+    rel = 1 / 128 if rel_t is None else rel_t
+    want = direct_rollout(wm, frames, acts, np.broadcast_to(np.asarray(rel, np.float32), (2,)), 2)
+    assert r["frames"] == want  # the same computation: the same JPEG bytes
+    # ... and the test can tell: another rel_t or the reversed context changes pixels by 19-41 levels
+    other = direct_rollout(wm, frames, acts, np.full((2,), 0.75, np.float32), 2)
+    reversed_ctx = direct_rollout(wm, frames[::-1], acts, np.broadcast_to(np.asarray(rel, np.float32), (2,)), 2)
+    for alt in (other, reversed_ctx):
+        assert np.abs(_pixels(r["frames"]) - _pixels(alt)).max() >= 10
+
+
+def test_bad_rel_t_is_refused(server):
+    ctx = [b64(f) for f in ramp_frames()]
+    for bad in ([0.1, 0.2, 0.3], "soon", [float("inf")]):
+        code, r = call(server, "/rollout", {"context": ctx, "actions": [[0, 0, 0], [0, 0, 0]], "rel_t": bad})
+        assert code == 400 and "rel_t" in r["error"], (bad, r)
+
+
+def nwm_preprocess(data: bytes) -> np.ndarray:
+    """NWM's transform written out for a 40×80 (H×W) frame: the centred 4:3 box (40×53 at column
+    round(27/2) = 14), INTER_AREA down to 32×32, RGB, [−1, 1]."""
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert bgr.shape == (40, 80, 3)
+    small = cv2.resize(np.ascontiguousarray(bgr[:, 14:67]), (32, 32), interpolation=cv2.INTER_AREA)
+    return ((small[..., ::-1].astype(np.float32) / np.float32(255)) - np.float32(0.5)) / np.float32(0.5)
+
+
+def test_preprocess_server_crops_and_resizes_like_nwm(server):
+    """With preprocess=True any size is accepted and centre-cropped to 4:3, then resized: the plan
+    equals cem_plan on the frames so transformed (not merely resized: the crop is tested)."""
+    wm = server.service.wm
+    svc = PlanService(wm, CEM, P.PixelScorer(), ServeConfig(port=0, preprocess=True, rollout_steps=3))
+    srv = Server(svc).start()
+    try:
+        rng = np.random.default_rng(3)
+        frames = [cv2.imencode(".png", rng.integers(0, 255, (40, 80, 3), dtype=np.uint8))[1].tobytes() for _ in range(5)]
+        code, r = call(srv, "/plan", {"context": [b64(f) for f in frames[:4]], "goal": b64(frames[4]), "seed": 1})
+        assert code == 200, r
+        ctx = wm.encode(jnp.asarray(np.stack([nwm_preprocess(f) for f in frames[:4]])[None]))
+        want = P.cem_plan(wm, ctx, jnp.asarray(nwm_preprocess(frames[4])[None]), jax.random.PRNGKey(1), CEM, P.PixelScorer())
+        assert_same_plan(r, want)
+        assert call(srv, "/health")[1]["preprocess"] is True
+    finally:
+        srv.shutdown()
+    code, r = call(server, "/plan", {"context": [b64(f) for f in frames[:4]], "goal": b64(frames[4])})
+    assert code == 400 and "--preprocess" in r["error"]  # the default server wants the exact size

@@ -155,6 +155,11 @@ def init_state(key, base_params: dict, cfg: ACCConfig) -> dict:
     return {"lora": adapters, "opt": optim.adamw_init(adapters)}
 
 
+def truncation_index(key: jax.Array, num_steps: int) -> jax.Array:
+    """The step's truncation index k: () int32, uniform over the respaced training steps 0..K−1."""
+    return jax.random.randint(key, (), 0, num_steps)
+
+
 def acc_step(state: dict, batch: dict, key: jax.Array, frozen: dict, *, model_cfg: cdit.CDiTConfig, cfg: ACCConfig,
              tok_cfg: TokenizerConfig, lpips_cfg: LPIPSConfig) -> tuple[dict, dict]:
     """One ACC + ICSD update of the LoRA adapters.
@@ -165,7 +170,7 @@ def acc_step(state: dict, batch: dict, key: jax.Array, frozen: dict, *, model_cf
     s = cfg.schedule()
     kk, kn, kd = jax.random.split(key, 3)
     ctx, targets, target_latents = prepare_batch(batch, frozen["tok_params"], tok_cfg)
-    k = jax.random.randint(kk, (), 0, s.num_steps)
+    k = truncation_index(kk, s.num_steps)
     n = batch["actions"].shape[1]
     noise = jax.random.normal(kn, (n,) + ctx.shape[:1] + ctx.shape[2:], jnp.float32)
     dropout_key = kd if cfg.lora.dropout > 0 else None

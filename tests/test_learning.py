@@ -1,0 +1,134 @@
+"""Training moves the right way: Stage I and ACC steps lower their losses on a fixed batch, the EMA
+follows the parameters at its configured rate, and the ACC truncation index is uniform over the
+training subset. (Parity tests prove each formula; these catch a step that climbs instead.)"""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
+
+from mwmjax import cdit, lora
+from mwmjax.lpips import load_lpips
+from mwmjax.model import load_model
+from mwmjax.tokenizer import pixel_tokenizer
+from mwmjax.train import acc, stage1
+from mwmjax.train import config as C
+from mwmjax.data import AccSamples
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_STAGE1 = ROOT / "mwmjax" / "assets" / "demo" / "stage1.safetensors"
+
+
+# ============================================================================ Stage I
+MC = cdit.CDiTConfig(input_size=4, patch_size=2, in_channels=3, hidden_size=32, depth=1, num_heads=2, context_size=2)
+S1 = stage1.Stage1Config(lr=3e-3, ema_decay=0.9)
+
+
+@pytest.fixture(scope="module")
+def stage1_run():
+    """A fresh CDiT trained 30 Stage I steps on one fixed batch of 4 observations × 2 goals;
+    the loss is measured by the same compiled step (its metrics are the loss before the update)
+    on 8 held-out keys, i.e. 64 (t, noise) draws, before and after."""
+    rng = np.random.default_rng(0)
+    batch = {"obs_latents": jnp.asarray(rng.normal(0, 0.5, (4, 2, 4, 4, 3)), jnp.float32),
+             "goal_latents": jnp.asarray(rng.normal(0, 0.5, (4, 2, 4, 4, 3)), jnp.float32),
+             "actions": jnp.asarray(rng.normal(0, 0.3, (4, 2, 3)), jnp.float32),
+             "rel_t": jnp.full((4, 2), 1 / 128, jnp.float32)}
+    step = stage1.make_train_step(MC, S1, pixel_tokenizer(), donate=False)
+    state = stage1.init_state(cdit.init(jax.random.PRNGKey(0), MC))
+
+    def measured(st):
+        return float(np.mean([step(st, batch, jax.random.PRNGKey(10_000 + j), None)[1]["loss"] for j in range(8)]))
+
+    before = measured(state)
+    first = None
+    for i in range(30):
+        new, _ = step(state, batch, jax.random.PRNGKey(i), None)
+        first = first or (state, new)
+        state = new
+    return {"before": before, "after": measured(state), "first": first, "step": step, "batch": batch}
+
+
+def test_stage1_steps_lower_the_loss(stage1_run):
+    # Measured: 1.01 -> 0.26 (x0.25); with the update's sign flipped the loss explodes (~1e9).
+    before, after = stage1_run["before"], stage1_run["after"]
+    assert np.isfinite(after) and after < 0.5 * before, (before, after)
+
+
+def test_ema_moves_toward_the_params_at_the_configured_rate(stage1_run):
+    """ema' = d·ema + (1 − d)·params' with params' the updated parameters, d = ema_decay; from an
+    EMA that differs from the parameters, so a wrong rate, a wrong sign or the stale params show."""
+    step, batch = stage1_run["step"], stage1_run["batch"]
+    state, _ = stage1_run["first"]
+    state = {**state, "ema": jax.tree_util.tree_map(lambda p: p + 1.0, state["params"])}
+    new, _ = step(state, batch, jax.random.PRNGKey(3), None)
+    d = S1.ema_decay
+    for e0, p1, e1, p0 in zip(*(jax.tree_util.tree_leaves(t) for t in (state["ema"], new["params"], new["ema"], state["params"]))):
+        e0, p1, e1, p0 = (np.asarray(a, np.float64) for a in (e0, p1, e1, p0))
+        np.testing.assert_allclose(e1, d * e0 + (1 - d) * p1, rtol=0, atol=1e-6)
+    moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(jax.tree_util.tree_leaves(new["params"]),
+                                                                        jax.tree_util.tree_leaves(state["params"]))]
+    assert max(moved) > 1e-4  # the parameters did change, so params' ≠ params is tested
+
+
+# ============================================================================ ACC
+@pytest.fixture(scope="module")
+def demo_acc():
+    """The shipped demo Stage I model, two ACC samples (4 context frames, 2 future frames) from the
+    built-in world, the LPIPS loss with the fixture AlexNet, the demo's LoRA shape."""
+    base, _ = load_model(DEMO_STAGE1)
+    cfg = yaml.safe_load((ROOT / "experiments" / "configs" / "demo_acc.yaml").read_text())
+    cfg["data"]["sim"] = {"seed": 5, "num_traj": 2, "traj_len": 40}
+    ds, spec = C.dataset(C.load_config(cfg), "train")
+    builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=2, window=4)
+    idx = builder.index(ds)
+    rng = np.random.default_rng(0)
+    samples = [builder.sample(ds, idx[j], rng) for j in (0, len(idx) // 2)]
+    batch = {k: jnp.asarray(np.stack([s[k] for s in samples])) for k in ("obs", "targets", "rel_t")}
+    batch["actions"] = jnp.asarray(np.stack([s["deltas"] for s in samples]))
+    fx = Path(__file__).parent / "fixtures"
+    lp, lc = load_lpips("alex", fx / "alexnet_features_random.pth", fx / "lpips_alex_lin_v0.1.pth")
+    c = acc.ACCConfig(loss="lpips", lr=3e-4, lora=lora.LoRAConfig(r=16, alpha=4, dropout=0.0))
+    step = acc.make_acc_step(base.cfg, c, base.tok_cfg, lc, donate=False)
+    state = acc.init_state(jax.random.PRNGKey(1), base.params, c)
+    frozen = {"params": base.params, "tok_params": base.tok_params, "lpips": lp}
+    return step, state, batch, frozen, c
+
+
+@pytest.mark.parametrize("seed", [1000, 1001])  # k = 1 and k = 4 (the top step, where x̂0 amplifies ε ×157)
+def test_acc_steps_lower_the_acc_loss(demo_acc, seed):
+    """Four ACC updates on one batch with one key (so one truncation index and one set of start
+    noises: a deterministic objective) lower that loss by at least 10 %. Measured 0.074 -> 0.058
+    (k = 1) and 0.161 -> 0.129 (k = 4); with the update's sign flipped the loss rises instead."""
+    step, state, batch, frozen, c = demo_acc
+    key = jax.random.PRNGKey(seed)
+    losses = []
+    for _ in range(5):
+        state, m = step(state, batch, key, frozen)
+        losses.append(float(m["loss"]))
+    assert int(m["k"]) == int(acc.truncation_index(jax.random.split(key, 3)[0], c.schedule().num_steps))
+    assert losses[-1] < 0.9 * losses[0], losses
+
+
+# ============================================================================ the truncation index
+# χ² critical values at p = 1e-4 for K − 1 degrees of freedom (a fixed-key test: it fails only if
+# the draw is not uniform, or on a 1-in-10⁴ unlucky change of the PRNG).
+CHI2_1E4 = {4: 23.51, 8: 31.83}
+
+
+@pytest.mark.parametrize("num_steps", [5, 9])  # the DDIM-5 subset, and MWM's {100, …, 900}
+def test_truncation_index_is_uniform_over_the_subset(num_steps):
+    n = 9000
+    ks = np.asarray(jax.vmap(lambda k: acc.truncation_index(k, num_steps))(jax.random.split(jax.random.PRNGKey(0), n)))
+    assert ks.dtype.kind == "i" and ks.min() >= 0 and ks.max() <= num_steps - 1
+    counts = np.bincount(ks, minlength=num_steps)
+    expected = n / num_steps
+    assert counts.min() > 0, counts  # every member of the subset is drawn
+    # each count within 5 binomial standard deviations of n/K
+    sd = np.sqrt(n * (1 / num_steps) * (1 - 1 / num_steps))
+    assert np.all(np.abs(counts - expected) < 5 * sd), counts
+    chi2 = float(np.sum((counts - expected) ** 2 / expected))
+    assert chi2 < CHI2_1E4[num_steps - 1], (chi2, counts)
