@@ -181,6 +181,33 @@ def test_mwm_eval_rollout_command(wm, tmp_path):
                  "--out", str(tmp_path / "o2")]) == 2
 
 
+def test_mwm_eval_plan_and_nav_commands_fast(wm, tmp_path):
+    """The default-suite variant of the slow test below: one episode each, 4 candidates, 2 steps,
+    one CEM configuration and batch shape for both commands (so one planner compilation)."""
+    from data_tools.synth import synthesize
+
+    from mwmjax.cli import main
+
+    synthesize(tmp_path / "data", seed=1, num_traj=2, traj_len=20, image_size=32, world_config=WCFG)
+    save_model(tmp_path / "m.safetensors", wm)
+    common = ["--model", str(tmp_path / "m.safetensors"), "--lpips-weights", "random", "--num-samples", "4",
+              "--topk", "2", "--len-traj", "2", "--repeats", "1", "--iterations", "1", "--sampler", "ddim2"]
+    assert main(["eval", "plan", *common, "--data", str(tmp_path / "data"), "--split", "train", "--batch-size", "1",
+                 "--max-samples", "1", "--figures", "1", "--out", str(tmp_path / "plan")]) == 0
+    plan = json.loads((tmp_path / "plan" / "plan.json").read_text())
+    assert plan["num_episodes"] == 1 and plan["cem"]["num_samples"] == 4 and plan["lpips_weights"].startswith("random")
+    assert np.isfinite(plan["metrics"]["ate"]["mean"]) and plan["metrics"]["ate"]["mean"] >= 0
+    assert (tmp_path / "plan" / "plan.md").exists()
+    assert main(["eval", "nav", *common, "--synth-data", str(tmp_path / "data"), "--episodes", "1", "--modes", "open",
+                 "--min-goal-distance", "0.3",
+                 "--figures", "1", "--out", str(tmp_path / "nav")]) == 0
+    nav = json.loads((tmp_path / "nav" / "nav.json").read_text())
+    m = nav["modes"]["open"]
+    assert set(nav["modes"]) == {"open"} and m["plans_per_episode"] == 1 and 0.0 <= m["success_rate"] <= 1.0
+    assert (tmp_path / "nav" / "nav.md").exists()
+    assert main(["eval", "plan", *common, "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "p2")]) == 2
+
+
 @pytest.mark.slow
 def test_mwm_eval_plan_and_nav_commands(wm, tmp_path):
     from data_tools.synth import synthesize

@@ -395,6 +395,26 @@ def test_fid_from_images(inception_params, monkeypatch):
         np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8)
 
 
+def test_fid_from_images_real_value_fast(inception_params):
+    """One real FID (no stub): 2048-d features of 5 and 4 images (Inception at 75 px) through the
+    library's Fréchet distance, against the low-rank identity written out here: with centred
+    features A (n1 × D) and B (n2 × D), Σ1 = AᵀA/(n1−1), Σ2 = BᵀB/(n2−1), and Tr √(Σ1Σ2) is the
+    nuclear norm of A·Bᵀ/√((n1−1)(n2−1)) (the nonzero eigenvalues of Σ1Σ2 are the squared
+    singular values), so the 2048² eigenproblem becomes a 5 × 4 SVD."""
+    rng = np.random.default_rng(2)
+    a = rng.uniform(-1, 1, (5, 40, 40, 3)).astype(np.float32)
+    b = np.clip(a[:4] * 0.5 + 0.3, -1, 1)
+    got = M.fid_from_images(a, b, params=inception_params, batch_size=5, size=75)
+    fa = np.asarray(jax.jit(lambda p, x: M.inception_features(p, x, size=75))(inception_params, a), np.float64)
+    fb = np.asarray(jax.jit(lambda p, x: M.inception_features(p, x, size=75))(inception_params, b), np.float64)
+    ca, cb = fa - fa.mean(0), fb - fb.mean(0)
+    tr_a, tr_b = (ca**2).sum() / 4, (cb**2).sum() / 3
+    nuclear = np.linalg.svd(ca @ cb.T / np.sqrt(4 * 3), compute_uv=False).sum()
+    want = float(((fa.mean(0) - fb.mean(0)) ** 2).sum() + tr_a + tr_b - 2 * nuclear)
+    assert got["n_a"] == 5 and got["n_b"] == 4 and want > 1e-2
+    assert got["fid"] == pytest.approx(want, rel=1e-4, abs=1e-6)
+
+
 @pytest.mark.slow
 def test_fid_from_images_end_to_end(inception_params):
     a = np.random.default_rng(1).uniform(-1, 1, (6, 40, 40, 3)).astype(np.float32)

@@ -92,6 +92,16 @@ def test_render_is_deterministic_and_batching_changes_nothing(world):
     np.testing.assert_array_equal(a, single)
 
 
+def test_render_jit_matches_eager_fast():
+    """The default-suite variant of the slow test below: one pose, a 4×6 image, the smallest world."""
+    w = make_world(3, WorldConfig(size=8, max_room=3))
+    pose = _two_poses(w)[:1]
+    a = np.asarray(render(w, pose, 4, 6, FOV))
+    with jax.disable_jit():
+        eager = np.asarray(render_one(w, pose[0], 4, 6, FOV))
+    np.testing.assert_array_equal(a[0], eager)
+
+
 @pytest.mark.slow
 def test_render_jit_matches_eager():
     # Eager mode compiles every primitive separately: ~10 s, hence slow; the small world keeps the loop short.
