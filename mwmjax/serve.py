@@ -181,33 +181,17 @@ def _int(v, name: str, default: int) -> int:
     return int(v)
 
 
-# ============================================================================ the service
-class PlanService:
-    """The compiled planner and rollout behind the HTTP front end (usable without HTTP)."""
+@dataclasses.dataclass(frozen=True)
+class RequestParser:
+    """Validation of /plan and /rollout fields (in the handler threads) into the arrays and
+    options the service computes with; needs only the model's image size (H, W) and context
+    length, so it is tested without compiling a model."""
 
-    def __init__(self, wm: WorldModel, cem: P.CEMConfig, scorer, cfg: ServeConfig = ServeConfig()):
-        self.wm, self.cem, self.cfg = wm, dataclasses.replace(cem, keep_latents=False, final_rollout=True), cfg
-        self.hw = P.model_image_hw(wm)
-        self.ctx_n = wm.cfg.context_size
-        self.spacing = P._spec(wm.dataset).metric_waypoint_spacing
-        t0 = time.perf_counter()
-        img = jnp.zeros((1, self.ctx_n) + self.hw + (3,), jnp.float32)
-        self._encode = jax.jit(lambda w, x: w.encode(x)).lower(wm, img).compile()
-        ctx = self._encode(wm, img)
-        self.latent_shape = tuple(ctx.shape[2:])
-        goal = jnp.zeros((1,) + self.hw + (3,), jnp.float32)
-        self.planner = P.Planner(wm, self.cem, scorer, ctx, goal)
-        t = cfg.rollout_steps
-        acts, rel = jnp.zeros((1, t, 3)), jnp.zeros((1, t))
-        self._rollout, _ = P.compiled(P.rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
-                                      context=self.cem.context, return_all=True)
-        self._decode = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1, t) + self.latent_shape)).compile()
-        self._decode1 = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1,) + self.latent_shape)).compile()
-        self.compile_s = time.perf_counter() - t0
-        self.served = 0
+    hw: tuple[int, int]
+    ctx_n: int
+    cfg: ServeConfig = ServeConfig()
 
-    # ---- validation (handler threads)
-    def _context(self, fields: dict) -> np.ndarray:
+    def context(self, fields: dict) -> np.ndarray:
         if "context" not in fields:
             raise RequestError(400, f"missing field 'context': {self.ctx_n} images, oldest first")
         ctx = fields["context"]
@@ -216,17 +200,17 @@ class PlanService:
             raise RequestError(400, f"'context' has {len(ctx)} images; the model needs exactly {self.ctx_n} (oldest first)")
         return np.stack([decode_image(v, f"context image {i}", self.hw, self.cfg.preprocess) for i, v in enumerate(ctx)])
 
-    def parse_plan(self, fields: dict) -> dict:
+    def plan(self, fields: dict) -> dict:
         if "goal" not in fields:
             raise RequestError(400, "missing field 'goal': the goal image")
         goal = fields["goal"]
         if isinstance(goal, list):
             raise RequestError(400, "'goal' must be one image")
-        return {"context": self._context(fields), "goal": decode_image(goal, "goal image", self.hw, self.cfg.preprocess),
+        return {"context": self.context(fields), "goal": decode_image(goal, "goal image", self.hw, self.cfg.preprocess),
                 "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed),
                 "mu": _vec3(_json_field(fields, "mu"), "mu"), "scale": _vec3(_json_field(fields, "scale"), "scale")}
 
-    def parse_rollout(self, fields: dict) -> dict:
+    def rollout(self, fields: dict) -> dict:
         acts = _json_field(fields, "actions")
         if acts is None:
             raise RequestError(400, "missing field 'actions': a list of [dx, dy, dyaw] normalised model actions")
@@ -244,8 +228,42 @@ class PlanService:
             raise RequestError(400, f"'rel_t' must be a number or a list of {len(a)} numbers") from None
         if not np.all(np.isfinite(r)):
             raise RequestError(400, "'rel_t' must be finite")
-        return {"context": self._context(fields), "actions": a, "rel_t": r,
+        return {"context": self.context(fields), "actions": a, "rel_t": r,
                 "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed)}
+
+
+# ============================================================================ the service
+class PlanService:
+    """The compiled planner and rollout behind the HTTP front end (usable without HTTP)."""
+
+    def __init__(self, wm: WorldModel, cem: P.CEMConfig, scorer, cfg: ServeConfig = ServeConfig()):
+        self.wm, self.cem, self.cfg = wm, dataclasses.replace(cem, keep_latents=False, final_rollout=True), cfg
+        self.hw = P.model_image_hw(wm)
+        self.ctx_n = wm.cfg.context_size
+        self.parser = RequestParser(self.hw, self.ctx_n, cfg)
+        self.spacing = P._spec(wm.dataset).metric_waypoint_spacing
+        t0 = time.perf_counter()
+        img = jnp.zeros((1, self.ctx_n) + self.hw + (3,), jnp.float32)
+        self._encode = jax.jit(lambda w, x: w.encode(x)).lower(wm, img).compile()
+        ctx = self._encode(wm, img)
+        self.latent_shape = tuple(ctx.shape[2:])
+        goal = jnp.zeros((1,) + self.hw + (3,), jnp.float32)
+        self.planner = P.Planner(wm, self.cem, scorer, ctx, goal)
+        t = cfg.rollout_steps
+        acts, rel = jnp.zeros((1, t, 3)), jnp.zeros((1, t))
+        self._rollout, _ = P.compiled(P.rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
+                                      context=self.cem.context, return_all=True)
+        self._decode = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1, t) + self.latent_shape)).compile()
+        self._decode1 = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1,) + self.latent_shape)).compile()
+        self.compile_s = time.perf_counter() - t0
+        self.served = 0
+
+    # ---- validation (handler threads; see RequestParser)
+    def parse_plan(self, fields: dict) -> dict:
+        return self.parser.plan(fields)
+
+    def parse_rollout(self, fields: dict) -> dict:
+        return self.parser.rollout(fields)
 
     # ---- compute (the worker thread)
     def plan(self, req: dict) -> dict:

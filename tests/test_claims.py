@@ -122,6 +122,9 @@ def test_speed_claim_at_4x(ms_b25, want):
     ((0.25, 0.125, 0.375), (0.75, 0.5, 0.875), "does not hold"),  # disjoint, MWM lower
     ((0.5, 0.25, 0.75), (0.5, 0.25, 0.75), "inconclusive"),  # the same
     ((0.625, 0.25, 0.875), (0.375, 0.125, 0.625), "inconclusive"),  # different SR, overlapping
+    ((0.25, 0.125, 0.5), (0.75, 0.5, 0.875), "inconclusive"),  # touching the other way round
+    ((0.5, 0.25, 0.625), (0.75, 0.5, 0.875), "inconclusive"),  # the baseline's interval reaches above MWM's
+    ((0.25, 0.125, 0.5 - EPS), (0.75, 0.5, 0.875), "does not hold"),
 ])
 def test_success_rate_claims_by_wilson_overlap(sr_m5, sr_b5, want):
     out = demo.claims(_rows({"8s": {M5: (0.5, 0.0), B5: (0.5, 0.0), B25: (0.5, 0.0)}}, _nav(sr_m5=sr_m5, sr_b5=sr_b5)))
@@ -140,3 +143,18 @@ def test_verdicts_are_reported_as_found_in_the_report():
     text = demo.report_markdown(res)
     for claim, verdict in _verdicts(out).items():
         assert f"**{verdict}**: {claim}" in text
+
+
+def test_the_claims_as_worded():
+    """The report's (and README's) sentences, in order: for each far horizon the two LPIPS
+    claims, then speed and the open- and closed-loop success claims."""
+    lp = {h: {M5: (0.25, 0.0), B5: (0.5, 0.0), B25: (0.125, 0.0)} for h in ("8s", "16s")}
+    assert [c["claim"] for c in demo.claims(_rows(lp, _nav()))] == [
+        "post-training improves 8-step rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 8 steps (LPIPS)",
+        "post-training improves 16-step rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 16 steps (LPIPS)",
+        "5-step MWM plans at least 4x faster than the 25-step baseline",
+        "planning success follows (open loop): MWM SR above Stage I DDIM 5 SR",
+        "planning success follows (closed loop): MWM SR above Stage I DDIM 5 SR",
+    ]

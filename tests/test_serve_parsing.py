@@ -1,0 +1,197 @@
+"""The service's request parsing on its own (no model, nothing compiled): bodies, fields, images
+and the validated request each endpoint computes with. test_serve.py drives the same code over
+HTTP; this file is what the mutation run of the parsing code uses (it takes about a second)."""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from mwmjax.serve import (RequestError, RequestParser, ServeConfig, _image_bytes, _int, _json_field, _vec3, decode_image,
+                          parse_body)
+
+HW = (32, 32)
+
+
+def png(seed: int, size=HW) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 255, size + (3,), dtype=np.uint8)
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+def unit_rgb(data: bytes) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return ((bgr[..., ::-1].astype(np.float32) / np.float32(255)) - np.float32(0.5)) / np.float32(0.5)
+
+
+def b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def multipart(parts: list[tuple[str | None, bytes]]) -> tuple[str, bytes]:
+    out = b""
+    for name, value in parts:
+        disp = "form-data" + (f'; name="{name}"' if name else "")
+        out += f"--XyZ\r\nContent-Disposition: {disp}\r\n\r\n".encode() + value + b"\r\n"
+    return "multipart/form-data; boundary=XyZ", out + b"--XyZ--\r\n"
+
+
+def status(fn, *a) -> tuple[int, str]:
+    with pytest.raises(RequestError) as e:
+        fn(*a)
+    return e.value.status, str(e.value)
+
+
+# ---------------------------------------------------------------------------- bodies
+def test_json_bodies():
+    assert parse_body("application/json", b'{"a": [1, 2]}') == {"a": [1, 2]}
+    assert parse_body("application/json; charset=utf-8", b'{"a": 1}') == {"a": 1}
+    assert parse_body("", b'{"a": 1}') == {"a": 1}  # no Content-Type: JSON
+    assert parse_body("Application/JSON", b"{}") == {}
+    code, msg = status(parse_body, "application/json", b"{nope")
+    assert code == 400 and "not valid JSON" in msg
+    assert status(parse_body, "application/json", b"\xff\xfe")[0] == 400
+    code, msg = status(parse_body, "application/json", b"[1]")
+    assert code == 400 and "must be an object" in msg
+    code, msg = status(parse_body, "text/plain", b"hi")
+    assert code == 415 and "'text/plain'" in msg
+
+
+def test_multipart_bodies():
+    ctype, body = multipart([("context", b"A"), ("context", b"B"), ("context", b"C"), ("goal", b"G"), (None, b"x"),
+                             ("seed", b"7")])
+    fields = parse_body(ctype, body)
+    assert fields == {"context": [b"A", b"B", b"C"], "goal": b"G", "seed": b"7"}  # order kept, nameless part dropped
+    ctype, body = multipart([("context", b"only")])
+    assert parse_body(ctype, body) == {"context": b"only"}
+    code, msg = status(parse_body, "multipart/form-data", b"no boundary here")
+    assert code == 400 and "boundary" in msg
+
+
+# ---------------------------------------------------------------------------- fields
+def test_json_fields_from_multipart_bytes_or_json_values():
+    assert _json_field({"mu": b"[0.1, 0, 0]"}, "mu") == [0.1, 0, 0]
+    assert _json_field({"mu": [0.1, 0, 0]}, "mu") == [0.1, 0, 0]
+    assert _json_field({"seed": bytearray(b"3")}, "seed") == 3
+    assert _json_field({}, "mu") is None and _json_field({}, "rel_t", 0.5) == 0.5
+    code, msg = status(_json_field, {"mu": b"[0.1,"}, "mu")
+    assert code == 400 and "'mu' must be JSON" in msg
+
+
+def test_integers_and_vectors():
+    assert _int(None, "seed", 4) == 4 and _int(3, "seed", 0) == 3 and _int(3.0, "seed", 0) == 3
+    for bad in (1.5, True, "3", [3]):
+        assert "seed must be an integer" in status(_int, bad, "seed", 0)[1]
+    assert _vec3(None, "mu") is None
+    np.testing.assert_array_equal(_vec3([1, 2, 3], "mu"), np.float32([1, 2, 3]))
+    assert _vec3((0.5, 0, -1), "mu").dtype == np.float32
+    for bad in ([1, 2], [1, 2, 3, 4], [1, float("nan"), 0], [1, float("inf"), 0], ["a", 0, 0], [[1, 2, 3]], 3):
+        code, msg = status(_vec3, bad, "scale")
+        assert code == 400 and "scale must be a list of 3" in msg, bad
+
+
+def test_image_bytes():
+    data = png(0)
+    assert _image_bytes(data, "goal") == data and _image_bytes(bytearray(data), "goal") == data
+    assert _image_bytes(b64(data), "goal") == data
+    assert _image_bytes("data:image/png;base64," + b64(data), "goal") == data
+    assert "goal is not valid base64" in status(_image_bytes, "abc!", "goal")[1]
+    assert "base64 string (JSON) or a file part" in status(_image_bytes, 12, "goal")[1]
+
+
+def test_decode_image_exact_size_or_preprocess():
+    data = png(1)
+    np.testing.assert_array_equal(decode_image(data, "goal", HW, False), unit_rgb(data))
+    code, msg = status(decode_image, png(2, (24, 40)), "goal image", HW, False)
+    assert code == 400 and "goal image is 40x24 (WxH)" in msg and "needs 32x32" in msg and "--preprocess" in msg
+    wide = png(3, (40, 80))
+    got = decode_image(wide, "goal", HW, True)
+    bgr = cv2.imdecode(np.frombuffer(wide, np.uint8), cv2.IMREAD_COLOR)[:, 14:67]  # the centred 4:3 box
+    small = cv2.resize(np.ascontiguousarray(bgr), (32, 32), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(got, ((small[..., ::-1] / np.float32(255)) - np.float32(0.5)) / np.float32(0.5))
+    assert "cannot be decoded" in status(decode_image, b"\x89PNG not really", "goal", HW, False)[1]
+
+
+# ---------------------------------------------------------------------------- whole requests
+PARSER = RequestParser(HW, 4, ServeConfig(seed=11, rollout_steps=3))
+
+
+def test_plan_request():
+    ctx = [png(i) for i in range(4)]
+    req = PARSER.plan({"context": [b64(c) for c in ctx], "goal": b64(png(9)), "seed": 2, "mu": [0.1, 0.2, 0.3]})
+    assert set(req) == {"context", "goal", "seed", "mu", "scale"}
+    np.testing.assert_array_equal(req["context"], np.stack([unit_rgb(c) for c in ctx]))  # oldest first, as sent
+    np.testing.assert_array_equal(req["goal"], unit_rgb(png(9)))
+    assert req["seed"] == 2 and req["scale"] is None
+    np.testing.assert_array_equal(req["mu"], np.float32([0.1, 0.2, 0.3]))
+    ctype, body = multipart([("context", c) for c in ctx] + [("goal", png(9)), ("scale", b"[0.1, 0.1, 0.1]")])
+    m = PARSER.plan(parse_body(ctype, body))
+    np.testing.assert_array_equal(m["context"], req["context"])
+    assert m["seed"] == 11 and m["mu"] is None  # the server's seed when none is sent
+    np.testing.assert_array_equal(m["scale"], np.float32([0.1] * 3))
+
+
+IMG = b64(png(0))
+
+
+@pytest.mark.parametrize("fields,words", [
+    ({"context": [IMG] * 4}, "missing field 'goal'"),
+    ({"goal": IMG}, "missing field 'context': 4 images, oldest first"),
+    ({"goal": [IMG, IMG], "context": [IMG] * 4}, "'goal' must be one image"),
+    ({"goal": IMG, "context": [IMG] * 3}, "'context' has 3 images; the model needs exactly 4"),
+    ({"goal": IMG, "context": IMG}, "'context' has 1 images"),  # one image where four belong
+    ({"goal": IMG, "context": [IMG] * 5}, "'context' has 5 images"),
+])
+def test_plan_request_errors(fields, words):
+    code, msg = status(PARSER.plan, fields)
+    assert code == 400 and words in msg, msg
+
+
+def test_context_images_are_named_in_errors():
+    ctx = [b64(png(i)) for i in range(4)]
+    ctx[2] = b64(png(2, (16, 16)))
+    assert "context image 2 is 16x16" in status(PARSER.plan, {"context": ctx, "goal": b64(png(9))})[1]
+
+
+def test_rollout_request():
+    ctx = [b64(png(i)) for i in range(4)]
+    req = PARSER.rollout({"context": ctx, "actions": [[0.1, 0, 0], [0.2, 0.1, -0.1]]})
+    assert set(req) == {"context", "actions", "rel_t", "seed"} and req["seed"] == 11
+    np.testing.assert_array_equal(req["actions"], np.float32([[0.1, 0, 0], [0.2, 0.1, -0.1]]))
+    np.testing.assert_array_equal(req["rel_t"], np.float32([1 / 128, 1 / 128]))  # NWM's one-frame default
+    assert req["context"].shape == (4, 32, 32, 3)
+    r = PARSER.rollout({"context": ctx, "actions": [[0, 0, 0]] * 3, "rel_t": 0.5, "seed": 0})
+    np.testing.assert_array_equal(r["rel_t"], np.float32([0.5] * 3))
+    assert r["seed"] == 0
+    r = PARSER.rollout({"context": ctx, "actions": [[0, 0, 0]] * 2, "rel_t": [0.25, 0.75]})
+    np.testing.assert_array_equal(r["rel_t"], np.float32([0.25, 0.75]))
+
+
+@pytest.mark.parametrize("extra,words", [
+    ({}, "missing field 'actions'"),
+    ({"actions": []}, "'actions' must be 1..3 finite"),
+    ({"actions": [[0, 0, 0]] * 4}, "'actions' must be 1..3 finite"),
+    ({"actions": [[0, 0]]}, "got shape (1, 2)"),
+    ({"actions": [0, 0, 0]}, "got shape (3,)"),
+    ({"actions": [[0, float("nan"), 0]]}, "finite"),
+    ({"actions": [[0, "a", 0]]}, "'actions' must be a list of [dx, dy, dyaw] triples"),
+    ({"actions": [[0, 0, 0]] * 2, "rel_t": [0.1, 0.2, 0.3]}, "'rel_t' must be a number or a list of 2 numbers"),
+    ({"actions": [[0, 0, 0]], "rel_t": "soon"}, "'rel_t' must be a number or a list of 1 numbers"),
+    ({"actions": [[0, 0, 0]], "rel_t": float("inf")}, "'rel_t' must be finite"),
+    ({"actions": [[0, 0, 0]], "seed": "x"}, "seed must be an integer"),
+])
+def test_rollout_request_errors(extra, words):
+    code, msg = status(PARSER.rollout, {"context": [b64(png(i)) for i in range(4)], **extra})
+    assert code == 400 and words in msg, msg
+
+
+def test_multipart_rollout_fields_are_json():
+    ctype, body = multipart([("context", png(i)) for i in range(4)] + [("actions", json.dumps([[0.1, 0, 0]]).encode()),
+                                                                      ("rel_t", b"0.25"), ("seed", b"5")])
+    r = PARSER.rollout(parse_body(ctype, body))
+    np.testing.assert_array_equal(r["actions"], np.float32([[0.1, 0, 0]]))
+    np.testing.assert_array_equal(r["rel_t"], np.float32([0.25]))
+    assert r["seed"] == 5
