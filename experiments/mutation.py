@@ -19,8 +19,12 @@ import json
 import os
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 LINKS = ("mwmjax", "tests", "experiments", "data_tools")
@@ -37,7 +41,8 @@ def prepare(target: str) -> tuple[Path, list[str]]:
     if target not in targets:
         sys.exit(f"mutation: no target {target!r}; choose one of {', '.join(targets)}")
     t = targets[target]
-    settings = {**project["tool"]["mutmut"], "only_mutate": [t["file"]], "pytest_add_cli_args_test_selection": t["tests"]}
+    settings = {**project["tool"]["mutmut"], "only_mutate": [t["file"]],
+                "pytest_add_cli_args_test_selection": t["tests"]}
     pytest_opts = project["tool"]["pytest"]["ini_options"]
     folder = ROOT / "mutation" / target
     folder.mkdir(parents=True, exist_ok=True)

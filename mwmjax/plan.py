@@ -547,7 +547,8 @@ def _cem_core(wm: WorldModel, ctx, goal, keys, mu0, std0, n_steps, scorer, cfg: 
     positions, yaw = plan_path(deltas, n_steps, amin, amax)
     if cfg.final_rollout:
         final = jax.vmap(lambda k: jax.random.fold_in(k, cfg.iterations))(keys)
-        term = rollout(wm, ctx, deltas, rel, final, cfg.sampler, context=cfg.context, return_all=False, n_active=n_steps)
+        term = rollout(wm, ctx, deltas, rel, final, cfg.sampler, context=cfg.context, return_all=False,
+                       n_active=n_steps)
         img = decode_frames(wm, term) if scorer.needs_image else None
         score = jnp.asarray(scorer(term, img, positions, yaw, goal_state), jnp.float32)
     else:

@@ -139,7 +139,8 @@ def test_verdicts_are_reported_as_found_in_the_report():
     res = {"rows": {}, "settings": {"rollout_samples": 1, "plan_samples": 1, "nav_episodes": 1, "seed": 0,
                                     "cem_samples": 1, "cem_repeats": 1, "cem_iterations": 1, "cem_topk": 1,
                                     "success_radius": 0.5, "replan_every": 1},
-           "mode": "test", "world_seed": 0, "seconds": 1.0, "device": "cpu", "claims": out, "figures": [], "models": "-"}
+           "mode": "test", "world_seed": 0, "seconds": 1.0, "device": "cpu", "claims": out, "figures": [],
+           "models": "-"}
     text = demo.report_markdown(res)
     for claim, verdict in _verdicts(out).items():
         assert f"**{verdict}**: {claim}" in text

@@ -53,7 +53,7 @@ def stage1_run():
 
 
 def test_stage1_steps_lower_the_loss(stage1_run):
-    # Measured: 1.01 -> 0.26 (x0.25); with the update's sign flipped the loss explodes (~1e9).
+    # Measured: 1.06 -> 0.32 (x0.30); with the update's sign flipped it rises to ~1.5e4.
     before, after = stage1_run["before"], stage1_run["after"]
     assert np.isfinite(after) and after < 0.5 * before, (before, after)
 
@@ -66,8 +66,9 @@ def test_ema_moves_toward_the_params_at_the_configured_rate(stage1_run):
     state = {**state, "ema": jax.tree_util.tree_map(lambda p: p + 1.0, state["params"])}
     new, _ = step(state, batch, jax.random.PRNGKey(3), None)
     d = S1.ema_decay
-    for e0, p1, e1, p0 in zip(*(jax.tree_util.tree_leaves(t) for t in (state["ema"], new["params"], new["ema"], state["params"]))):
-        e0, p1, e1, p0 = (np.asarray(a, np.float64) for a in (e0, p1, e1, p0))
+    leaves = jax.tree_util.tree_leaves
+    for e0, p1, e1 in zip(leaves(state["ema"]), leaves(new["params"]), leaves(new["ema"])):
+        e0, p1, e1 = (np.asarray(a, np.float64) for a in (e0, p1, e1))
         np.testing.assert_allclose(e1, d * e0 + (1 - d) * p1, rtol=0, atol=1e-6)
     moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(jax.tree_util.tree_leaves(new["params"]),
                                                                         jax.tree_util.tree_leaves(state["params"]))]

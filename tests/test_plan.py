@@ -396,7 +396,8 @@ def test_cem_select_best_and_mean(best_and_mean):
     i = np.argmax(np.asarray(best.scores), axis=1)
     np.testing.assert_array_equal(np.asarray(best.best_sample), np.asarray(best.samples)[np.arange(2), i])
     np.testing.assert_array_equal(np.asarray(best.best_score), np.asarray(best.scores).max(axis=1))
-    np.testing.assert_allclose(np.asarray(best.deltas), np.asarray(P.plan_deltas(best.best_sample, 2)), rtol=1e-6, atol=1e-7)
+    want = np.asarray(P.plan_deltas(best.best_sample, 2))
+    np.testing.assert_allclose(np.asarray(best.deltas), want, rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.asarray(mean.deltas), np.asarray(P.plan_deltas(mean.mu, 2)), rtol=1e-6, atol=1e-7)
     assert not np.allclose(np.asarray(best.deltas), np.asarray(mean.deltas))
 
@@ -419,7 +420,8 @@ def test_rollout_pixel_context_is_the_clipped_decode_re_encoded(wm, ctx):
     rel = jnp.full((2, 3), 1 / 128, jnp.float32)
     got = P.rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="pixel")
     latent = P.rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="latent")
-    np.testing.assert_allclose(np.asarray(got), np.asarray(_pixel_by_hand(wm, ctx, acts, rel, keys)), rtol=1e-5, atol=1e-5)
+    want = _pixel_by_hand(wm, ctx, acts, rel, keys)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(latent).max()) > 1.5  # predictions leave [−1, 1], so the clip matters ...
     assert not np.allclose(np.asarray(got[:, 1:]), np.asarray(latent[:, 1:]), atol=1e-3)  # ... from step 2 on
     np.testing.assert_allclose(np.asarray(got[:, 0]), np.asarray(latent[:, 0]), rtol=1e-6)  # not before

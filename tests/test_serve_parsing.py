@@ -54,8 +54,7 @@ def test_json_bodies():
     code, msg = status(parse_body, "application/json", b"{nope")
     assert code == 400 and "not valid JSON" in msg
     assert status(parse_body, "application/json", b"\xff\xfe")[0] == 400
-    code, msg = status(parse_body, "application/json", b"[1]")
-    assert code == 400 and "must be an object" in msg
+    assert status(parse_body, "application/json", b"[1]") == (400, "the JSON body must be an object")
     code, msg = status(parse_body, "text/plain", b"hi")
     assert code == 415 and "'text/plain'" in msg
 
@@ -67,8 +66,10 @@ def test_multipart_bodies():
     assert fields == {"context": [b"A", b"B", b"C"], "goal": b"G", "seed": b"7"}  # order kept, nameless part dropped
     ctype, body = multipart([("context", b"only")])
     assert parse_body(ctype, body) == {"context": b"only"}
-    code, msg = status(parse_body, "multipart/form-data", b"no boundary here")
-    assert code == 400 and "boundary" in msg
+    assert status(parse_body, "multipart/form-data", b"no boundary here") == (
+        400, "malformed multipart/form-data body (check the boundary)")
+    ctype, body = multipart([("context", b"A"), ("note", b"")])
+    assert parse_body(ctype, body) == {"context": b"A", "note": b""}  # an empty part is empty bytes
 
 
 # ---------------------------------------------------------------------------- fields
@@ -98,21 +99,24 @@ def test_image_bytes():
     assert _image_bytes(data, "goal") == data and _image_bytes(bytearray(data), "goal") == data
     assert _image_bytes(b64(data), "goal") == data
     assert _image_bytes("data:image/png;base64," + b64(data), "goal") == data
-    assert "goal is not valid base64" in status(_image_bytes, "abc!", "goal")[1]
-    assert "base64 string (JSON) or a file part" in status(_image_bytes, 12, "goal")[1]
+    assert status(_image_bytes, "abc!", "goal") == (400, "goal is not valid base64")
+    assert status(_image_bytes, "QUJD!", "goal") == (400, "goal is not valid base64")  # no character skipped
+    assert status(_image_bytes, 12, "goal") == (400, "goal must be a base64 string (JSON) or a file part (multipart)")
 
 
 def test_decode_image_exact_size_or_preprocess():
     data = png(1)
     np.testing.assert_array_equal(decode_image(data, "goal", HW, False), unit_rgb(data))
-    code, msg = status(decode_image, png(2, (24, 40)), "goal image", HW, False)
-    assert code == 400 and "goal image is 40x24 (WxH)" in msg and "needs 32x32" in msg and "--preprocess" in msg
+    assert status(decode_image, png(2, (24, 40)), "goal image", (32, 48), False) == (
+        400, "goal image is 40x24 (WxH); the model needs 48x32 (resize it, or start the server with --preprocess)")
     wide = png(3, (40, 80))
     got = decode_image(wide, "goal", HW, True)
     bgr = cv2.imdecode(np.frombuffer(wide, np.uint8), cv2.IMREAD_COLOR)[:, 14:67]  # the centred 4:3 box
     small = cv2.resize(np.ascontiguousarray(bgr), (32, 32), interpolation=cv2.INTER_AREA)
     np.testing.assert_array_equal(got, ((small[..., ::-1] / np.float32(255)) - np.float32(0.5)) / np.float32(0.5))
-    assert "cannot be decoded" in status(decode_image, b"\x89PNG not really", "goal", HW, False)[1]
+    assert status(decode_image, b"\x89PNG not really", "goal", HW, False) == (
+        400, "goal cannot be decoded as an image (send JPEG or PNG)")
+    assert status(decode_image, "not base64!", "goal image", HW, False) == (400, "goal image is not valid base64")
 
 
 # ---------------------------------------------------------------------------- whole requests
@@ -138,7 +142,7 @@ IMG = b64(png(0))
 
 
 @pytest.mark.parametrize("fields,words", [
-    ({"context": [IMG] * 4}, "missing field 'goal'"),
+    ({"context": [IMG] * 4}, "missing field 'goal': the goal image"),
     ({"goal": IMG}, "missing field 'context': 4 images, oldest first"),
     ({"goal": [IMG, IMG], "context": [IMG] * 4}, "'goal' must be one image"),
     ({"goal": IMG, "context": [IMG] * 3}, "'context' has 3 images; the model needs exactly 4"),
@@ -147,7 +151,29 @@ IMG = b64(png(0))
 ])
 def test_plan_request_errors(fields, words):
     code, msg = status(PARSER.plan, fields)
-    assert code == 400 and words in msg, msg
+    assert code == 400 and msg.startswith(words), msg
+
+
+@pytest.mark.parametrize("extra,want", [
+    ({"goal": b64(b"\x89PNG no")}, "goal image cannot be decoded as an image (send JPEG or PNG)"),
+    ({"seed": 1.5}, "seed must be an integer, got 1.5"),
+    ({"mu": [0, 0]}, "mu must be a list of 3 finite numbers, got [0, 0]"),
+    ({"scale": [0, 0, float("nan")]}, "scale must be a list of 3 finite numbers, got [0, 0, nan]"),
+])
+def test_plan_request_errors_name_the_field(extra, want):
+    fields = {"context": [IMG] * 4, "goal": IMG, **extra}
+    assert status(PARSER.plan, fields) == (400, want)
+
+
+def test_plan_request_with_preprocess_takes_any_size():
+    """preprocess=True: the context and the goal are cropped and resized, not refused."""
+    parser = RequestParser(HW, 4, ServeConfig(preprocess=True))
+    wide = [b64(png(i, (40, 80))) for i in range(5)]
+    req = parser.plan({"context": wide[:4], "goal": wide[4]})
+    assert req["context"].shape == (4, 32, 32, 3) and req["goal"].shape == (32, 32, 3)
+    np.testing.assert_array_equal(req["goal"], decode_image(wide[4], "goal", HW, True))
+    assert parser.rollout({"context": wide[:4], "actions": [[0, 0, 0]]})["context"].shape == (4, 32, 32, 3)
+    assert status(PARSER.plan, {"context": wide[:4], "goal": wide[4]})[0] == 400  # not without preprocess
 
 
 def test_context_images_are_named_in_errors():
@@ -171,21 +197,21 @@ def test_rollout_request():
 
 
 @pytest.mark.parametrize("extra,words", [
-    ({}, "missing field 'actions'"),
+    ({}, "missing field 'actions': a list of [dx, dy, dyaw] normalised model actions"),
     ({"actions": []}, "'actions' must be 1..3 finite"),
     ({"actions": [[0, 0, 0]] * 4}, "'actions' must be 1..3 finite"),
-    ({"actions": [[0, 0]]}, "got shape (1, 2)"),
-    ({"actions": [0, 0, 0]}, "got shape (3,)"),
-    ({"actions": [[0, float("nan"), 0]]}, "finite"),
+    ({"actions": [[0, 0]]}, "'actions' must be 1..3 finite [dx, dy, dyaw] triples, got shape (1, 2)"),
+    ({"actions": [0, 0, 0]}, "'actions' must be 1..3 finite [dx, dy, dyaw] triples, got shape (3,)"),
+    ({"actions": [[0, float("nan"), 0]]}, "'actions' must be 1..3 finite"),
     ({"actions": [[0, "a", 0]]}, "'actions' must be a list of [dx, dy, dyaw] triples"),
     ({"actions": [[0, 0, 0]] * 2, "rel_t": [0.1, 0.2, 0.3]}, "'rel_t' must be a number or a list of 2 numbers"),
     ({"actions": [[0, 0, 0]], "rel_t": "soon"}, "'rel_t' must be a number or a list of 1 numbers"),
     ({"actions": [[0, 0, 0]], "rel_t": float("inf")}, "'rel_t' must be finite"),
-    ({"actions": [[0, 0, 0]], "seed": "x"}, "seed must be an integer"),
+    ({"actions": [[0, 0, 0]], "seed": "x"}, "seed must be an integer, got 'x'"),
 ])
 def test_rollout_request_errors(extra, words):
     code, msg = status(PARSER.rollout, {"context": [b64(png(i)) for i in range(4)], **extra})
-    assert code == 400 and words in msg, msg
+    assert code == 400 and msg.startswith(words), msg
 
 
 def test_multipart_rollout_fields_are_json():
