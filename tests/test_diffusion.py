@@ -169,6 +169,17 @@ def test_vb_gradient_reaches_only_variance():
     assert np.all(np.asarray(g[:3]) == 0) and np.any(np.asarray(g[3:]) != 0)
 
 
+def test_ddim_defaults_to_eta_zero():
+    """Without eta the DDIM step is deterministic: the η=0 update, and noise then changes nothing."""
+    s = D.make_schedule("25")
+    k0, k1, k2 = jax.random.split(jax.random.PRNGKey(3), 3)
+    x0, x_t, noise = (jax.random.normal(k, (2, 4, 4, 3)) for k in (k0, k1, k2))
+    i = jnp.array(12)
+    plain = D.ddim_step_from_x0(s, x0, x_t, i, noise=noise)
+    np.testing.assert_array_equal(plain, D.ddim_step_from_x0(s, x0, x_t, i, 0.0))
+    assert not np.allclose(plain, D.ddim_step_from_x0(s, x0, x_t, i, 1.0, noise))
+
+
 def test_traced_stop_single_compile():
     s = D.make_schedule("ddim5")
     traces = []
