@@ -190,6 +190,11 @@ def init_state(key, base_params: dict, cfg: ACCConfig) -> dict:
     return {"lora": adapters, "opt": optim.adamw_init(adapters)}
 
 
+def truncation_index(key: jax.Array, num_steps: int) -> jax.Array:
+    """The step's truncation index k: () int32, uniform over the respaced training steps 0..K−1."""
+    return jax.random.randint(key, (), 0, num_steps)
+
+
 def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: ACCSetup) -> tuple[dict, dict]:
     """One ACC + ICSD update of the LoRA adapters. The truncation index, start noises and
     dropout masks come from key."""
@@ -197,7 +202,7 @@ def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: AC
     s = cfg.schedule()
     kk, kn, kd = jax.random.split(key, 3)
     ctx, targets, target_latents = prepare_batch(batch, frozen.tok_params, setup.tokenizer)
-    k = jax.random.randint(kk, (), 0, s.num_steps)
+    k = truncation_index(kk, s.num_steps)
     n = batch["actions"].shape[1]
     noise = jax.random.normal(kn, (n,) + ctx.shape[:1] + ctx.shape[2:], jnp.float32)
     dropout_key = kd if cfg.lora.dropout > 0 else None
