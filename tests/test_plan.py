@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from mwmjax import diffusion as D
@@ -329,6 +329,8 @@ def test_action_to_lands_on_the_target(x, y, a, tx, ty, ta):
 @settings(max_examples=30, deadline=None)
 @given(coords, coords, angles, st.floats(-0.6, 0.6), st.floats(-0.6, 0.6))
 def test_plan_poses_to_world(x, y, a, dx, dy):
+    # a step of (almost) zero length has no direction of travel to face
+    assume(np.hypot(*A.unnormalize_data(np.array([dx, dy]))) > 1e-3)
     d = P.plan_deltas(jnp.array([[dx, dy, 0.0]]), 3)
     pos, _ = P.plan_path(d)
     local = P.plan_poses(pos, d, 0.25)
