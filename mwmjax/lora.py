@@ -22,7 +22,7 @@ import numpy as np
 from mwmjax import config
 from mwmjax.checkpoints.nwm import linear_module_names
 from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 from mwmjax.files import atomic_write
 
 PEFT_PREFIX = "base_model.model."
@@ -34,6 +34,16 @@ class LoRAConfig:
     alpha: float = 16.0
     dropout: float = 0.1
     target_modules: tuple[str, ...] = ("adaLN_modulation.1",)
+
+    def __post_init__(self):
+        if isinstance(self.r, bool) or not isinstance(self.r, int) or self.r < 1:
+            raise MWMError(f"LoRA rank r must be an integer >= 1, got {self.r!r}")
+        if not math.isfinite(self.alpha):
+            raise MWMError(f"LoRA alpha must be a finite number, got {self.alpha!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise MWMError(f"LoRA dropout must be in [0, 1), got {self.dropout!r}")
+        if not self.target_modules or not all(isinstance(t, str) and t for t in self.target_modules):
+            raise MWMError(f"LoRA target_modules must be non-empty module names, got {self.target_modules!r}")
 
     @property
     def scale(self) -> float:
@@ -134,28 +144,50 @@ def save_peft(directory, lora: dict, cfg: LoRAConfig, params: dict) -> None:
     save_safetensors(directory / "adapter_model.safetensors", tensors, metadata={"format": "pt"})
 
 
-def load_peft(directory, params: dict) -> tuple[dict, LoRAConfig]:
-    """Read a peft LoRA adapter saved on NWM's CDiT -> (adapters, config)."""
+def _read_adapter_config(cfg_path: Path) -> LoRAConfig:
+    """peft's adapter_config.json -> LoRAConfig; a damaged or foreign file is an MWMError."""
+    try:
+        pc = json.loads(cfg_path.read_bytes())
+    except OSError as e:
+        raise MWMError(f"{cfg_path}: cannot read ({e.strerror or e})") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise damaged(cfg_path, f"not valid JSON: {str(e):.120}") from None
+    if not isinstance(pc, dict):
+        raise damaged(cfg_path, f"a peft adapter config is a JSON object, this is a {type(pc).__name__}")
+    if pc.get("peft_type", "LORA") != "LORA" or pc.get("use_dora") or pc.get("use_rslora"):
+        raise MWMError(f"{cfg_path}: only plain LoRA adapters are supported (no DoRA / rsLoRA)")
+    targets = pc.get("target_modules")
+    targets = (targets,) if isinstance(targets, str) else tuple(targets) if isinstance(targets, list) else ()
+    try:
+        return LoRAConfig(r=int(pc["r"]), alpha=float(pc["lora_alpha"]), dropout=float(pc.get("lora_dropout") or 0.0),
+                          target_modules=targets)
+    except (KeyError, TypeError, ValueError, MWMError) as e:  # a missing key, a value of the wrong type
+        raise damaged(cfg_path, f"not a peft LoRA config: {type(e).__name__}: {str(e):.120}") from None
+
+
+def load_peft(directory, params: dict, verify: bool = True) -> tuple[dict, LoRAConfig]:
+    """Read a peft LoRA adapter saved on NWM's CDiT -> (adapters, config). Every adapter is
+    checked against its target's shape; verify: check the weights' checksum when they have one."""
     directory = Path(directory)
     cfg_path, w_path = directory / "adapter_config.json", directory / "adapter_model.safetensors"
     if not cfg_path.exists() or not w_path.exists():
         raise MWMError(f"{directory} is not a peft adapter folder: need adapter_config.json and adapter_model.safetensors")
-    pc = json.loads(cfg_path.read_text())
-    if pc.get("peft_type", "LORA") != "LORA" or pc.get("use_dora") or pc.get("use_rslora"):
-        raise MWMError(f"{cfg_path}: only plain LoRA adapters are supported (no DoRA / rsLoRA)")
-    targets = pc["target_modules"]
-    targets = (targets,) if isinstance(targets, str) else tuple(targets)
-    cfg = LoRAConfig(r=int(pc["r"]), alpha=float(pc["lora_alpha"]), dropout=float(pc.get("lora_dropout", 0.0)),
-                     target_modules=targets)
-    tensors = load_safetensors(w_path)
+    cfg = _read_adapter_config(cfg_path)
+    targets = cfg.target_modules
+    tensors = load_safetensors(w_path, verify)
     names = linear_module_names(params)
     lora, used = {}, set()
     for path in target_paths(params, cfg):
+        fan_in, fan_out = _get(params, path)["kernel"].shape[-2:]
         a_list, b_list = [], []
         for module in names[path]:
             ka, kb = f"{PEFT_PREFIX}{module}.lora_A.weight", f"{PEFT_PREFIX}{module}.lora_B.weight"
             if ka not in tensors or kb not in tensors:
                 raise MWMError(f"{w_path}: adapter for {module} is missing ({ka})")
+            if tensors[ka].shape != (cfg.r, fan_in) or tensors[kb].shape != (fan_out, cfg.r):
+                raise MWMError(f"{w_path}: adapter for {module} has A {tensors[ka].shape} and B {tensors[kb].shape}; "
+                               f"rank {cfg.r} ({cfg_path.name}) on a ({fan_out}, {fan_in}) Linear needs "
+                               f"{(cfg.r, fan_in)} and {(fan_out, cfg.r)}")
             a_list.append(tensors[ka].T)
             b_list.append(tensors[kb].T)
             used.update((ka, kb))

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from mwmjax import cdit, config
 from mwmjax import diffusion as D
 from mwmjax.data.nwm_format import DatasetSpec, load_dataset_spec
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 
 FORMAT = "mwmjax-world-model-v1"
@@ -127,24 +127,36 @@ def save_model(path, wm: WorldModel, extra: dict | None = None) -> None:
     checkpoints.save_tree(path, tree, metadata=meta)
 
 
-def load_model(path) -> tuple[WorldModel, dict]:
-    """-> (world model, the `extra` metadata it was saved with)."""
+def load_model(path, verify: bool = True) -> tuple[WorldModel, dict]:
+    """-> (world model, the `extra` metadata it was saved with). verify: check the file's
+    checksum (`checkpoints.load_tree`); the parameters are always checked against the config."""
     from mwmjax import checkpoints
 
     path = Path(path)
     if not path.exists():
         raise MWMError(f"world model {path} does not exist")
-    tree, meta = checkpoints.load_tree(path)
+    tree, meta = checkpoints.load_tree(path, verify)
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         fmt = meta.get("format") if isinstance(meta, dict) else None
-        raise MWMError(f"{path} is not an mwmjax world model (format {fmt!r}); "
+        raise MWMError(f"{path} is not an mwmjax world model (format {fmt!r:.60}); "
                        "NWM checkpoints load with mwmjax.checkpoints.load_nwm")
+    missing = [k for k in ("cdit", "tokenizer") if k not in meta] + [k for k in ("params",) if k not in tree]
+    if missing or not isinstance(tree, dict):
+        raise damaged(path, f"a world model without {missing or 'its parameter tree'}")
+    cfg = cdit.CDiTConfig.from_dict(meta["cdit"])
+    want = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg))
+    if jax.tree_util.tree_structure(tree["params"]) != jax.tree_util.tree_structure(want) or any(
+            getattr(a, "shape", None) != w.shape for a, w in zip(jax.tree_util.tree_leaves(tree["params"]),
+                                                                 jax.tree_util.tree_leaves(want))):
+        raise damaged(path, f"its parameters do not have the shapes of the CDiT it records ({cfg})")
     to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
     tok_params = to_jnp(tree.get("tok_params", {})) or None
     spec = config.from_dict(DatasetSpec, meta["dataset_spec"]) if "dataset_spec" in meta else meta.get("dataset", "sim")
-    wm = WorldModel(to_jnp(tree["params"]), cdit.CDiTConfig.from_dict(meta["cdit"]), tok_params,
-                    TokenizerConfig.from_dict(meta["tokenizer"]), spec)
-    return wm, meta.get("extra", {})
+    if not isinstance(spec, (DatasetSpec, str)):
+        raise damaged(path, f"its dataset is {spec!r:.60}, not a name or a dataset spec")
+    wm = WorldModel(to_jnp(tree["params"]), cfg, tok_params, TokenizerConfig.from_dict(meta["tokenizer"]), spec)
+    extra = meta.get("extra", {})
+    return wm, extra if isinstance(extra, dict) else {}
 
 
 def describe(wm: WorldModel) -> str:

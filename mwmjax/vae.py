@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import config, nn
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 
 # Stable Diffusion 1.x's latent scale (sd-vae-ft-ema / sd-vae-ft-mse); the default of
 # VAEConfig.scaling_factor and the only literal of it in the package.
@@ -55,6 +55,14 @@ class VAEConfig:
     scaling_factor: float = SD_LATENT_SCALE
     shift_factor: float | None = None
 
+    def __post_init__(self):
+        sizes = (self.in_channels, self.out_channels, self.latent_channels, self.layers_per_block, self.norm_num_groups)
+        if not self.block_out_channels or min(sizes + self.block_out_channels) < 1:
+            raise ValueError(f"channel counts, layers_per_block and norm_num_groups must be >= 1 in {self}")
+        if any(c % self.norm_num_groups for c in self.block_out_channels):
+            raise ValueError(f"norm_num_groups {self.norm_num_groups} must divide every block_out_channels "
+                             f"{self.block_out_channels}")
+
     @property
     def downsample_factor(self) -> int:
         return 2 ** (len(self.block_out_channels) - 1)
@@ -80,9 +88,7 @@ class VAEConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         # A null in config.json means "the default" except for shift_factor, whose default is null.
         kw = {k: d[k] for k in names if k in d and (d[k] is not None or k == "shift_factor")}
-        if "block_out_channels" in kw:
-            kw["block_out_channels"] = tuple(int(c) for c in kw["block_out_channels"])
-        return cls(**kw)
+        return config.from_dict(cls, kw, "VAE config")  # checks each value's type
 
 
 # ---------------------------------------------------------------------------- init
@@ -352,12 +358,12 @@ def _check_shapes(params: dict, cfg: VAEConfig, source: str) -> None:
             )
 
 
-def _read_state_dict(path: Path) -> dict:
+def _read_state_dict(path: Path, strict: bool = True) -> dict:
     from mwmjax import checkpoints
 
     if path.suffix == ".safetensors":
         return checkpoints.load_safetensors(path)
-    return checkpoints.flatten_state_dict(checkpoints.load_torch(path))
+    return checkpoints.flatten_state_dict(checkpoints.load_torch(path, strict=strict))
 
 
 def find_vae_files(dir_or_file: str | Path) -> tuple[Path, Path]:
@@ -385,14 +391,23 @@ def find_vae_files(dir_or_file: str | Path) -> tuple[Path, Path]:
     return config, weights
 
 
-def load_vae(dir_or_file: str | Path) -> tuple[dict, VAEConfig]:
-    """Load a diffusers AutoencoderKL (e.g. stabilityai/sd-vae-ft-ema) -> (params, cfg), float32."""
+def load_vae(dir_or_file: str | Path, strict: bool = True) -> tuple[dict, VAEConfig]:
+    """Load a diffusers AutoencoderKL (e.g. stabilityai/sd-vae-ft-ema) -> (params, cfg), float32.
+    strict: refuse a `.bin` whose pickle names a global outside `load_torch`'s allow-list."""
     config, weights = find_vae_files(dir_or_file)
     try:
-        cfg = VAEConfig.from_dict(json.loads(config.read_text()))
+        d = json.loads(config.read_bytes())
+    except OSError as e:
+        raise MWMError(f"VAE config {config}: cannot read ({e.strerror or e})") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise damaged(config, f"not valid JSON: {str(e):.120}") from None
+    if not isinstance(d, dict):
+        raise damaged(config, f"an AutoencoderKL config.json is a JSON object, this is a {type(d).__name__}")
+    try:
+        cfg = VAEConfig.from_dict(d)
     except (ValueError, TypeError) as e:
-        raise MWMError(f"VAE config {config} is not a valid AutoencoderKL config.json: {e}") from e
-    params = convert_diffusers_state_dict(_read_state_dict(weights), cfg, str(weights))
+        raise MWMError(f"VAE config {config} is not a valid AutoencoderKL config.json: {e}") from None
+    params = convert_diffusers_state_dict(_read_state_dict(weights, strict), cfg, str(weights))
     return jax.tree_util.tree_map(jnp.asarray, params), cfg
 
 

@@ -562,7 +562,7 @@ def test_nan_pose(tmp_path):
 def test_malformed_traj_data(tmp_path):
     root, names, _ = make_folder(tmp_path)
     (root / names[2] / "traj_data.pkl").write_bytes(b"\x80\x04garbage")
-    with pytest.raises(MWMError, match=f"{names[2]}/traj_data.pkl cannot be read"):
+    with pytest.raises(MWMError, match=f"{names[2]}/traj_data.pkl: damaged file .*truncated"):
         NWMFolderDataset(root, "train", "scand", 16)
     with open(root / names[2] / "traj_data.pkl", "wb") as f:
         pickle.dump({"position": np.zeros((5, 2)), "yaw": np.zeros(6)}, f)

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mwmjax import config
 from mwmjax.cdit import PRESETS, CDiTConfig
 from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
 from mwmjax.checkpoints.torch_load import flatten_state_dict, load_torch
@@ -51,9 +52,12 @@ def strip_prefix(sd: dict) -> dict:
 def infer_config(sd: dict, num_heads: int | None = None, **overrides) -> CDiTConfig:
     """A CDiTConfig from the shapes of an NWM state_dict (heads from the preset table when the
     depth and width match one, else `num_heads`)."""
-    for k in ("pos_embed", "x_embedder.proj.weight", "final_layer.linear.weight", "blocks.0.mlp.fc1.weight"):
+    for k, ndim in (("pos_embed", 3), ("x_embedder.proj.weight", 4), ("final_layer.linear.weight", 2),
+                    ("blocks.0.mlp.fc1.weight", 2)):
         if k not in sd:
             raise MWMError(f"not an NWM CDiT state_dict: key {k!r} is missing")
+        if np.ndim(sd[k]) != ndim or 0 in np.shape(sd[k]):
+            raise MWMError(f"not an NWM CDiT state_dict: {k} has shape {np.shape(sd[k])}, not {ndim} non-zero axes")
     ctx1, n, h = sd["pos_embed"].shape
     _, c, p, _ = sd["x_embedder.proj.weight"].shape
     depth = 1 + max(int(m.group(1)) for k in sd if (m := re.match(r"blocks\.(\d+)\.", k)))
@@ -68,7 +72,7 @@ def infer_config(sd: dict, num_heads: int | None = None, **overrides) -> CDiTCon
                 f"cannot infer num_heads for a CDiT of depth {depth} and width {h} (no preset matches): "
                 "pass num_heads=..."
             )
-    return CDiTConfig(
+    return config.from_dict(CDiTConfig, dict(
         input_size=int(math.isqrt(n)) * p,
         patch_size=p,
         in_channels=c,
@@ -79,7 +83,7 @@ def infer_config(sd: dict, num_heads: int | None = None, **overrides) -> CDiTCon
         context_size=ctx1 - 1,
         learn_sigma=out_c == 2 * c,
         **overrides,
-    )
+    ), "the CDiT of an NWM state_dict")
 
 
 def expected_keys(cfg: CDiTConfig) -> dict[str, tuple]:
@@ -217,12 +221,15 @@ def from_params(params: dict, cfg: CDiTConfig) -> dict[str, np.ndarray]:
     return {k: np.ascontiguousarray(flat[k]) for k in order}
 
 
-def load_nwm(path, which: str = "ema", num_heads: int | None = None, **overrides):
+def load_nwm(path, which: str = "ema", num_heads: int | None = None, *, strict: bool = True, verify: bool = True,
+             **overrides):
     """Load an NWM CDiT checkpoint -> (params, cfg) without torch.
 
     `path`: NWM's training checkpoint (`.pth.tar` dict with "model"/"ema"), a bare state_dict
     `.pth`, or a `.safetensors` written by `save_nwm`. `which` picks "ema" or "model" in a training
-    checkpoint. Only that sub-dict's tensors are read from disk.
+    checkpoint. Only that sub-dict's tensors are read from disk. strict (the default, as the CLI
+    loads it): refuse a pickle naming any global outside `load_torch`'s allow-list; verify: check
+    the zip records' CRC-32 and a .safetensors file's checksum.
     """
     path = Path(path)
     if not path.exists():
@@ -230,15 +237,16 @@ def load_nwm(path, which: str = "ema", num_heads: int | None = None, **overrides
     if which not in ("ema", "model"):
         raise MWMError(f"which must be 'ema' or 'model', got {which!r}")
     if path.suffix == ".safetensors":
-        sd = load_safetensors(path)
+        sd = load_safetensors(path, verify)
     else:
-        obj = load_torch(path, select=lambda top: top in (which,) or top not in ("model", "ema", "opt"))
+        obj = load_torch(path, select=lambda top: top in (which,) or top not in ("model", "ema", "opt"),
+                         strict=strict, verify=verify)
         if isinstance(obj, dict) and which in obj:
             sd = obj[which]
         elif isinstance(obj, dict) and "pos_embed" in strip_prefix(flatten_state_dict(obj)):
             sd = obj
         else:
-            keys = sorted(obj)[:8] if isinstance(obj, dict) else type(obj)
+            keys = [str(k) for k in list(obj)[:8]] if isinstance(obj, dict) else type(obj).__name__
             raise MWMError(f"{path} holds no {which!r} state_dict (keys: {keys})")
         sd = flatten_state_dict(sd)
     sd = strip_prefix(sd)

@@ -3,8 +3,14 @@
 Both of torch's formats (the zip archive of torch >= 1.6 and the older "legacy" stream) are read
 through a restricted unpickler: it rebuilds tensors and plain containers and turns every other
 pickled global (argparse.Namespace, optimizer classes, any callable) into an inert `Placeholder`
-that is never imported or called. Tensor data is read from a memory map only for the tensors
-that are returned, so `select="ema"` never touches the optimizer's storages.
+that is never imported or called. The globals a checkpoint normally carries besides tensors
+(`BENIGN_GLOBALS`) become placeholders silently; any other (`posix.system`, a model class) is
+named in one UserWarning per file, or refused with MWMError under `strict=True`. Tensor data is
+read from a memory map only for the tensors that are returned, so `select="ema"` never touches
+the optimizer's storages; each zip record read is checked against its CRC-32.
+
+A damaged file (truncated, bit-flipped, zeroed) raises MWMError naming it: every size, offset
+and element count is checked against the file before anything is allocated or sliced.
 """
 
 from __future__ import annotations
@@ -13,12 +19,15 @@ import _compat_pickle
 import collections
 import contextlib
 import io
+import lzma
 import mmap
 import os
 import pickle
 import struct
 import sys
+import warnings
 import zipfile
+import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -26,7 +35,7 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 
 # ---------------------------------------------------------------------------- dtypes
 _STORAGE_DTYPES: dict[str, np.dtype] = {
@@ -71,6 +80,32 @@ _TORCH_DTYPES: dict[str, np.dtype] = {
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
 _CHUNK_BYTES = 8 << 20  # tensors are copied out of the memory map this much at a time
 _LEGACY_PROTOCOL = 1001
+# A broadcast view (stride 0) may hold more elements than its storage; beyond this it is refused.
+_MAX_EXPANDED_BYTES = 1 << 30
+
+# What the pickle machine raises on a damaged stream (a truncated opcode, an allowed callable
+# given garbage arguments, a wrong container for BUILD/APPEND); readers turn these into MWMError.
+PICKLE_ERRORS = (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError,
+                 struct.error, OverflowError, MemoryError, RecursionError)
+# What zipfile raises on a damaged archive or record (bad CRC, unknown or encrypted compression).
+ZIP_ERRORS = (zipfile.BadZipFile, OSError, EOFError, ValueError, zlib.error, lzma.LZMAError, NotImplementedError,
+              RuntimeError)
+
+# Globals that become placeholders without a warning, even under strict=True: what training
+# checkpoints carry besides tensors (NWM's argparse.Namespace of arguments, optimizer classes,
+# numpy scalars and arrays, devices). None of them is ever imported or called either.
+BENIGN_GLOBALS = frozenset({
+    ("argparse", "Namespace"),
+    ("torch", "device"),
+    ("numpy", "dtype"),
+    ("numpy", "ndarray"),
+    *((f"numpy.{core}.multiarray", n) for core in ("core", "_core") for n in ("scalar", "_reconstruct")),
+})
+BENIGN_MODULES = ("torch.optim",)  # torch.optim.adamw.AdamW, torch.optim.lr_scheduler.*, ...
+
+
+def _benign(module: str, name: str) -> bool:
+    return (module, name) in BENIGN_GLOBALS or any(module == m or module.startswith(m + ".") for m in BENIGN_MODULES)
 
 
 class _StorageType:
@@ -178,12 +213,16 @@ class TensorRef:
             return np.empty(self.shape, dt)
         last = self.offset + sum((d - 1) * s for d, s in zip(self.shape, self.stride))
         if self.offset < 0 or min(self.stride, default=0) < 0 or last >= count:
-            raise MWMError(
-                f"{label}: a tensor of shape {self.shape} (offset {self.offset}, stride {self.stride}) "
-                f"reaches past its storage {st.key!r} of {count} elements; the file is corrupt"
-            )
+            raise damaged(label, f"a tensor of shape {self.shape} (offset {self.offset}, stride {self.stride}) "
+                                 f"reaches past its storage {st.key!r} of {count} elements; corrupt")
+        if n > count and n * dt.itemsize > _MAX_EXPANDED_BYTES:
+            raise damaged(label, f"a tensor of shape {self.shape} expands its storage {st.key!r} of {count} "
+                                 f"elements to {n * dt.itemsize} bytes; corrupt")
         file_dt, swap_as = _file_dtype(dt, st.container.byteorder)
-        flat = np.frombuffer(buf, dtype=file_dt, count=count, offset=byte_off)
+        try:
+            flat = np.frombuffer(buf, dtype=file_dt, count=count, offset=byte_off)
+        except ValueError as e:  # the buffer is shorter than the storage: locate's checks make this unreachable
+            raise damaged(label, f"storage {st.key!r}: {e}") from None
         out = np.empty(self.shape, swap_as or dt)
         if self.stride == _contiguous_strides(self.shape):
             # Copy in chunks, dropping each chunk's mapped pages, so at most one chunk is resident twice.
@@ -237,43 +276,60 @@ class _Container:
 
 
 class _ZipContainer(_Container):
-    def __init__(self, label, buf, zf: zipfile.ZipFile, prefix: str, byteorder: str):
+    def __init__(self, label, buf, zf: zipfile.ZipFile, prefix: str, byteorder: str, verify: bool):
         super().__init__(label, buf, byteorder)
-        self.zf, self.prefix = zf, prefix
+        self.zf, self.prefix, self.verify = zf, prefix, verify
         self.infos = {i.filename: i for i in zf.infolist()}
         self._inflated: dict[str, bytes] = {}
+        self._checked: set[str] = set()
 
     def locate(self, storage):
         name = f"{self.prefix}data/{storage.key}"
         info = self.infos.get(name)
         if info is None:
-            raise MWMError(f"{self.label}: the archive has no record {name!r} for a tensor's storage; the file is incomplete")
+            raise damaged(self.label, f"the archive has no record {name!r} for a tensor's storage; incomplete")
         need = storage.offset * storage.dtype.itemsize + storage.nbytes
         if info.file_size < need:
-            raise MWMError(
-                f"{self.label}: record {name!r} holds {info.file_size} bytes, its tensor needs {need};"
-                " the file is corrupt"
-            )
+            raise damaged(self.label, f"record {name!r} holds {info.file_size} bytes, its tensor needs {need}; corrupt")
         if info.compress_type != zipfile.ZIP_STORED:  # torch never compresses; a re-zipped file still loads
             if name not in self._inflated:
-                self._inflated[name] = self._read_member(name)
+                self._inflated[name] = self._read_member(name)  # zipfile checks the CRC
             return self._inflated[name], storage.offset * storage.dtype.itemsize
         h = info.header_offset
         if h + 30 > len(self.buf):
-            raise MWMError(f"{self.label}: truncated archive (record {name!r} starts past the end of the file)")
+            raise damaged(self.label, f"truncated archive: record {name!r} starts past the end of the file")
         sig, name_len, extra_len = struct.unpack_from("<I22xHH", self.buf, h)
         if sig != 0x04034B50:
-            raise MWMError(f"{self.label}: corrupt archive (no local header for record {name!r})")
+            raise damaged(self.label, f"corrupt archive: no local header for record {name!r}")
         data_off = h + 30 + name_len + extra_len
         if data_off + info.file_size > len(self.buf):
-            raise MWMError(f"{self.label}: truncated archive (record {name!r} ends past the end of the file)")
+            raise damaged(self.label, f"truncated archive: record {name!r} ends past the end of the file")
+        if self.verify and name not in self._checked:
+            self._check_crc(name, data_off, info)
         return self.buf, data_off + storage.offset * storage.dtype.itemsize
 
+    def _check_crc(self, name: str, data_off: int, info: zipfile.ZipInfo) -> None:
+        """The record's bytes against the CRC-32 its central-directory entry records (~1.4 GB/s)."""
+        crc, view = 0, memoryview(self.buf)
+        try:
+            for i in range(data_off, data_off + info.file_size, _CHUNK_BYTES):
+                crc = zlib.crc32(view[i : min(i + _CHUNK_BYTES, data_off + info.file_size)], crc)
+        finally:
+            view.release()
+        if crc != info.CRC:
+            raise damaged(self.label, f"record {name!r} fails its CRC-32 check (a bit flip or overwritten block)",
+                          "re-download or re-create it (or pass verify=False to read it anyway)")
+        self._checked.add(name)
+
     def _read_member(self, name: str) -> bytes:
+        info = self.infos[name]
+        if info.compress_type != zipfile.ZIP_STORED and info.file_size > 1100 * info.compress_size + (1 << 16):
+            raise damaged(self.label, f"record {name!r} claims to inflate {info.compress_size} bytes to "
+                                      f"{info.file_size}, more than deflate can; corrupt")
         try:
             return self.zf.read(name)
-        except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
-            raise MWMError(f"{self.label}: corrupt archive record {name!r} ({e}); re-download or re-save the file") from None
+        except ZIP_ERRORS as e:
+            raise damaged(self.label, f"corrupt archive record {name!r}: {e}") from None
 
 
 class _LegacyContainer(_Container):
@@ -289,35 +345,33 @@ class _LegacyContainer(_Container):
         pos, label = data_start, self.label
         for key in keys:
             if key not in roots:
-                raise MWMError(f"{label}: storage {key!r} is listed but never used by the pickle; the file is corrupt")
+                raise damaged(label, f"storage {key!r} is listed but never used by the pickle; corrupt")
             dtype, numel = roots[key]
             self.data_off[key], self.counts[key] = pos + 8, numel
             pos += 8 + numel * dtype.itemsize
 
     def locate(self, storage):
         if storage.key not in self.data_off:
-            raise MWMError(f"{self.label}: storage {storage.key!r} is missing from the file's storage list; the file is corrupt")
+            raise damaged(self.label, f"storage {storage.key!r} is missing from the file's storage list; corrupt")
         off = self.data_off[storage.key]
         root_bytes = self.counts[storage.key] * storage.dtype.itemsize
         if off + root_bytes > len(self.buf):
-            raise MWMError(f"{self.label}: truncated file (storage {storage.key!r} ends past the end of the file)")
+            raise damaged(self.label, f"truncated file: storage {storage.key!r} ends past the end of the file")
         (numel,) = struct.unpack_from("<q", self.buf, off - 8)
         if numel != self.counts[storage.key]:
-            raise MWMError(
-                f"{self.label}: storage {storage.key!r} says {numel} elements, the pickle "
-                f"{self.counts[storage.key]}; the file is corrupt"
-            )
+            raise damaged(self.label, f"storage {storage.key!r} says {numel} elements, the pickle "
+                                      f"{self.counts[storage.key]}; corrupt")
         return self.buf, off + storage.offset * storage.dtype.itemsize
 
 
 # ---------------------------------------------------------------------------- restricted unpickler
 def _as_str(x) -> str:
-    return x.decode("ascii") if isinstance(x, bytes) else str(x)
+    return x.decode("ascii", "replace") if isinstance(x, bytes) else str(x)
 
 
 def _shape(x, label: str, what: str) -> tuple:
     if not isinstance(x, (tuple, list)) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in x):
-        raise MWMError(f"{label}: a tensor's {what} is {x!r:.80}, not a tuple of non-negative ints; the file is corrupt")
+        raise damaged(label, f"a tensor's {what} is {x!r:.80}, not a tuple of non-negative ints; corrupt")
     return tuple(int(d) for d in x)
 
 
@@ -347,11 +401,12 @@ _SAFE_BUILTINS = {
 
 
 class _TorchUnpickler(pickle.Unpickler):
-    """Rebuilds tensors (as lazy TensorRefs) and plain containers; everything else is a Placeholder."""
+    """Rebuilds tensors (as lazy TensorRefs) and plain containers; everything else is a Placeholder.
+    Each placeholder'd global outside BENIGN_GLOBALS is recorded in `refused` ("module.name")."""
 
-    def __init__(self, file, label: str, load_pid: Callable):
+    def __init__(self, file, label: str, load_pid: Callable, refused: dict):
         super().__init__(file, encoding="utf-8")
-        self.label, self._load_pid = label, load_pid
+        self.label, self._load_pid, self.refused = label, load_pid, refused
         self._placeholders: dict[tuple, type] = {}
         rebuild = {
             "_rebuild_tensor": self._rebuild_tensor,
@@ -378,6 +433,8 @@ class _TorchUnpickler(pickle.Unpickler):
             return _TORCH_DTYPE_OBJS[name]
         if key not in self._placeholders:
             self._placeholders[key] = _placeholder_class(module, name)
+            if not _benign(str(module), str(name)):
+                self.refused[f"{module}.{name}"] = None
         return self._placeholders[key]
 
     def persistent_load(self, pid):
@@ -386,15 +443,12 @@ class _TorchUnpickler(pickle.Unpickler):
     # -- rebuild functions: signatures as in torch._utils
     def _tensor(self, storage, offset, size, stride, dtype=None):
         if not isinstance(storage, _Storage):
-            raise MWMError(
-                f"{self.label}: a tensor was pickled with storage {storage!r:.80};"
-                " the file is corrupt or not a tensor checkpoint"
-            )
+            raise damaged(self.label, f"a tensor was pickled with storage {storage!r:.80}; corrupt or not a tensor checkpoint")
         if not isinstance(offset, int):
-            raise MWMError(f"{self.label}: a tensor's storage offset is {offset!r:.80}; the file is corrupt")
+            raise damaged(self.label, f"a tensor's storage offset is {offset!r:.80}; corrupt")
         shape, stride = _shape(size, self.label, "size"), _shape(stride, self.label, "stride")
         if len(shape) != len(stride):
-            raise MWMError(f"{self.label}: a tensor has size {shape} but stride {stride}; the file is corrupt")
+            raise damaged(self.label, f"a tensor has size {shape} but stride {stride}; corrupt")
         return TensorRef(storage, int(offset), shape, stride, dtype if dtype is not None else storage.dtype)
 
     def _rebuild_tensor(self, storage, storage_offset, size, stride):
@@ -419,66 +473,65 @@ class _TorchUnpickler(pickle.Unpickler):
 
 
 # ---------------------------------------------------------------------------- load_torch
-def _unpickle_torch(buf, label: str) -> tuple[Any, list]:
+def _unpickle_torch(buf, label: str, refused: dict, verify: bool) -> tuple[Any, list]:
     """Unpickle a torch file held in `buf` (mmap or bytes) -> (object with TensorRefs, resources)."""
     head = bytes(buf[:512])
     if head[:4] == b"PK\x03\x04" or head[:4] == b"PK\x05\x06":
-        return _unpickle_zip(buf, label)
+        return _unpickle_zip(buf, label, refused, verify)
     if len(head) >= 262 and head[257:262] == b"ustar":
         raise MWMError(
             f"{label}: this is torch's oldest (tar) format, which load_torch does not read;"
             " re-save it with a current torch.save"
         )
     if head[:1] == b"\x80" or head[:1] in (b"(", b"K", b"J", b"L", b"I"):
-        return _unpickle_legacy(buf, label)
+        return _unpickle_legacy(buf, label, refused)
     raise MWMError(f"{label}: not a PyTorch checkpoint (neither torch's zip archive nor its legacy format)")
 
 
-def _unpickle_zip(buf, label: str):
+def _unpickle_zip(buf, label: str, refused: dict, verify: bool):
     try:
         zf = zipfile.ZipFile(io.BytesIO(buf) if isinstance(buf, bytes) else _MmapFile(buf))
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
-        raise MWMError(f"{label}: truncated or corrupt zip archive ({e}); re-download or re-save the file") from None
+    except ZIP_ERRORS as e:
+        raise damaged(label, f"truncated or corrupt zip archive: {e}") from None
     names = zf.namelist()
     pkls = sorted((n for n in names if n == "data.pkl" or n.endswith("/data.pkl")), key=lambda n: n.count("/"))
     if not pkls:
         raise MWMError(f"{label}: a zip archive without data.pkl is not a torch.save file")
     prefix = pkls[0][: -len("data.pkl")]
-    byteorder = "little"
+    container = _ZipContainer(label, buf, zf, prefix, "little", verify)
     if f"{prefix}byteorder" in names:
-        byteorder = zf.read(f"{prefix}byteorder").decode("ascii", "replace").strip()
-        if byteorder not in ("little", "big"):
-            raise MWMError(f"{label}: unknown byteorder record {byteorder!r}")
-    container = _ZipContainer(label, buf, zf, prefix, byteorder)
+        container.byteorder = container._read_member(f"{prefix}byteorder").decode("ascii", "replace").strip()
+        if container.byteorder not in ("little", "big"):
+            raise damaged(label, f"unknown byteorder record {container.byteorder!r:.40}")
     storages: dict[str, _Storage] = {}
 
     def load_pid(pid):
         if not isinstance(pid, tuple) or len(pid) != 5 or _as_str(pid[0]) != "storage":
-            raise MWMError(f"{label}: unexpected persistent id {pid!r:.80} in data.pkl; the file is corrupt")
+            raise damaged(label, f"unexpected persistent id {pid!r:.80} in data.pkl; corrupt")
         _, stype, key, _location, numel = pid
         key = _as_str(key)
         if not isinstance(stype, _StorageType) or not isinstance(numel, int) or numel < 0:
             raise MWMError(
-                f"{label}: storage {key!r} has type {stype!r:.60} and size {numel!r:.40}, which load_torch does "
+                f"{label}: storage {key!r:.40} has type {stype!r:.60} and size {numel!r:.40}, which load_torch does "
                 "not know"
             )
         st = storages.get(key)
         if st is None:
             st = storages[key] = _Storage(container, key, stype.dtype, int(numel))
         elif st.dtype != stype.dtype:
-            raise MWMError(f"{label}: storage {key!r} is used as both {st.dtype} and {stype.dtype}; the file is corrupt")
+            raise damaged(label, f"storage {key!r:.40} is used as both {st.dtype} and {stype.dtype}; corrupt")
         return st
 
-    pkl = container._read_member(pkls[0])
-    obj = _run_unpickler(io.BytesIO(pkl), label, load_pid)
+    pkl = container._read_member(pkls[0])  # zipfile checks its CRC
+    obj = _run_unpickler(io.BytesIO(pkl), label, load_pid, refused)
     return obj, [zf]
 
 
-def _unpickle_legacy(buf, label: str):
+def _unpickle_legacy(buf, label: str, refused: dict):
     f = io.BytesIO(buf) if isinstance(buf, bytes) else _MmapFile(buf)
 
     def plain(what):
-        return _run_unpickler(f, label, lambda pid: _bad_pid(pid, label), what)
+        return _run_unpickler(f, label, lambda pid: _bad_pid(pid, label), refused, what)
 
     try:
         magic = plain("magic number")
@@ -491,7 +544,7 @@ def _unpickle_legacy(buf, label: str):
         )
     protocol = plain("protocol version")
     if protocol != _LEGACY_PROTOCOL:
-        raise MWMError(f"{label}: legacy torch protocol {protocol!r} is not supported (expected {_LEGACY_PROTOCOL})")
+        raise damaged(label, f"legacy torch protocol {protocol!r:.40} is not supported (expected {_LEGACY_PROTOCOL})")
     plain("system info")  # torch writes legacy storages little-endian on every host, whatever this says
     roots: dict[str, tuple] = {}
     container = _LegacyContainer(label, buf)
@@ -499,57 +552,56 @@ def _unpickle_legacy(buf, label: str):
 
     def load_pid(pid):
         if not isinstance(pid, tuple) or not pid:
-            raise MWMError(f"{label}: unexpected persistent id {pid!r:.80}; the file is corrupt")
+            raise damaged(label, f"unexpected persistent id {pid!r:.80}; corrupt")
         kind = _as_str(pid[0])
         if kind == "module" and len(pid) == 4:  # torch.save(model) keeps module source text: never run
+            refused["torch.serialization.module_source"] = None
             return _placeholder_class("torch.serialization", "module_source")(*pid[1:])
         if kind != "storage" or len(pid) != 6:
-            raise MWMError(f"{label}: unexpected persistent id {pid!r:.80}; the file is corrupt")
+            raise damaged(label, f"unexpected persistent id {pid!r:.80}; corrupt")
         _, stype, root_key, _location, numel, view_meta = pid
         root_key = _as_str(root_key)
         if not isinstance(stype, _StorageType) or not isinstance(numel, int) or numel < 0:
             raise MWMError(
-                f"{label}: storage {root_key!r} has type {stype!r:.60} and size {numel!r:.40}, which load_torch "
+                f"{label}: storage {root_key!r:.40} has type {stype!r:.60} and size {numel!r:.40}, which load_torch "
                 "does not know"
             )
         if root_key in roots and roots[root_key][0] != stype.dtype:
-            raise MWMError(
-                f"{label}: storage {root_key!r} is used as both {roots[root_key][0]} and {stype.dtype};"
-                " the file is corrupt"
-            )
+            raise damaged(label, f"storage {root_key!r:.40} is used as both {roots[root_key][0]} and {stype.dtype}; corrupt")
         roots[root_key] = (stype.dtype, int(numel))
         offset, size = 0, int(numel)
         if view_meta is not None:
+            if not isinstance(view_meta, tuple) or len(view_meta) != 3:
+                raise damaged(label, f"storage view {view_meta!r:.80} of storage {root_key!r:.40}; corrupt")
             _view_key, offset, size = view_meta
             if not all(isinstance(v, int) and v >= 0 for v in (offset, size)) or offset + size > numel:
-                raise MWMError(f"{label}: storage view {view_meta!r:.80} lies outside storage {root_key!r}; the file is corrupt")
+                raise damaged(label, f"storage view {view_meta!r:.80} lies outside storage {root_key!r:.40}; corrupt")
         k = (root_key, offset, size)
         if k not in views:
             views[k] = _Storage(container, root_key, stype.dtype, size, offset)
         return views[k]
 
-    obj = _run_unpickler(f, label, load_pid, "object")
+    obj = _run_unpickler(f, label, load_pid, refused, "object")
     keys = plain("storage key list")
     if not isinstance(keys, list):
-        raise MWMError(f"{label}: the storage key list is a {type(keys).__name__}; the file is corrupt")
+        raise damaged(label, f"the storage key list is a {type(keys).__name__}; corrupt")
     container.index(f.tell(), [_as_str(k) for k in keys], roots)
     return obj, []
 
 
 def _bad_pid(pid, label):
-    raise MWMError(f"{label}: unexpected persistent id {pid!r:.80} in a header pickle; the file is corrupt")
+    raise damaged(label, f"unexpected persistent id {pid!r:.80} in a header pickle; corrupt")
 
 
-def _run_unpickler(f, label: str, load_pid: Callable, what: str = "data.pkl"):
+def _run_unpickler(f, label: str, load_pid: Callable, refused: dict, what: str = "data.pkl"):
     try:
-        return _TorchUnpickler(f, label, load_pid).load()
+        return _TorchUnpickler(f, label, load_pid, refused).load()
     except MWMError:
         raise
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError,
-            struct.error, UnicodeDecodeError, OverflowError, MemoryError, RecursionError) as e:
+    except PICKLE_ERRORS as e:
         if isinstance(e, EOFError) or "truncated" in str(e) or "ran out" in str(e).lower():
-            raise MWMError(f"{label}: truncated file (its {what} pickle ends early)") from None
-        raise MWMError(f"{label}: corrupt {what} pickle ({type(e).__name__}: {e}); re-download or re-save the file") from None
+            raise damaged(label, f"truncated file: its {what} pickle ends early") from None
+        raise damaged(label, f"corrupt {what} pickle: {type(e).__name__}: {str(e):.200}") from None
 
 
 class _MmapFile(io.RawIOBase):
@@ -568,7 +620,10 @@ class _MmapFile(io.RawIOBase):
         return self.pos
 
     def seek(self, pos, whence=0):
-        self.pos = {0: pos, 1: self.pos + pos, 2: len(self.mm) + pos}[whence]
+        pos = {0: pos, 1: self.pos + pos, 2: len(self.mm) + pos}[whence]
+        if pos < 0:
+            raise ValueError(f"negative seek position {pos}")
+        self.pos = pos
         return self.pos
 
     def readinto(self, b):
@@ -621,7 +676,8 @@ def _materialise(obj, memo: dict, seen: set):
     return obj
 
 
-def load_torch(path, select: str | Callable[[Any], bool] | None = None):
+def load_torch(path, select: str | Callable[[Any], bool] | None = None, *, strict: bool = False,
+               verify: bool = True):
     """Read a `torch.save` file without torch -> its object with every tensor as a numpy array.
 
     path: a zip-format (torch >= 1.6) or legacy-format file, saved on any device (the storage
@@ -629,6 +685,10 @@ def load_torch(path, select: str | Callable[[Any], bool] | None = None):
     select: None reads everything; a str returns only that top-level entry (`select="ema"` ->
       the EMA state_dict); a callable is a predicate on top-level keys and returns the dict of
       the entries it keeps. Only the returned tensors are read from disk.
+    strict: refuse (MWMError) a file whose pickle names any global outside the allow-list
+      (tensors, containers, `BENIGN_GLOBALS`); otherwise those become placeholders and one
+      UserWarning names them all. Nothing pickled is ever imported or called either way.
+    verify: check every zip record read against its CRC-32 (the legacy format has none).
     Returns nested containers as pickled (dicts, OrderedDicts, lists, tuples); classes other than
     tensors and containers are inert `Placeholder`s. `flatten_state_dict` gives dotted keys.
     """
@@ -636,8 +696,10 @@ def load_torch(path, select: str | Callable[[Any], bool] | None = None):
     label = str(path)
     buf, resources = _open_mmap(path)
     try:
-        obj, more = _unpickle_torch(buf, label)
+        refused: dict[str, None] = {}  # an ordered set of "module.name"
+        obj, more = _unpickle_torch(buf, label, refused, verify)
         resources += more
+        _report_refused(label, list(refused), strict)
         if select is not None:
             obj = _select(obj, select, label)
         out = _materialise(obj, {}, set())
@@ -647,6 +709,19 @@ def load_torch(path, select: str | Callable[[Any], bool] | None = None):
         for r in reversed(resources):
             with contextlib.suppress(BufferError, OSError, ValueError):
                 r.close()
+
+
+def _report_refused(label: str, names: list[str], strict: bool) -> None:
+    if not names:
+        return
+    listed = ", ".join(names[:20]) + (f" and {len(names) - 20} more" if len(names) > 20 else "")
+    if strict:
+        raise MWMError(f"{label}: refused: its pickle names globals outside the allow-list ({listed}); a weights file "
+                       "holds only tensors and containers. Load a file you trust with strict=False (each global "
+                       "becomes an inert placeholder; nothing is imported or run)")
+    warnings.warn(f"{label}: its pickle names globals outside the allow-list ({listed}); each was replaced by an "
+                  "inert placeholder, nothing was imported or run (strict=True refuses such files)", UserWarning,
+                  stacklevel=3)
 
 
 def _select(obj, select, label: str):

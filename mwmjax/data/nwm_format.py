@@ -20,7 +20,9 @@ trajectory) a missing folder, unreadable or malformed traj_data.pkl, non-finite 
 frame file is reported naming the file, then the trajectory is skipped (`on_bad="skip"`, logged
 and listed in `.skipped`) or the open fails (`on_bad="error"`, MWMError). A frame that fails to
 decode raises `BadFrameError` (an MWMError naming the file) from `frames`; the batch iterator
-decides to skip or fail on it.
+decides to skip or fail on it. traj_data.pkl is read with a restricted unpickler
+(`checkpoints.load_numpy_pickle`: numpy arrays and plain containers only), so a pickle that
+names any other global is refused, never run.
 """
 
 from __future__ import annotations
@@ -28,18 +30,19 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
-import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
+import cv2
 import numpy as np
 import yaml
 
+from mwmjax.checkpoints.numpy_pickle import load_numpy_pickle
 from mwmjax.data.transforms import load_frame, to_unit_range
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 
 log = logging.getLogger("mwmjax.data")
 
@@ -266,9 +269,20 @@ def find_split_file(root, split: str, spec: DatasetSpec, traj_names: str = "traj
 
 
 def read_traj_names(path) -> list[str]:
-    """One trajectory name a line; blank lines ignored."""
-    with open(path) as f:
-        return [ln.strip() for ln in f.read().splitlines() if ln.strip()]
+    """One trajectory name a line (UTF-8); blank lines ignored. A name is a relative path below
+    the data folder: an absolute path, a `..` part or a NUL character is refused."""
+    try:
+        with open(path, "rb") as f:
+            text = f.read().decode("utf-8")
+    except OSError as e:
+        raise MWMError(f"split file {path}: cannot read ({e.strerror or e})") from None
+    except UnicodeDecodeError as e:
+        raise damaged(path, f"a split file is UTF-8 text, byte {e.start} is not") from None
+    names = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    for n in names:
+        if "\0" in n or os.path.isabs(n) or ".." in Path(n).parts:
+            raise damaged(path, f"trajectory name {n!r:.80} is not a folder below the data folder")
+    return names
 
 
 # ---------------------------------------------------------------------------- on-disk dataset
@@ -325,12 +339,13 @@ class NWMFolderDataset:
         pkl = folder / TRAJ_DATA
         if not folder.is_dir():
             return report_bad(self.on_bad, f"trajectory folder {folder} does not exist", self.skipped)
-        try:
-            with open(pkl, "rb") as f:
-                poses = poses_from_traj_data(pickle.load(f))
-        except FileNotFoundError:
+        if not pkl.is_file():
             return report_bad(self.on_bad, f"{pkl} is missing", self.skipped)
-        except Exception as e:  # unpickling can raise nearly anything on a damaged file
+        try:
+            poses = poses_from_traj_data(load_numpy_pickle(pkl))
+        except MWMError as e:  # damaged, or names a global other than numpy's
+            return report_bad(self.on_bad, str(e), self.skipped)
+        except ValueError as e:  # not {"position": (N, 2), "yaw": (N,)}
             return report_bad(self.on_bad, f"{pkl} cannot be read: {e}", self.skipped)
         row = _first_nonfinite(poses)
         if row is not None:
@@ -370,6 +385,8 @@ class NWMFolderDataset:
                 img = load_frame(path, self.image_size, self.reduced_decode)
             except OSError as e:
                 raise BadFrameError(path, f"cannot be read ({e.strerror or e})") from e
+            except cv2.error as e:  # OpenCV refuses some damaged headers by raising
+                raise BadFrameError(path, f"cannot be decoded ({str(e).strip()[:120]})") from None
             if img is None:
                 raise BadFrameError(path)
             decoded[t] = img

@@ -3,6 +3,8 @@
 `<run>/checkpoint.safetensors` holds {"state": the stage's training state (params, EMA, optimiser
 or LoRA + optimiser), "key": the run's base PRNG key} and metadata {stage, step, iterator position,
 the run config}. The previous checkpoint survives a crash mid-write (temporary name, then rename).
+Resuming always checks the file's CRC-32 (`checkpoints.save_tree` records it): a damaged
+checkpoint is refused, never trained on.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from mwmjax import checkpoints, optim
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 
 FORMAT = "mwmjax-train-checkpoint-v1"
 FILENAME = "checkpoint.safetensors"
@@ -61,6 +63,10 @@ def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer",
         raise MWMError(f"checkpoint {path} is corrupt or unreadable ({e}); remove it or restore a backup") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise MWMError(f"{path} is not an mwmjax training checkpoint")
+    bad = [k for k, t in {"stage": str, "step": int, "iterator": dict}.items() if not isinstance(meta.get(k), t)]
+    if bad or not isinstance(meta.get("config", {}), dict) or not isinstance(tree, dict) or not {"state", "key"} <= set(tree):
+        raise damaged(path, f"a training checkpoint whose {bad or 'config, state or key'} is missing or malformed",
+                      "remove it or restore a backup")
     if meta["stage"] != stage:
         raise MWMError(f"{path} is a {meta['stage']!r} checkpoint; cannot resume it as {stage!r}")
     saved = meta.get("config", {})
