@@ -1,4 +1,6 @@
-"""Benchmark `load_torch` on a synthetic ~1 GB zip-format training checkpoint (no torch needed).
+"""Benchmark `load_torch` on a synthetic ~1 GB zip-format training checkpoint (no torch needed),
+and what integrity checks cost: the zip records' CRC-32 (`verify=False` skips it) and the CRC-32
+of the project's own files (`save_tree` / `load_tree` on a --tree-mb file, warm cache).
 
 The file mimics NWM's {model, ema, opt} layout: `model` and `ema` each hold 1/4 of the bytes, the
 AdamW state (exp_avg, exp_avg_sq) the other half. Each measurement runs in a fresh subprocess so
@@ -7,7 +9,7 @@ its peak RSS is its own: "RSS +" is the peak resident set (VmHWM, reset through
 the page cache first (posix_fadvise DONTNEED on the clean, fsynced file), "warm" reads it from the cache. Each case
 runs --repeat times; the table shows the fastest run (the machine is shared) and its peak RSS.
 
-    python experiments/bench_checkpoints.py [--size-mb 1024] [--repeat 3] [--dir /tmp]
+    python experiments/bench_checkpoints.py [--size-mb 1024] [--tree-mb 50] [--repeat 3] [--dir /tmp]
 """
 
 from __future__ import annotations
@@ -82,7 +84,9 @@ def child(path: str, mode: str) -> None:
         checkpoints._Container.release = lambda self, off, n: None
     before = reset_peak_rss()
     t0 = time.perf_counter()
-    if mode.startswith("ema"):
+    if mode == "ema-noverify":
+        out = load_torch(path, select="ema", verify=False)
+    elif mode.startswith("ema"):
         out = load_torch(path, select="ema")
     elif mode.startswith("full"):
         out = load_torch(path)
@@ -106,9 +110,40 @@ def run_child(path: Path, mode: str, cold: bool) -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+def bench_tree(folder: Path, size_mb: int, repeat: int) -> None:
+    """save_tree, then load_tree with and without its CRC-32 check (warm cache, best of `repeat`)."""
+    from mwmjax.checkpoints import load_tree, save_tree
+    from mwmjax.checkpoints.tensors import checksum
+
+    rng = np.random.default_rng(0)
+    n = max(1, size_mb // 4)
+    tree = {"blocks": [rng.standard_normal(MIB, dtype=np.float32) for _ in range(n)]}
+    path = folder / "tree.safetensors"
+
+    def best(fn):
+        times = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    flat = {str(i): a for i, a in enumerate(tree["blocks"])}
+    rows = [("save_tree (CRC-32 included)", best(lambda: save_tree(path, tree))),
+            ("load_tree, verify=True", best(lambda: load_tree(path))),
+            ("load_tree, verify=False", best(lambda: load_tree(path, verify=False))),
+            ("checksum alone", best(lambda: checksum(flat, {})))]
+    print(f"\ntree file: {path.stat().st_size / MIB:.0f} MiB of float32 in {n} tensors\n")
+    print("| operation | seconds | MiB/s |")
+    print("|---|---:|---:|")
+    for label, sec in rows:
+        print(f"| {label} | {sec:.3f} | {path.stat().st_size / MIB / sec:.0f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size-mb", type=int, default=1024)
+    ap.add_argument("--tree-mb", type=int, default=50, help="size of the save_tree/load_tree file (0: skip)")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--dir", default=None, help="where to write the temporary file (default: the system temp folder)")
     ap.add_argument("--child", nargs=2, metavar=("PATH", "MODE"), help=argparse.SUPPRESS)
@@ -123,6 +158,7 @@ def main() -> None:
         write_s = time.perf_counter() - t0
         size = path.stat().st_size
         cases = [("ema", "select='ema'", True), ("ema", "select='ema'", False),
+                 ("ema-noverify", "select='ema', verify=False (no CRC-32)", False),
                  ("ema-nomadvise", "select='ema', no madvise (ablation)", False),
                  ("zipfile-read", "zipfile.read + copy of the ema records (baseline)", False),
                  ("full", "select=None (everything)", False)]
@@ -135,6 +171,9 @@ def main() -> None:
             inc = r["rss_after"] - r["rss_before"]
             print(f"| {label} | {'cold' if cold else 'warm'} | {r['bytes'] / MIB:.0f} | {r['seconds']:.2f} | "
                   f"{r['bytes'] / MIB / r['seconds']:.0f} | {inc / MIB:.0f} | {inc / r['bytes']:.2f} | {inc / size:.2f} |")
+        path.unlink()
+        if args.tree_mb:
+            bench_tree(Path(td), args.tree_mb, args.repeat)
 
 
 if __name__ == "__main__":

@@ -197,7 +197,7 @@ def read_yaml(path) -> dict:
         raise MWMError(f"config {path} does not exist")
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
         raise MWMError(f"config {path} is not valid YAML: {e}") from None
     if not isinstance(data, dict):
         raise MWMError(f"config {path} must hold a mapping of sections, got {type(data).__name__}")

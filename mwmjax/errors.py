@@ -10,4 +10,5 @@ class MWMError(Exception):
 def damaged(path, problem: str, fix: str = REDOWNLOAD) -> MWMError:
     """The error for a file that is damaged (truncated, bit-flipped, zeroed) or not what its
     reader expects, worded the same everywhere: "<path>: damaged file (<problem>); <fix>"."""
+    problem = " ".join(problem.split())  # library messages may span lines; the CLI prints one
     return MWMError(f"{path}: damaged file ({problem}); {fix}")

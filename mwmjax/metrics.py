@@ -423,14 +423,15 @@ def inception_params_from_state_dict(sd: dict, source: str = "state_dict") -> di
     return params
 
 
-def load_inception(path: str | Path) -> dict:
-    """Read pytorch-fid's `pt_inception-2015-12-05-6726825d.pth` into JAX parameters."""
+def load_inception(path: str | Path, strict: bool = True) -> dict:
+    """Read pytorch-fid's `pt_inception-2015-12-05-6726825d.pth` into JAX parameters. strict:
+    refuse a pickle naming a global outside `load_torch`'s allow-list."""
     path = Path(path)
     if not path.is_file():
         raise MWMError(f"Inception weights {path} not found: pass the path of pytorch-fid's {FID_WEIGHTS_NAME}")
     from mwmjax.checkpoints import load_torch
 
-    return inception_params_from_state_dict(load_torch(path), str(path))
+    return inception_params_from_state_dict(load_torch(path, strict=strict), str(path))
 
 
 def _bilinear_matrix(n_in: int, n_out: int) -> np.ndarray:

@@ -17,6 +17,7 @@ norms {"scale", "bias"}, the attention projections Linear {"kernel": (in, out), 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
@@ -344,17 +345,22 @@ def convert_diffusers_state_dict(sd: dict, cfg: VAEConfig, source: str = "state 
     return params
 
 
-def _check_shapes(params: dict, cfg: VAEConfig, source: str) -> None:
+@functools.lru_cache(maxsize=8)
+def _param_shapes(cfg: VAEConfig) -> dict:
+    """{key path: shape} of `init_vae(cfg)`; tracing it is most of a small VAE's load time."""
     want = jax.eval_shape(lambda: init_vae(jax.random.PRNGKey(0), cfg))
+    return {path: tuple(w.shape) for path, w in jax.tree_util.tree_flatten_with_path(want)[0]}
+
+
+def _check_shapes(params: dict, cfg: VAEConfig, source: str) -> None:
     got_flat = jax.tree_util.tree_flatten_with_path(params)[0]
-    want_flat = dict(jax.tree_util.tree_flatten_with_path(want)[0])
+    want_flat = _param_shapes(cfg)
     for path, arr in got_flat:
         w = want_flat.get(path)
-        if w is None or tuple(w.shape) != tuple(arr.shape):
+        if w is None or w != tuple(arr.shape):
             name = jax.tree_util.keystr(path)
             raise MWMError(
-                f"VAE weights {source}: {name} has shape {arr.shape}, the config.json implies "
-                f"{None if w is None else w.shape}"
+                f"VAE weights {source}: {name} has shape {arr.shape}, the config.json implies {w}"
             )
 
 

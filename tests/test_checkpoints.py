@@ -240,7 +240,8 @@ def test_malicious_pickle_is_never_executed(tmp_path, legacy):
         "exec": _Evil(exec, f"open({str(marker)!r}, 'w').close()"),
         "getattr": _Evil(getattr, "text", "upper"),
     }, legacy=legacy)
-    out = load_torch(p)
+    with pytest.warns(UserWarning, match="outside the allow-list"):
+        out = load_torch(p)
     assert not marker.exists()
     assert out["system"].target in ("posix.system", "nt.system") and out["system"].args == (f"touch {marker}",)
     assert {out[k].target for k in ("eval", "exec", "getattr")} == {"builtins.eval", "builtins.exec", "builtins.getattr"}
@@ -254,7 +255,8 @@ def test_malicious_protocol4_data_pkl(tmp_path):
     pkl = pickle.dumps({"a": _Evil(os.system, f"touch {marker}"), "ns": argparse.Namespace(x=1)}, protocol=4)
     with atomic_write(p) as tmp:
         torch_save._write_zip(tmp, "evil4", pkl, [], "little")
-    out = load_torch(p)
+    with pytest.warns(UserWarning, match=r"allow-list \((posix|nt)\.system\)"):
+        out = load_torch(p)
     assert not marker.exists()
     assert isinstance(out["ns"], Placeholder) and out["ns"].state == {"x": 1}
 

@@ -702,7 +702,10 @@ def load_torch(path, select: str | Callable[[Any], bool] | None = None, *, stric
         _report_refused(label, list(refused), strict)
         if select is not None:
             obj = _select(obj, select, label)
-        out = _materialise(obj, {}, set())
+        try:
+            out = _materialise(obj, {}, set())
+        except RecursionError:
+            raise damaged(label, "its pickled object is nested too deeply to be a checkpoint") from None
         del obj
         return out
     finally:
@@ -768,18 +771,25 @@ def flatten_state_dict(obj, prefix: str = "") -> dict[str, np.ndarray]:
     tuple items are numbered like torch's nn.Sequential.
     """
     out: dict[str, np.ndarray] = {}
+    inside: set[int] = set()  # containers on the current path: a pickle may build a cycle
 
     def walk(x, key):
         if isinstance(x, np.ndarray):
             if key in out:
                 raise MWMError(f"state dict key {key!r} occurs twice after flattening; rename one of them")
             out[key] = x
-        elif isinstance(x, Mapping):
-            for k, v in x.items():
-                walk(v, f"{key}.{k}" if key else str(k))
-        elif isinstance(x, (list, tuple)):
-            for i, v in enumerate(x):
-                walk(v, f"{key}.{i}" if key else str(i))
+            return
+        if not isinstance(x, (Mapping, list, tuple)):
+            return
+        if id(x) in inside:
+            raise MWMError(f"state dict entry {key!r:.80} contains itself; not a state dict (a damaged file?)")
+        inside.add(id(x))
+        for k, v in (x.items() if isinstance(x, Mapping) else enumerate(x)):
+            walk(v, f"{key}.{k}" if key else str(k))
+        inside.discard(id(x))
 
-    walk(obj, prefix)
+    try:
+        walk(obj, prefix)
+    except RecursionError:
+        raise MWMError("a state dict nested too deeply to flatten (a damaged file?)") from None
     return out

@@ -112,7 +112,7 @@ def _read_yaml(path) -> dict:
             data = yaml.safe_load(f)
     except OSError as e:
         raise MWMError(f"cannot read dataset spec file {path}: {e}") from e
-    except yaml.YAMLError as e:
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
         raise MWMError(f"dataset spec file {path} is not valid YAML: {e}") from e
     if not isinstance(data, dict):
         raise MWMError(f"dataset spec file {path} must hold a mapping")

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mwmjax.errors import MWMError
+from mwmjax.errors import MWMError, damaged
 from mwmjax.files import atomic_dir
 
 # The simulator modules (and so JAX) are imported inside the functions: `mwm --help` imports this
@@ -250,7 +250,12 @@ def load_world(dataset_root):
     path = Path(dataset_root) / META_FILE
     if not path.exists():
         raise MWMError(f"{path} not found: {dataset_root} is not a dataset written by `mwm data synth`")
-    meta = json.loads(path.read_text())
-    c = dict(meta["world"]["config"])
-    c["ceiling_rgb"] = tuple(c["ceiling_rgb"])
-    return make_world(meta["world_seed"], WorldConfig(**c)), meta
+    try:
+        meta = json.loads(path.read_bytes())
+        c = dict(meta["world"]["config"])
+        c["ceiling_rgb"] = tuple(c["ceiling_rgb"])
+        world_cfg, world_seed = WorldConfig(**c), int(meta["world_seed"])
+    except (ValueError, KeyError, TypeError, RecursionError) as e:  # bad JSON, a missing or mistyped entry
+        raise damaged(path, f"not the synth_meta.json `mwm data synth` writes: {type(e).__name__}: {str(e):.120}",
+                      "re-create the dataset with `mwm data synth`") from None
+    return make_world(world_seed, world_cfg), meta
