@@ -533,11 +533,11 @@ def test_numpy_pickle_refuses_code(tmp_path, fixtures):
     assert not marker.exists()
     with pytest.raises(MWMError, match="refusing"):
         load_numpy_pickle(fixtures / "lpips_alex_lin_v0.1.pth")  # a legacy torch file
-    with pytest.raises(MWMError, match="not a readable numpy pickle"):
+    with pytest.raises(MWMError, match="damaged file .corrupt numpy pickle"):
         load_numpy_pickle(fixtures / "alexnet_features_random.pth")  # a zip torch file
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"\x80\x02}q\x00(X")
-    with pytest.raises(MWMError, match=f"{junk}.*not a readable numpy pickle"):
+    with pytest.raises(MWMError, match=f"{junk}: damaged file .truncated file: its numpy pickle ends early"):
         load_numpy_pickle(junk)
     with pytest.raises(MWMError, match="no such file"):
         load_numpy_pickle(tmp_path / "none.ckpt")

@@ -150,6 +150,20 @@ def test_cycles_and_deep_nesting_are_refused(tmp_path):
         load_torch(deep)
 
 
+def test_a_damaged_memo_index_is_refused_before_unpickling(tmp_path):
+    """CPython's unpickler would size its memo table by this index (2**40 entries: terabytes)."""
+    bomb = b"\x80\x02}p1099511627776\n."  # PUT 2**40 right after the first object
+    p = _zip_with_pickle(tmp_path / "memo.pth", bomb)
+    with pytest.raises(MWMError, match=r"memo\.pth: damaged file \(its data\.pkl pickle names memo entry 1099511627776"):
+        load_torch(p)
+    q = tmp_path / "memo.ckpt"
+    q.write_bytes(bomb)
+    with pytest.raises(MWMError, match=r"memo\.ckpt: damaged file \(its numpy pickle names memo entry"):
+        checkpoints.load_numpy_pickle(q)
+    q.write_bytes(pickle.dumps([np.full(1, i) for i in range(300)], protocol=2))  # LONG_BINPUT past entry 255
+    assert b"r\x00\x01\x00\x00" in q.read_bytes() and checkpoints.load_numpy_pickle(q)[299][0] == 299
+
+
 # ---------------------------------------------------------------------------- checksums
 def _flip(path: Path, at: int, bit: int = 0) -> None:
     raw = bytearray(path.read_bytes())

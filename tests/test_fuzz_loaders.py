@@ -13,8 +13,9 @@ raises MWMError or returns a correct load:
   with the intact file's structure (keys, shapes, dtypes) or refuse: a flipped weight or pixel
   cannot be told from a real one.
 
-Any other exception, or a case slower than CASE_SECONDS, fails. The default run makes a few
-hundred mutations; `-m slow` runs thousands.
+Any other exception, or a case that takes more than CASE_SECONDS of CPU time (CPU, not wall
+time: the machine may be shared), fails. The default run makes several hundred mutations;
+`-m slow` runs thousands.
 """
 
 from __future__ import annotations
@@ -353,7 +354,7 @@ def run_reader(reader: Reader, tmp: Path, seed: int, flips: int, zeros: int) -> 
         for label, mutate in mutations(target, raw, rng, flips, zeros):
             (work / target.file).write_bytes(mutate(raw))
             n += 1
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             try:
                 got = reader.load(work)
                 ok = reader.correct(got, expected)
@@ -362,9 +363,9 @@ def run_reader(reader: Reader, tmp: Path, seed: int, flips: int, zeros: int) -> 
                 ok, outcome = True, "MWMError"
             except Exception as e:  # the failure this test exists to find
                 ok, outcome = False, f"{type(e).__name__}: {str(e)[:160]}"
-            dt = time.perf_counter() - t0
+            dt = time.process_time() - t0
             if not ok or dt > CASE_SECONDS:
-                failures.append(f"{target.file}: {label}: {outcome} in {dt:.1f} s")
+                failures.append(f"{target.file}: {label}: {outcome} in {dt:.1f} CPU s")
         (work / target.file).write_bytes(raw)
     return n, failures
 

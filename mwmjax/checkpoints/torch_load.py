@@ -23,6 +23,7 @@ import lzma
 import mmap
 import os
 import pickle
+import pickletools
 import struct
 import sys
 import warnings
@@ -593,7 +594,27 @@ def _bad_pid(pid, label):
     raise damaged(label, f"unexpected persistent id {pid!r:.80} in a header pickle; corrupt")
 
 
+def check_memo_indices(f, label: str, what: str = "data.pkl") -> None:
+    """Walk the opcodes of the pickle at f's position (f is left there) without running them.
+
+    CPython's C unpickler sizes its memo table by the largest index a PUT names, so one damaged
+    LONG_BINPUT can make it allocate and clear gigabytes. A pickler numbers its memo entries
+    from 0 up, so an index beyond the count of opcodes read so far is damage."""
+    start = f.tell()
+    try:
+        for n, (op, arg, _) in enumerate(pickletools.genops(f)):
+            if op.name in ("PUT", "BINPUT", "LONG_BINPUT") and arg > n:
+                raise damaged(label, f"its {what} pickle names memo entry {arg} after {n} opcodes; corrupt")
+    except PICKLE_ERRORS as e:  # a truncated or unknown opcode: the unpickler would stop there too
+        if any(w in str(e) for w in ("exhausted", "remain", "not enough data", "no newline")):  # pickletools' words
+            raise damaged(label, f"truncated file: its {what} pickle ends early") from None
+        raise damaged(label, f"corrupt {what} pickle: {type(e).__name__}: {str(e):.200}") from None
+    finally:
+        f.seek(start)
+
+
 def _run_unpickler(f, label: str, load_pid: Callable, refused: dict, what: str = "data.pkl"):
+    check_memo_indices(f, label, what)
     try:
         return _TorchUnpickler(f, label, load_pid, refused).load()
     except MWMError:
