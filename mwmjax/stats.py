@@ -1,0 +1,104 @@
+"""Paired comparisons: the mean per-sample difference of two methods with a confidence interval,
+and the verdict a claim gets from it.
+
+Every row of an evaluation is scored on the same samples with the same noise, so two rows are
+compared by their per-sample differences d_i = a_i − b_i, never by whether two separate intervals
+overlap (which throws away the pairing and is far less powerful).
+
+- `t_quantile(level, dof)`: the two-sided Student-t critical value, exact for integer degrees of
+  freedom (Abramowitz & Stegun 26.7.3/26.7.4 closed forms, inverted by bisection); host NumPy.
+- `paired_ci(a, b)`: mean(a − b), its 95 % interval by the paired t-interval (default) or a
+  seeded percentile bootstrap, and n.
+- `verdict(ci, lower_is_better)`: "holds" when the whole interval says a is better than b,
+  "does not hold" when the whole interval says it is worse, "inconclusive" when it contains 0.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mwmjax.errors import MWMError
+
+METHODS = ("t", "bootstrap")
+VERDICTS = ("holds", "does not hold", "inconclusive")
+
+
+def _t_central_prob(t: float, dof: int) -> float:
+    """P(|T| <= t) for Student's t with integer dof >= 1 (A&S 26.7.3 / 26.7.4)."""
+    th = math.atan(t / math.sqrt(dof))
+    s, c = math.sin(th), math.cos(th)
+    if dof == 1:
+        return 2.0 * th / math.pi
+    if dof % 2 == 0:
+        term, total = 1.0, 1.0
+        for k in range(2, dof - 1, 2):  # 1 + c²/2 + 1·3 c⁴/(2·4) + …
+            term *= c * c * (k - 1) / k
+            total += term
+        return s * total
+    term, total = c, c
+    for k in range(3, dof - 1, 2):  # c + 2/3 c³ + 2·4/(3·5) c⁵ + …
+        term *= c * c * (k - 1) / k
+        total += term
+    return 2.0 / math.pi * (th + s * total)
+
+
+def t_quantile(level: float, dof: int) -> float:
+    """The t with P(|T| <= t) = level, e.g. t_quantile(0.95, 63) = 1.998 (two-sided 95 %)."""
+    if not 0.0 < level < 1.0:
+        raise MWMError(f"confidence level must lie in (0, 1), got {level}")
+    if int(dof) != dof or dof < 1:
+        raise MWMError(f"t_quantile needs an integer dof >= 1, got {dof}")
+    lo, hi = 0.0, 1.0
+    while _t_central_prob(hi, int(dof)) < level:
+        hi *= 2.0
+    for _ in range(200):  # bisection to float64 resolution
+        mid = 0.5 * (lo + hi)
+        if _t_central_prob(mid, int(dof)) < level:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-13 * hi:
+            break
+    return 0.5 * (lo + hi)
+
+
+def paired_ci(a, b, *, level: float = 0.95, method: str = "t", resamples: int = 10_000, seed: int = 0) -> dict:
+    """Mean of the paired differences a − b and its confidence interval.
+
+    a, b: (n,) per-sample values of two methods on the same samples (n >= 2).
+    Returns {"diff", "ci95": [lo, hi], "n", "se", "method"} (ci95 holds the `level` interval;
+    the key keeps its name so reports read the same whatever the level)."""
+    if method not in METHODS:
+        raise MWMError(f"paired_ci method must be one of {METHODS}, got {method!r}")
+    a, b = np.asarray(a, np.float64).reshape(-1), np.asarray(b, np.float64).reshape(-1)
+    if a.shape != b.shape:
+        raise MWMError(f"paired_ci needs two equally long sample vectors, got {a.shape} and {b.shape}")
+    d = a - b
+    n = int(d.size)
+    if n < 2:
+        raise MWMError(f"paired_ci needs at least 2 paired samples, got {n}")
+    if not np.all(np.isfinite(d)):
+        raise MWMError("paired_ci: the samples contain NaN or infinite values")
+    mean = float(d.mean())
+    se = float(d.std(ddof=1) / math.sqrt(n))
+    if method == "t":
+        half = t_quantile(level, n - 1) * se
+        lo, hi = mean - half, mean + half
+    else:
+        rng = np.random.default_rng(seed)
+        means = d[rng.integers(0, n, size=(resamples, n))].mean(axis=1)
+        lo, hi = (float(q) for q in np.quantile(means, [(1 - level) / 2, (1 + level) / 2]))
+    return {"diff": mean, "ci95": [float(lo), float(hi)], "n": n, "se": se, "method": method}
+
+
+def verdict(ci: dict, lower_is_better: bool = True) -> str:
+    """The verdict on "a is better than b" from `paired_ci(a, b)`.
+
+    lower_is_better (LPIPS, errors): holds when the interval lies below 0, does not hold when it
+    lies above 0; higher_is_better (PSNR, success): the mirror image. An interval that contains
+    0 is inconclusive: the samples cannot tell the two apart."""
+    lo, hi = ci["ci95"]
+    better, worse = (hi < 0, lo > 0) if lower_is_better else (lo > 0, hi < 0)
+    return "holds" if better else ("does not hold" if worse else "inconclusive")

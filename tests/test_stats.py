@@ -1,0 +1,92 @@
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mwmjax.errors import MWMError
+from mwmjax.stats import paired_ci, t_quantile, verdict
+
+# Two-sided 95 % critical values of Student's t from printed tables (e.g. NIST/SEMATECH e-Handbook).
+T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 30: 2.0422725, 63: 1.9983405}
+
+
+@pytest.mark.parametrize("dof,want", sorted(T_TABLE.items()))
+def test_t_quantile_matches_tables(dof, want):
+    assert t_quantile(0.95, dof) == pytest.approx(want, abs=2e-7)
+
+
+def test_t_quantile_other_levels_and_the_normal_limit():
+    assert t_quantile(0.99, 10) == pytest.approx(3.1692727, abs=2e-7)
+    assert t_quantile(0.90, 5) == pytest.approx(2.0150484, abs=2e-7)
+    assert t_quantile(0.95, 20000) == pytest.approx(1.959964, abs=2e-4)  # -> the normal 1.96
+
+
+def test_paired_ci_by_hand():
+    # d = 1..5: mean 3, sd sqrt(2.5), se sqrt(0.5), t(0.95, 4) = 2.7764451
+    r = paired_ci([2, 4, 6, 8, 10], [1, 2, 3, 4, 5])
+    half = 2.7764451 * math.sqrt(0.5)
+    assert r["diff"] == pytest.approx(3.0)
+    assert r["se"] == pytest.approx(math.sqrt(0.5))
+    assert r["ci95"] == pytest.approx([3 - half, 3 + half], abs=1e-6)
+    assert r["n"] == 5 and r["method"] == "t"
+
+
+def test_pairing_is_what_gives_power():
+    # The two methods differ by a small constant on samples whose spread is large: overlapping
+    # separate intervals, but the paired interval excludes zero.
+    rng = np.random.default_rng(0)
+    base = rng.normal(0.3, 0.1, 64)
+    a, b = base - 0.01 + rng.normal(0, 0.002, 64), base
+    r = paired_ci(a, b)
+    assert r["ci95"][1] < 0 and verdict(r) == "holds"
+    sep = 1.96 * base.std() / 8
+    assert abs(a.mean() - b.mean()) < 2 * sep  # the unpaired comparison could not tell
+
+
+def test_bootstrap_agrees_with_t_on_a_normal_sample_and_is_seeded():
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(0.1, 1.0, 400), np.zeros(400)
+    t, bs = paired_ci(a, b), paired_ci(a, b, method="bootstrap")
+    assert bs["ci95"] == pytest.approx(t["ci95"], abs=0.02)
+    assert paired_ci(a, b, method="bootstrap") == bs
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.floats(-10, 10), min_size=2, max_size=40), st.floats(-5, 5))
+def test_laws_antisymmetry_and_shift(xs, shift):
+    a = np.asarray(xs)
+    b = np.roll(a, 1) * 0.5
+    r, s = paired_ci(a, b), paired_ci(b, a)
+    assert s["diff"] == pytest.approx(-r["diff"], abs=1e-9)
+    assert s["ci95"] == pytest.approx([-r["ci95"][1], -r["ci95"][0]], abs=1e-9)
+    sh = paired_ci(a + shift, b)
+    assert sh["diff"] == pytest.approx(r["diff"] + shift, abs=1e-9)
+    assert sh["ci95"][1] - sh["ci95"][0] == pytest.approx(r["ci95"][1] - r["ci95"][0], abs=1e-7)
+    assert r["ci95"][0] <= r["diff"] <= r["ci95"][1]
+
+
+def test_verdict_boundaries():
+    ci = lambda lo, hi: {"ci95": [lo, hi]}  # noqa: E731
+    assert verdict(ci(-0.2, -1e-9)) == "holds"
+    assert verdict(ci(-0.2, 0.0)) == "inconclusive"
+    assert verdict(ci(0.0, 0.3)) == "inconclusive"
+    assert verdict(ci(1e-9, 0.3)) == "does not hold"
+    # higher is better (PSNR, success): the mirror image
+    assert verdict(ci(0.1, 2.0), lower_is_better=False) == "holds"
+    assert verdict(ci(-2.0, -0.1), lower_is_better=False) == "does not hold"
+    assert verdict(ci(-2.0, 0.1), lower_is_better=False) == "inconclusive"
+
+
+def test_bad_input_is_refused_by_name():
+    with pytest.raises(MWMError, match="equally long"):
+        paired_ci([1, 2, 3], [1, 2])
+    with pytest.raises(MWMError, match="at least 2"):
+        paired_ci([1], [2])
+    with pytest.raises(MWMError, match="NaN"):
+        paired_ci([1, float("nan")], [1, 2])
+    with pytest.raises(MWMError, match="method"):
+        paired_ci([1, 2], [1, 2], method="z")
+    with pytest.raises(MWMError, match="level"):
+        t_quantile(1.5, 3)
