@@ -398,3 +398,92 @@ def load_vae(dir_or_file: str | Path) -> tuple[dict, VAEConfig]:
 
 def num_params(params: dict) -> int:
     return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
+
+
+# ---------------------------------------------------------------------------- writing
+def _conv_w_torch(w) -> np.ndarray:
+    return np.ascontiguousarray(np.transpose(np.asarray(w, np.float32), (3, 2, 0, 1)))  # HWIO -> (out, in, kh, kw)
+
+
+def to_diffusers_state_dict(params: dict, cfg: VAEConfig) -> dict[str, np.ndarray]:
+    """Our parameter tree -> a diffusers AutoencoderKL state dict (current key names, torch
+    layouts): the inverse of `convert_diffusers_state_dict`."""
+    sd: dict[str, np.ndarray] = {}
+
+    def conv(name, p):
+        sd[name + ".weight"], sd[name + ".bias"] = _conv_w_torch(p["kernel"]), np.asarray(p["bias"], np.float32)
+
+    def norm(name, p):
+        sd[name + ".weight"], sd[name + ".bias"] = np.asarray(p["scale"], np.float32), np.asarray(p["bias"], np.float32)
+
+    def lin(name, p):
+        sd[name + ".weight"] = np.ascontiguousarray(np.asarray(p["kernel"], np.float32).T)
+        sd[name + ".bias"] = np.asarray(p["bias"], np.float32)
+
+    def resnet(name, p):
+        for k in ("norm1", "norm2"):
+            norm(f"{name}.{k}", p[k])
+        for k in ("conv1", "conv2", "conv_shortcut"):
+            if k in p:
+                conv(f"{name}.{k}", p[k])
+
+    def mid(name, p):
+        for i in (0, 1):
+            resnet(f"{name}.resnets.{i}", p["resnets"][i])
+        if "attention" in p:
+            a, q = f"{name}.attentions.0", p["attention"]
+            norm(f"{a}.group_norm", q["group_norm"])
+            for k in ("to_q", "to_k", "to_v"):
+                lin(f"{a}.{k}", q[k])
+            lin(f"{a}.to_out.0", q["to_out"])
+
+    enc, dec = params["encoder"], params["decoder"]
+    conv("encoder.conv_in", enc["conv_in"])
+    for i, blk in enumerate(enc["down_blocks"]):
+        for j, r in enumerate(blk["resnets"]):
+            resnet(f"encoder.down_blocks.{i}.resnets.{j}", r)
+        if "downsample" in blk:
+            conv(f"encoder.down_blocks.{i}.downsamplers.0.conv", blk["downsample"])
+    mid("encoder.mid_block", enc["mid"])
+    norm("encoder.conv_norm_out", enc["norm_out"])
+    conv("encoder.conv_out", enc["conv_out"])
+    conv("decoder.conv_in", dec["conv_in"])
+    mid("decoder.mid_block", dec["mid"])
+    for i, blk in enumerate(dec["up_blocks"]):
+        for j, r in enumerate(blk["resnets"]):
+            resnet(f"decoder.up_blocks.{i}.resnets.{j}", r)
+        if "upsample" in blk:
+            conv(f"decoder.up_blocks.{i}.upsamplers.0.conv", blk["upsample"])
+    norm("decoder.conv_norm_out", dec["norm_out"])
+    conv("decoder.conv_out", dec["conv_out"])
+    for k in ("quant_conv", "post_quant_conv"):
+        if k in params:
+            conv(k, params[k])
+    return sd
+
+
+def diffusers_config(cfg: VAEConfig, sample_size: int) -> dict:
+    """The `config.json` diffusers writes for an AutoencoderKL of this architecture."""
+    n = len(cfg.block_out_channels)
+    return {"_class_name": "AutoencoderKL", "_diffusers_version": "0.30.0", "act_fn": "silu",
+            "block_out_channels": list(cfg.block_out_channels), "down_block_types": ["DownEncoderBlock2D"] * n,
+            "force_upcast": True, "in_channels": cfg.in_channels, "latent_channels": cfg.latent_channels,
+            "latents_mean": None, "latents_std": None, "layers_per_block": cfg.layers_per_block,
+            "mid_block_add_attention": cfg.mid_block_add_attention, "norm_num_groups": cfg.norm_num_groups,
+            "out_channels": cfg.out_channels, "sample_size": int(sample_size), "scaling_factor": cfg.scaling_factor,
+            "shift_factor": cfg.shift_factor, "up_block_types": ["UpDecoderBlock2D"] * n,
+            "use_post_quant_conv": cfg.use_post_quant_conv, "use_quant_conv": cfg.use_quant_conv}
+
+
+def save_vae(folder: str | Path, params: dict, cfg: VAEConfig, *, sample_size: int) -> Path:
+    """Write a diffusers AutoencoderKL folder (config.json + diffusion_pytorch_model.safetensors),
+    loadable by `load_vae` here and by diffusers' `AutoencoderKL.from_pretrained` in PyTorch.
+    Each file is written atomically; returns the folder."""
+    from mwmjax import checkpoints
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    checkpoints.save_safetensors(folder / WEIGHT_FILES[0], to_diffusers_state_dict(params, cfg), metadata={"format": "pt"})
+    with checkpoints.atomic_write(folder / "config.json") as tmp:
+        Path(tmp).write_text(json.dumps(diffusers_config(cfg, sample_size), indent=2) + "\n")
+    return folder

@@ -177,3 +177,24 @@ def test_gradients_flow_through_decode(tiny, io):
     z = jnp.asarray(nhwc(io["mean"]))
     g = jax.jit(jax.grad(lambda z: jnp.mean(vae.decode(params, cfg, z) ** 2)))(z)
     assert np.all(np.isfinite(g)) and np.abs(g).max() > 0
+
+
+def test_save_vae_writes_what_diffusers_wrote(fixtures, tiny, tmp_path):
+    """Our diffusers writer reproduces the fixture folder diffusers itself wrote: every key, layout
+    and value, and the config fields that define the computation; it loads back to the same model."""
+    params, cfg = tiny
+    out = vae.save_vae(tmp_path / "vae", params, cfg, sample_size=32)
+    want = load_file(str(fixtures / "vae_tiny" / "diffusion_pytorch_model.safetensors"))
+    got = load_file(str(out / "diffusion_pytorch_model.safetensors"))
+    assert sorted(got) == sorted(want)
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    ref_cfg = json.loads((fixtures / "vae_tiny" / "config.json").read_text())
+    new_cfg = json.loads((out / "config.json").read_text())
+    assert {k: v for k, v in new_cfg.items() if k != "_diffusers_version"} == \
+        {k: v for k, v in ref_cfg.items() if k != "_diffusers_version"}
+    p2, cfg2 = vae.load_vae(out)
+    assert cfg2 == cfg
+    x = jnp.linspace(-1, 1, 2 * 32 * 32 * 3).reshape(2, 32, 32, 3)
+    np.testing.assert_array_equal(np.asarray(vae.decode(p2, cfg2, vae.encode(p2, cfg2, x)[0])),
+                                  np.asarray(vae.decode(params, cfg, vae.encode(params, cfg, x)[0])))
