@@ -1,0 +1,106 @@
+"""Training an SD-VAE-architecture autoencoder (the project's `mwmjax.vae`), one jitted step.
+
+The objective is Stable Diffusion's first stage without its adversarial term (LDM's
+`LPIPSWithDiscriminator` before the discriminator starts):
+
+    loss = l1_weight · mean|x̂ − x| + lpips_weight · LPIPS(x̂, x) + kl_weight · KL(q(z|x) ‖ N(0, I))
+
+with x̂ decoded from a posterior draw z, images in [−1, 1], the KL summed over latent elements
+and averaged over the batch (SD: kl_weight 1e-6, so the latent is nearly deterministic and its
+scale is fitted afterwards by `fit_scaling_factor`, as SD's 0.18215 was). LPIPS needs frames of
+at least 64×64; `lpips_weight = 0` skips it (e.g. for a cheap first phase on small crops).
+
+Batch: images (B, H, W, 3) in [−1, 1], H and W divisible by the VAE's downsampling factor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mwmjax import optim, vae
+from mwmjax.errors import MWMError
+from mwmjax.lpips import LPIPSConfig, lpips
+
+
+@dataclasses.dataclass(frozen=True)
+class VAETrainConfig:
+    lr: float = 5e-4
+    weight_decay: float = 0.0
+    clip_norm: float | None = 1.0
+    warmup: int = 100
+    total_steps: int = 4000
+    lr_schedule: str = "warmup_cosine"  # as Stage1Config: "constant" | "warmup_constant" | "warmup_cosine"
+    l1_weight: float = 1.0
+    lpips_weight: float = 1.0
+    kl_weight: float = 1e-6
+
+    def __post_init__(self):
+        if min(self.l1_weight, self.lpips_weight, self.kl_weight) < 0:
+            raise MWMError("VAE loss weights must be >= 0")
+        if self.l1_weight == 0 and self.lpips_weight == 0:
+            raise MWMError("VAE training needs a reconstruction loss: l1_weight or lpips_weight > 0")
+
+    @property
+    def adamw(self) -> optim.AdamWConfig:
+        return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
+
+
+def kl_divergence(mean: jax.Array, logvar: jax.Array) -> jax.Array:
+    """KL(N(mean, exp(logvar)) ‖ N(0, I)) summed over all but the batch axis -> (B,)."""
+    return 0.5 * jnp.sum(mean**2 + jnp.exp(logvar) - 1.0 - logvar, axis=tuple(range(1, mean.ndim)))
+
+
+def loss_fn(params, vae_cfg: vae.VAEConfig, tc: VAETrainConfig, images, key, lpips_params, lpips_cfg: LPIPSConfig):
+    """Mean objective over the batch and its terms (see the module doc)."""
+    mean, logvar = vae.encode(params, vae_cfg, images)
+    recon = vae.decode(params, vae_cfg, vae.sample_latent(key, mean, logvar))
+    l1 = jnp.mean(jnp.abs(recon - images))
+    kl = jnp.mean(kl_divergence(mean, logvar))
+    lp = jnp.mean(lpips(lpips_params, lpips_cfg, recon, images)) if tc.lpips_weight > 0 else jnp.zeros(())
+    loss = tc.l1_weight * l1 + tc.lpips_weight * lp + tc.kl_weight * kl
+    return loss, {"l1": l1, "lpips": lp, "kl": kl}
+
+
+def init_state(params: dict) -> dict:
+    return {"params": params, "opt": optim.adamw_init(params)}
+
+
+def train_step(state: dict, images, key, lpips_params, *, vae_cfg: vae.VAEConfig, tc: VAETrainConfig,
+               lpips_cfg: LPIPSConfig) -> tuple[dict, dict]:
+    """One AdamW update of every VAE parameter."""
+    from mwmjax.train.stage1 import learning_rate
+
+    (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+        state["params"], vae_cfg, tc, images, key, lpips_params, lpips_cfg)
+    lr = learning_rate(tc, state["opt"].step)
+    params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], tc.adamw, lr=lr)
+    return {"params": params, "opt": opt}, {"loss": loss, **aux, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
+
+
+def make_train_step(vae_cfg: vae.VAEConfig, tc: VAETrainConfig, lpips_cfg: LPIPSConfig, donate: bool = True):
+    """jit(train_step) with the configs bound: f(state, images, key, lpips_params) -> (state, metrics)."""
+    def step(state, images, key, lpips_params):
+        return train_step(state, images, key, lpips_params, vae_cfg=vae_cfg, tc=tc, lpips_cfg=lpips_cfg)
+
+    return jax.jit(step, donate_argnums=(0,) if donate else ())
+
+
+def fit_scaling_factor(params: dict, cfg: vae.VAEConfig, images: Any, batch_size: int = 64) -> float:
+    """1 / std of the posterior means over `images` (N, H, W, 3): the latent scale that gives the
+    diffusion model unit-variance inputs (how SD's 0.18215 was chosen)."""
+    enc = jax.jit(lambda p, x: vae.encode(p, cfg, x)[0])
+    images = np.asarray(images)
+    total, total_sq, count = 0.0, 0.0, 0
+    for i in range(0, len(images), batch_size):
+        z = np.asarray(enc(params, jnp.asarray(images[i:i + batch_size], jnp.float32)), np.float64)
+        total, total_sq, count = total + z.sum(), total_sq + (z**2).sum(), count + z.size
+    mean = total / count
+    std = float(np.sqrt(max(total_sq / count - mean**2, 0.0)))
+    if not std > 0:
+        raise MWMError("cannot fit the VAE latent scale: the posterior means have zero variance")
+    return 1.0 / std

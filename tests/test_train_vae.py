@@ -1,0 +1,63 @@
+"""The VAE trainer: its objective's terms, that it learns, and the latent scale it fits."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mwmjax import vae
+from mwmjax.errors import MWMError
+from mwmjax.lpips import LPIPSConfig, init_lpips
+from mwmjax.train import vae as TV
+
+CFG = vae.VAEConfig(block_out_channels=(8, 8), layers_per_block=1, norm_num_groups=4, scaling_factor=1.0)
+
+
+def test_kl_divergence_by_hand():
+    mean = jnp.array([[[[0.0, 1.0]]], [[[2.0, 0.0]]]])  # (2, 1, 1, 2)
+    logvar = jnp.array([[[[0.0, np.log(2.0)]]], [[[0.0, 0.0]]]])
+    # 0.5·Σ(μ² + σ² − 1 − log σ²): row 0: 0.5·(0 + (1 + 2 − 1 − log 2)) ; row 1: 0.5·4
+    want = [0.5 * (2.0 - np.log(2.0)), 2.0]
+    np.testing.assert_allclose(np.asarray(TV.kl_divergence(mean, logvar)), want, rtol=1e-6)
+
+
+def _images(n, s=16, seed=0):
+    # smooth random images: a few coloured gradients, the kind of thing an autoencoder can learn fast
+    rng = np.random.default_rng(seed)
+    yy, xx = np.meshgrid(np.linspace(-1, 1, s), np.linspace(-1, 1, s), indexing="ij")
+    c = rng.uniform(-1, 1, (n, 3, 3))
+    img = c[:, 0, None, None, :] * xx[None, :, :, None] + c[:, 1, None, None, :] * yy[None, :, :, None] + c[:, 2, None, None, :]
+    return np.clip(img * 0.5, -1, 1).astype(np.float32)
+
+
+def test_training_lowers_the_reconstruction_error():
+    """On a fixed batch, 40 steps cut the L1 reconstruction error by more than 30 % (with LPIPS on,
+    through a random LPIPS network: the test is of the optimisation, not of perceptual quality).
+    Gradient ascent, or an update that ignores the gradient, fails this."""
+    lcfg = LPIPSConfig("alex")
+    lp = init_lpips(jax.random.PRNGKey(3), lcfg)
+    tc = TV.VAETrainConfig(lr=2e-3, warmup=5, total_steps=40, lpips_weight=0.1)
+    step = TV.make_train_step(CFG, tc, lcfg)
+    state = TV.init_state(vae.init_vae(jax.random.PRNGKey(0), CFG))
+    x = jnp.asarray(_images(8, 32))
+    first = None
+    for i in range(40):
+        state, m = step(state, x, jax.random.PRNGKey(i), lp)
+        first = float(m["l1"]) if first is None else first
+    assert np.isfinite(float(m["loss"]))
+    assert float(m["l1"]) < 0.7 * first, (first, float(m["l1"]))
+
+
+def test_fit_scaling_factor_gives_unit_variance_latents():
+    params = vae.init_vae(jax.random.PRNGKey(1), CFG)
+    x = _images(20, 16, seed=2)
+    s = TV.fit_scaling_factor(params, CFG, x, batch_size=7)
+    z = np.asarray(vae.encode(params, CFG, jnp.asarray(x))[0]) * s
+    assert z.std() == pytest.approx(1.0, rel=1e-4)
+
+
+def test_config_refuses_a_loss_with_nothing_to_reconstruct():
+    with pytest.raises(MWMError, match="reconstruction"):
+        TV.VAETrainConfig(l1_weight=0.0, lpips_weight=0.0)
+    with pytest.raises(MWMError, match=">= 0"):
+        TV.VAETrainConfig(kl_weight=-1.0)
