@@ -48,11 +48,12 @@ def test_training_lowers_the_reconstruction_error():
     assert float(m["l1"]) < 0.7 * first, (first, float(m["l1"]))
 
 
-def test_fit_scaling_factor_gives_unit_variance_latents():
+def test_fit_latent_stats_gives_standardised_latents():
     params = vae.init_vae(jax.random.PRNGKey(1), CFG)
     x = _images(20, 16, seed=2)
-    s = TV.fit_scaling_factor(params, CFG, x, batch_size=7)
-    z = np.asarray(vae.encode(params, CFG, jnp.asarray(x))[0]) * s
+    shift, scale = TV.fit_latent_stats(params, CFG, x, batch_size=7)  # batches that do not divide 20
+    z = (np.asarray(vae.encode(params, CFG, jnp.asarray(x))[0]) - shift) * scale
+    assert z.mean() == pytest.approx(0.0, abs=1e-5)
     assert z.std() == pytest.approx(1.0, rel=1e-4)
 
 

@@ -7,7 +7,7 @@ The objective is Stable Diffusion's first stage without its adversarial term (LD
 
 with x̂ decoded from a posterior draw z, images in [−1, 1], the KL summed over latent elements
 and averaged over the batch (SD: kl_weight 1e-6, so the latent is nearly deterministic and its
-scale is fitted afterwards by `fit_scaling_factor`, as SD's 0.18215 was). LPIPS needs frames of
+shift and scale are fitted afterwards by `fit_latent_stats`, as SD's 0.18215 was). LPIPS needs frames of
 at least 64×64; `lpips_weight = 0` skips it (e.g. for a cheap first phase on small crops).
 
 Batch: images (B, H, W, 3) in [−1, 1], H and W divisible by the VAE's downsampling factor.
@@ -90,9 +90,11 @@ def make_train_step(vae_cfg: vae.VAEConfig, tc: VAETrainConfig, lpips_cfg: LPIPS
     return jax.jit(step, donate_argnums=(0,) if donate else ())
 
 
-def fit_scaling_factor(params: dict, cfg: vae.VAEConfig, images: Any, batch_size: int = 64) -> float:
-    """1 / std of the posterior means over `images` (N, H, W, 3): the latent scale that gives the
-    diffusion model unit-variance inputs (how SD's 0.18215 was chosen)."""
+def fit_latent_stats(params: dict, cfg: vae.VAEConfig, images: Any, batch_size: int = 64) -> tuple[float, float]:
+    """(shift_factor, scaling_factor) = (mean, 1 / std) of the posterior means over `images`
+    (N, H, W, 3): the latent normalisation (z − shift) · scale that gives the diffusion model
+    zero-mean, unit-variance inputs (how SD's 0.18215 was chosen; diffusers' `shift_factor`
+    holds the mean, as SD3's VAE does)."""
     enc = jax.jit(lambda p, x: vae.encode(p, cfg, x)[0])
     images = np.asarray(images)
     total, total_sq, count = 0.0, 0.0, 0
@@ -103,4 +105,4 @@ def fit_scaling_factor(params: dict, cfg: vae.VAEConfig, images: Any, batch_size
     std = float(np.sqrt(max(total_sq / count - mean**2, 0.0)))
     if not std > 0:
         raise MWMError("cannot fit the VAE latent scale: the posterior means have zero variance")
-    return 1.0 / std
+    return float(mean), 1.0 / std
