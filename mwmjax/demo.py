@@ -24,7 +24,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from mwmjax import config, lora
+from mwmjax import config, lora, stats
 from mwmjax import evaluate as E
 from mwmjax import plan as P
 from mwmjax.config import override, with_value
@@ -48,9 +48,9 @@ class DemoSettings:
     acc_config: str = "demo_acc"
     stage1_steps: int | None = None
     acc_steps: int | None = None
-    rollout_samples: int = 8
+    rollout_samples: int = 64
     plan_samples: int = 6
-    nav_episodes: int = 6
+    nav_episodes: int = 32
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
@@ -102,6 +102,19 @@ def shipped_models() -> dict:
     return out
 
 
+def _rollout_row(run: dict) -> dict:
+    """Means and per-sample values of rollout LPIPS and PSNR per horizon of one eval_rollout run."""
+    hz = run["horizons"]
+    return {"lpips": {h: hz[h]["lpips"]["mean"] for h in hz}, "psnr": {h: hz[h]["psnr"]["mean"] for h in hz},
+            "lpips_values": {h: hz[h]["lpips"]["values"] for h in hz}, "psnr_values": {h: hz[h]["psnr"]["values"] for h in hz}}
+
+
+def baseline_rows(rollout: dict) -> dict:
+    """The copy-last-frame and mean-frame rows from an eval_rollout result (the same samples
+    every model row is scored on)."""
+    return {COPY: _rollout_row(rollout["runs"]["copy last frame"]), MEAN: _rollout_row(rollout["runs"]["mean frame"])}
+
+
 def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
                  log=print, nav: bool = True) -> dict:
     """Rollout LPIPS per horizon, planning ATE/RPE, navigation SR/NE/collisions/ms for one model and sampler."""
@@ -109,12 +122,9 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
                                num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
                                seed=st.seed, strips=2)
     ro = E.eval_rollout(wm, test_ds, rcfg, lpips=lp, out_dir=out, log=log)
-    run = next(iter(ro["runs"].values()))
-    lp_h = {h: run["horizons"][h]["lpips"] for h in run["horizons"]}
-    row = {"lpips": {h: v["mean"] for h, v in lp_h.items()},
-           "lpips_se": {h: v["std"] / math.sqrt(max(v["n"], 1)) for h, v in lp_h.items()},
-           "psnr": {h: run["horizons"][h]["psnr"]["mean"] for h in run["horizons"]},
-           "ms_per_rollout": run["ms_per_rollout"], "rollout": ro}
+    run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
+    row = _rollout_row(run)
+    row.update(ms_per_rollout=run["ms_per_rollout"], rollout=ro)
     if not nav:
         return row
     scorer = P.default_scorer(*lp)
@@ -131,7 +141,8 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
         m = nv["modes"][mode]
         row[mode] = {"sr": m["success_rate"], "ci": m["success_ci95"], "successes": m["successes"],
                      "ne": m["navigation_error"]["mean"], "collisions": m["collisions_per_episode"]["mean"],
-                     "ms_per_plan": m["ms_per_plan_call"], "plans_per_episode": m["plans_per_episode"]}
+                     "ms_per_plan": m["ms_per_plan_call"], "plans_per_episode": m["plans_per_episode"],
+                     "success_values": [float(v) for v in m["success_per_episode"]]}
     return row
 
 
@@ -139,52 +150,81 @@ def _fmt(v, nd=3):
     return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
 
 
-def _verdict(mwm: float, base: float, se: float, kind: str) -> str:
-    """"better": MWM lower by more than 2 standard errors; "no worse": not higher by more than 2 SE."""
+# "no worse" is a non-inferiority claim: it holds when the whole 95 % interval of MWM − baseline
+# lies below this LPIPS margin (about a tenth of the copy-last-frame error at 1 s here).
+NONINFERIORITY_MARGIN = 0.01
+COPY = "Copy last frame"
+MEAN = "Mean frame"
+B5, B25, M5 = "Stage I · DDIM 5", "Stage I · DDIM 25", "MWM · DDIM 5"
+
+
+def decide(a, b, *, lower_is_better: bool = True, kind: str = "better", margin: float = 0.0) -> dict:
+    """The verdict on "a beats b" (kind "better") or "a is no worse than b" (kind "no worse",
+    lower is better, within `margin`) from the paired per-sample values a, b (n,).
+    Returns {"verdict", "diff": mean(a − b), "ci95": [lo, hi], "n"}."""
+    d = stats.paired_ci(a, b)
     if kind == "better":
-        return "holds" if base - mwm > 2 * se else ("does not hold" if mwm - base > 2 * se else "inconclusive")
-    return "holds" if mwm - base <= 2 * se else "does not hold"
+        v = stats.verdict(d, lower_is_better)
+    elif kind == "no worse":
+        lo, hi = d["ci95"]
+        v = "holds" if hi < margin else ("does not hold" if lo > margin else "inconclusive")
+    else:
+        raise MWMError(f"claim kind must be 'better' or 'no worse', got {kind!r}")
+    return {"verdict": v, "diff": d["diff"], "ci95": d["ci95"], "n": d["n"]}
 
 
 def claims(rows: dict) -> list[dict]:
-    """The paper's claims, checked against this run's numbers (no tuning, reported as found).
-    LPIPS comparisons use ±2 standard errors of the two means (unpaired, conservative)."""
-    b5, b25, m5 = rows["Stage I · DDIM 5"], rows["Stage I · DDIM 25"], rows["MWM · DDIM 5"]
-    far = [h for h in ("8s", "16s") if h in m5["lpips"]]
+    """The paper's claims, decided on this run's per-sample numbers (no tuning, reported as found).
+
+    Every comparison is paired: both rows were scored on the same held-out samples (rollouts) or
+    episodes (navigation) with the same noise, and a claim holds only when the 95 % t-interval of
+    the mean per-sample difference excludes zero in its favour (`decide`)."""
     out = []
+
+    def add(text, a, b, **kw):
+        out.append({"claim": text, **decide(a, b, **kw)})
+
+    hs = [h for h in ("1s", "4s") if h in rows[B25]["lpips_values"]]
+    for name in (B25, M5):
+        for h in hs:
+            add(f"{name} predicts better than copying the last frame at {h[:-1]} s (LPIPS)",
+                rows[name]["lpips_values"][h], rows[COPY]["lpips_values"][h])
+            add(f"{name} predicts better than copying the last frame at {h[:-1]} s (PSNR)",
+                rows[name]["psnr_values"][h], rows[COPY]["psnr_values"][h], lower_is_better=False)
+    far = [h for h in ("8s", "16s") if h in rows[M5]["lpips_values"]]
     for h in far:
-        for base, kind, text in ((b5, "better", f"post-training improves {h[:-1]}-step rollout LPIPS at 5 DDIM steps"),
-                                 (b25, "no worse", f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} "
-                                                   "steps (LPIPS)")):
-            se = math.hypot(m5["lpips_se"][h], base["lpips_se"][h])
-            out.append({"claim": text, "verdict": _verdict(m5["lpips"][h], base["lpips"][h], se, kind),
-                        "mwm": m5["lpips"][h], "baseline": base["lpips"][h], "se": se})
-    if "open" in m5:
-        ratio = b25["open"]["ms_per_plan"] / m5["open"]["ms_per_plan"]
+        add(f"the few-step gap: Stage I is better with 25 DDIM steps than with 5 at {h[:-1]} steps (LPIPS)",
+            rows[B25]["lpips_values"][h], rows[B5]["lpips_values"][h])
+        add(f"post-training improves {h[:-1]}-step rollout LPIPS at 5 DDIM steps",
+            rows[M5]["lpips_values"][h], rows[B5]["lpips_values"][h])
+        add(f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} steps "
+            f"(LPIPS, margin {NONINFERIORITY_MARGIN})",
+            rows[M5]["lpips_values"][h], rows[B25]["lpips_values"][h], kind="no worse", margin=NONINFERIORITY_MARGIN)
+    if "open" in rows[M5]:
+        ratio = rows[B25]["open"]["ms_per_plan"] / rows[M5]["open"]["ms_per_plan"]
         out.append({"claim": "5-step MWM plans at least 4x faster than the 25-step baseline",
                     "verdict": "holds" if ratio >= 4.0 else "does not hold",
-                    "mwm": m5["open"]["ms_per_plan"], "baseline": b25["open"]["ms_per_plan"], "ratio": ratio})
+                    "mwm": rows[M5]["open"]["ms_per_plan"], "baseline": rows[B25]["open"]["ms_per_plan"], "ratio": ratio})
         for mode in ("open", "closed"):
-            a, b = m5[mode], b5[mode]
-            # overlapping Wilson intervals: the episode count cannot separate the two
-            overlap = a["ci"][0] <= b["ci"][1] and b["ci"][0] <= a["ci"][1]
-            verdict = "inconclusive" if overlap else ("holds" if a["sr"] > b["sr"] else "does not hold")
-            out.append({"claim": f"planning success follows ({mode} loop): MWM SR above Stage I DDIM 5 SR",
-                        "verdict": verdict, "mwm": a["sr"], "baseline": b["sr"]})
+            add(f"planning success follows ({mode} loop): MWM succeeds more often than Stage I DDIM 5",
+                rows[M5][mode]["success_values"], rows[B5][mode]["success_values"], lower_is_better=False)
     return out
 
 
 def report_markdown(res: dict) -> str:
     rows = res["rows"]
     hs = [f"{h}s" for h in HORIZONS]
-    head = ["model (sampler)"] + [f"LPIPS@{h[:-1]}" for h in hs] + ["loop", "SR [95% CI]", "NE (m)", "coll./ep",
-                                                                     "ATE", "RPE", "ms per plan"]
+    head = (["model (sampler)"] + [f"LPIPS@{h[:-1]}" for h in hs] + [f"PSNR@{h[:-1]}" for h in hs]
+            + ["loop", "SR [95% CI]", "NE (m)", "coll./ep", "ATE", "RPE", "ms per plan"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():
+        quality = [_fmt(r["lpips"].get(h)) for h in hs] + [_fmt(r["psnr"].get(h), 2) for h in hs]
+        if "open" not in r:  # a baseline, or a row evaluated without navigation
+            lines.append("| " + " | ".join([name] + quality + ["—"] * 7) + " |")
+            continue
         for mode in ("open", "closed"):
             m = r[mode]
-            lp = [_fmt(r["lpips"].get(h)) for h in hs] if mode == "open" else [""] * len(hs)
-            lines.append("| " + " | ".join([name if mode == "open" else ""] + lp + [
+            lines.append("| " + " | ".join([name if mode == "open" else ""] + (quality if mode == "open" else [""] * len(quality)) + [
                 mode, f"{m['sr']:.2f} [{m['ci'][0]:.2f}, {m['ci'][1]:.2f}]", _fmt(m["ne"]), _fmt(m["collisions"], 2),
                 _fmt(r["ate"]) if mode == "open" else "", _fmt(r["rpe"]) if mode == "open" else "",
                 f"{m['ms_per_plan']:.0f}"]) + " |")
@@ -198,10 +238,17 @@ def report_markdown(res: dict) -> str:
             f"scored by −LPIPS (pretrained AlexNet) to the goal image; success within {st['success_radius']} m; "
             f"closed loop replans every {st['replan_every']} steps. LPIPS at k model steps of NWM's 1-fps rollout "
             f"(4 frames per step). Total time {res['seconds']:.0f} s on {res['device']}.\n",
-            "\n".join(lines), "\n\n## The paper's claims, as measured here\n"]
+            "\n".join(lines), "\n\n## The paper's claims, as measured here\n",
+            "Each claim compares two rows on the same samples: the mean per-sample difference (first row "
+            "named minus the second) with its paired 95 % t-interval and the number of pairs n. It holds "
+            "when the interval excludes zero in its favour, does not hold when it excludes zero against "
+            "it, and is inconclusive otherwise.\n"]
     for c in res["claims"]:
-        extra = f" (×{c['ratio']:.1f})" if "ratio" in c else (f", ±2 SE = {2 * c['se']:.3g}" if "se" in c else "")
-        text.append(f"- **{c['verdict']}**: {c['claim']} — MWM {c['mwm']:.4g} vs baseline {c['baseline']:.4g}{extra}")
+        if "ratio" in c:
+            detail = f"MWM {c['mwm']:.4g} vs baseline {c['baseline']:.4g} ms (×{c['ratio']:.1f})"
+        else:
+            detail = f"difference {c['diff']:+.4f} [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}], n = {c['n']}"
+        text.append(f"- **{c['verdict']}**: {c['claim']} — {detail}")
     if res.get("ablations"):
         text.append("\n## Ablations (rollout LPIPS, DDIM 5, same held-out trajectories)\n")
         text.append("| variant | " + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |")
@@ -278,6 +325,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
         rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log)
         for pattern in ("rollout_*.png", "nav_map_0.png", "nav_candidates_0.png", "plan_candidates_0.png"):
             figures += [str(p.relative_to(out)) for p in sorted(sub.glob(pattern))[:1]]
+    rows = {**baseline_rows(next(iter(rows.values()))["rollout"]), **rows}
     abl = _ablations(models["Stage I"], acc_cfg, test_ds, lp, st, out / "ablations", progress, log) if ablations else None
     res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),
            "cem": config.to_dict(acc_cfg.cem), "world_seed": world_seed, "models": source,

@@ -146,12 +146,19 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 # ============================================================================ image metrics
-def psnr(a, b, *, input_range: str = "[-1,1]") -> jax.Array:
+# 8-bit frames cannot be compared more finely than their quantisation step q = 1/255 (of the data
+# range): uniform rounding error has MSE q²/12, i.e. PSNR 10·log10(12·255²) ≈ 58.9 dB. Capping
+# there keeps identical frames (a robot standing still, copied) finite in a mean.
+PSNR_CAP_DB = 10.0 * math.log10(12.0 * 255.0**2)
+
+
+def psnr(a, b, *, input_range: str = "[-1,1]", max_db: float | None = None) -> jax.Array:
     """Peak signal-to-noise ratio per image in dB, with the data range of `input_range`
-    (identical images give inf). a, b: (B, H, W, C) -> (B,)."""
+    (identical images give inf, or `max_db` when given, e.g. PSNR_CAP_DB). a, b: (B, H, W, C) -> (B,)."""
     x, y = _to_unit(a, input_range), _to_unit(b, input_range)
     mse = jnp.mean(jnp.square(x - y), axis=(1, 2, 3))
-    return 10.0 * jnp.log10(1.0 / mse)
+    db = 10.0 * jnp.log10(1.0 / mse)
+    return db if max_db is None else jnp.minimum(db, max_db)
 
 
 def gaussian_window(size: int = 11, sigma: float = 1.5) -> np.ndarray:

@@ -480,10 +480,10 @@ def save_vae(folder: str | Path, params: dict, cfg: VAEConfig, *, sample_size: i
     loadable by `load_vae` here and by diffusers' `AutoencoderKL.from_pretrained` in PyTorch.
     Each file is written atomically; returns the folder."""
     from mwmjax import checkpoints
+    from mwmjax.files import write_json
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     checkpoints.save_safetensors(folder / WEIGHT_FILES[0], to_diffusers_state_dict(params, cfg), metadata={"format": "pt"})
-    with checkpoints.atomic_write(folder / "config.json") as tmp:
-        Path(tmp).write_text(json.dumps(diffusers_config(cfg, sample_size), indent=2) + "\n")
+    write_json(folder / "config.json", diffusers_config(cfg, sample_size))
     return folder

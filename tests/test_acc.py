@@ -78,7 +78,7 @@ def test_one_compile_every_k_and_frozen_backbone(tiny):
         state, m = step(state, _batch(jax.random.PRNGKey(100 + i)), jax.random.PRNGKey(i), frozen)
         ks.add(int(m["k"]))
         # the step's k is the named draw on its key's first split (whose law test_learning checks)
-        assert int(m["k"]) == int(acc.truncation_index(jax.random.split(jax.random.PRNGKey(i), 3)[0], 5))
+        assert int(m["k"]) == int(acc.truncation_index(jax.random.split(jax.random.PRNGKey(i), 3)[0], 9))
         losses.append(float(m["loss"]))
     assert len(traces) == 1, "acc_step retraced"
     assert len(ks) >= 3, ks
@@ -125,28 +125,76 @@ def test_truncation_extremes_agree_with_plain_ddim(tiny):
     np.testing.assert_allclose(D.sample(fn, s, x_T, start=s.num_steps - 1, stop=0), full, rtol=1e-6)
 
 
-@pytest.mark.parametrize("k", [0, 2, 4])
-def test_icsd_context_is_the_five_step_inference_state(tiny, k):
+@pytest.mark.parametrize("subset,k", [("inference", 0), ("inference", 2), ("inference", 4), ("reference", 0),
+                                      ("reference", 8)])
+def test_icsd_context_is_the_five_step_inference_state(tiny, subset, k):
     """With ICSD every pushed state is exactly what plain 5-step DDIM would produce from the same
-    start noise and context, whatever k; with "x0" it is x̂0 at t_k."""
+    start noise and context, whatever the subset and k, and with LoRA dropout on (inference has
+    none); with "x0" it is x̂0 at t_k, which is the inference state only at the inference
+    subset's last step."""
     cfg, params, tok, lc, lp = tiny
-    c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=0.0))
+    c = acc.ACCConfig(loss="l2", subset=subset, lora=lora.LoRAConfig(r=4, dropout=0.5))
     adapters = acc.init_state(jax.random.PRNGKey(1), params, c)["lora"]
     b = _batch(jax.random.PRNGKey(7))
     ctx, targets, tl = acc.prepare_batch(b, None, tok)
     noise = jax.random.normal(jax.random.PRNGKey(8), (3, 2, 8, 8, 3))
-    s = c.schedule()
+    s = c.inference_schedule()
+    assert s.num_steps == 5 and c.schedule().num_steps == (9 if subset == "reference" else 5)
     data = acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"])
     _, (_, _, states) = acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c, lc), data,
-                                         jnp.asarray(k), noise, None)
+                                         jnp.asarray(k), noise, jax.random.PRNGKey(9))
     context = ctx
     for tau in range(3):
         fn = lambda x, t: cdit.apply(params, cfg, x, t, b["actions"][:, tau], context, b["rel_t"][:, tau])
         want = D.ddim_sample(fn, s, noise[tau])
         np.testing.assert_allclose(states[:, tau], want, rtol=1e-4, atol=1e-5)
         context = jnp.concatenate([context[:, 1:], want[:, None]], axis=1)
-    c0 = acc.ACCConfig(loss="l2", context_state="x0", lora=c.lora)
+    c0 = acc.ACCConfig(loss="l2", subset=subset, context_state="x0", lora=lora.LoRAConfig(r=4, dropout=0.0))
     _, (_, _, states_x0) = acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c0, lc), data,
                                             jnp.asarray(k), noise, None)
     same = np.allclose(states_x0, states, atol=1e-5)
-    assert same == (k == 0)  # at k = 0 the chain ends at x̂0 itself
+    assert same == (subset == "inference" and k == 0)  # there the inference chain ends at x̂0 itself
+
+
+def test_reference_subset_and_dropout_per_call(tiny, monkeypatch):
+    """The default subset is MWM's {100, …, 900}; LoRA dropout draws a fresh mask for every model
+    call of the training chain and the live call (torch draws one per forward), and none in the
+    ICSD inference chain."""
+    cfg, params, tok, lc, lp = tiny
+    c = acc.ACCConfig()
+    assert c.subset == "reference" and list(c.schedule().timestep_map) == list(range(100, 1000, 100))
+    assert list(acc.ACCConfig(subset="inference").schedule().timestep_map) == [0, 250, 500, 749, 999]
+    with pytest.raises(ValueError, match="subset"):
+        acc.ACCConfig(subset="ddim")
+    adapters = acc.init_state(jax.random.PRNGKey(1), params, acc.ACCConfig(lora=lora.LoRAConfig(r=4, dropout=0.5)))["lora"]
+    adapters = jax.tree_util.tree_map(lambda a: a + 0.1, adapters)  # B ≠ 0: dropout changes the output
+    b = _batch(jax.random.PRNGKey(7), n=1)
+    ctx, targets, tl = acc.prepare_batch(b, None, tok)
+    noise = jax.random.normal(jax.random.PRNGKey(8), (1, 2, 8, 8, 3))
+    data = acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"])
+
+    def loss(dropout, key, k):
+        cc = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=dropout))
+        return float(acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, cc, lc), data,
+                                      jnp.asarray(k), noise, key)[0])
+
+    # without dropout the key is irrelevant; with it two keys give two losses
+    assert loss(0.0, None, 3) == loss(0.0, jax.random.PRNGKey(0), 3)
+    assert loss(0.5, jax.random.PRNGKey(0), 3) != loss(0.5, jax.random.PRNGKey(1), 3)
+    # the keys every inject() call gets, run eagerly: k = 3 of 9 -> 5 chain calls (900 … 500), the
+    # live call at 400, then 5 ICSD calls without a key
+    seen = []
+    inject = lora.inject
+
+    def spy(params, lora_params, cfg, dropout_key=None):
+        seen.append(None if dropout_key is None else np.asarray(jax.random.key_data(dropout_key)
+                                                                if jnp.issubdtype(dropout_key.dtype, jax.dtypes.prng_key)
+                                                                else dropout_key).tobytes())
+        return inject(params, lora_params, cfg, dropout_key)
+
+    monkeypatch.setattr(acc.lora, "inject", spy)
+    with jax.disable_jit():
+        loss(0.5, jax.random.PRNGKey(0), 3)
+    keyed, unkeyed = [s for s in seen if s is not None], [s for s in seen if s is None]
+    assert len(keyed) == 6 and len(set(keyed)) == 6, len(keyed)
+    assert len(unkeyed) == 5

@@ -1,28 +1,50 @@
 """The demo's claim logic on constructed numbers: each decision rule, its boundaries and its
 inconclusive case. The rules, as `mwmjax.demo` states them:
 
-- LPIPS "better" (lower is better): holds when the baseline exceeds MWM by more than 2·SE, does
-  not hold when MWM exceeds the baseline by more than 2·SE, else inconclusive;
-- LPIPS "no worse": holds when MWM exceeds the baseline by at most 2·SE, else does not hold;
-- SE of a comparison: hypot of the two means' standard errors (unpaired);
-- speed: holds when the 25-step baseline's ms per plan is at least 4x MWM's;
-- success rate: inconclusive when the two Wilson intervals overlap (touching counts), else holds
-  when MWM's SR is the higher.
+- every comparison is paired: d_i = a_i − b_i over the same samples, mean and 95 % t-interval
+  (mwmjax.stats.paired_ci);
+- "better" holds when the interval lies wholly on a's side of 0 (below for LPIPS, above for
+  PSNR and success), does not hold when wholly on the other side, else inconclusive;
+- "no worse" (LPIPS, margin δ): holds when the interval's upper end is below δ, does not hold
+  when its lower end is above δ, else inconclusive;
+- speed: holds when the 25-step baseline's ms per plan is at least 4x MWM's.
 
-Every case below is (inputs, expected verdict); a change of rule (e.g. paired intervals) changes
-the table, not the tests' structure. Values are binary fractions, so the boundaries are exact.
+Per-sample vectors are built as base + shift + spread·(−1, 0, +1, …) so the interval is known by
+hand: mean = shift, half-width = t(0.95, n−1)·sd/√n.
 """
 
+import math
+
+import numpy as np
 import pytest
 
-from mwmjax import demo
+from mwmjax import demo, stats
+from mwmjax.demo import B5, B25, COPY, M5, NONINFERIORITY_MARGIN
 
-B5, B25, M5 = "Stage I · DDIM 5", "Stage I · DDIM 25", "MWM · DDIM 5"
-EPS = 2.0**-20  # "just beyond a boundary" (exact in binary: the differences below stay exact)
+N = 9  # pairs per comparison
+PATTERN = np.array([-1.0, 0.0, 1.0] * 3)  # mean 0, sd (ddof 1) = sqrt(6/8)
+HALF = stats.t_quantile(0.95, N - 1) * math.sqrt(6 / 8) / math.sqrt(N)  # the interval's half-width at spread 1
 
 
-def _verdicts(claims: list[dict]) -> dict:
-    return {c["claim"]: c["verdict"] for c in claims}
+def _vals(level: float, shift: float = 0.0, spread: float = 0.0) -> list[float]:
+    return list(level + shift + spread * PATTERN)
+
+
+def _row(lpips: dict, psnr: dict | None = None, nav: dict | None = None) -> dict:
+    r = {"lpips_values": lpips, "psnr_values": psnr or {h: _vals(20.0) for h in lpips}}
+    if nav:
+        r.update(nav)
+    return r
+
+
+def _rows(lp: dict, psnr: dict | None = None, nav: dict | None = None) -> dict:
+    """lp: {row: {horizon: values}}; missing rows get LPIPS 0.5 everywhere."""
+    hs = sorted({h for v in lp.values() for h in v}, key=lambda h: float(h[:-1]))
+    out = {}
+    for name in (COPY, B5, B25, M5):
+        values = {h: lp.get(name, {}).get(h, _vals(0.5)) for h in hs}
+        out[name] = _row(values, (psnr or {}).get(name), (nav or {}).get(name))
+    return out
 
 
 def _find(claims: list[dict], *words) -> dict:
@@ -31,131 +53,143 @@ def _find(claims: list[dict], *words) -> dict:
     return hits[0]
 
 
-def _rows(lpips=None, nav=None):
-    """Rows as `run_demo` gives them to `claims`: per row lpips/lpips_se per horizon and, with
-    nav, open/closed loop sr, ci and ms_per_plan."""
-    lpips = lpips or {}
-    rows = {}
-    for name in (B5, B25, M5):
-        mean = {h: v[name][0] for h, v in lpips.items()}
-        se = {h: v[name][1] for h, v in lpips.items()}
-        rows[name] = {"lpips": mean, "lpips_se": se}
-        if nav:
-            for mode in ("open", "closed"):
-                sr, lo, hi, ms = nav[mode][name]
-                rows[name][mode] = {"sr": sr, "ci": [lo, hi], "ms_per_plan": ms}
-    return rows
+# ---------------------------------------------------------------------------- decide()
+@pytest.mark.parametrize("shift,spread,lower,want", [
+    (-0.25, 0.1, True, "holds"),  # interval [−0.25 ± 0.1·HALF] below 0
+    (+0.25, 0.1, True, "does not hold"),
+    (-0.05, 1.0, True, "inconclusive"),  # contains 0
+    (+0.25, 0.1, False, "holds"),  # higher is better: the mirror image
+    (-0.25, 0.1, False, "does not hold"),
+    (0.0, 0.0, True, "inconclusive"),  # identical samples: no difference
+])
+def test_decide_better(shift, spread, lower, want):
+    d = demo.decide(_vals(0.5, shift, spread), _vals(0.5), lower_is_better=lower)
+    assert d["verdict"] == want and d["n"] == N
+    assert d["diff"] == pytest.approx(shift, abs=1e-12)
+    np.testing.assert_allclose(d["ci95"], [shift - spread * HALF, shift + spread * HALF], atol=1e-12)
 
 
-# ---------------------------------------------------------------------------- the LPIPS rule
-BETTER = [  # (mwm, baseline, se, verdict)
-    (0.25, 0.5, 0.1, "holds"),  # 0.25 below by more than 2·SE = 0.2
-    (0.25, 0.5, 0.125, "inconclusive"),  # exactly 2·SE below: not "more than"
-    (0.25 - EPS, 0.5, 0.125, "holds"),  # just beyond the boundary
-    (0.5, 0.25, 0.125, "inconclusive"),  # exactly 2·SE above
-    (0.5 + EPS, 0.25, 0.125, "does not hold"),
-    (0.625, 0.25, 0.125, "does not hold"),
-    (0.375, 0.375, 0.0, "inconclusive"),  # equal means, no error
-    (0.375, 0.5, 0.25, "inconclusive"),  # inside the band
-]
-NO_WORSE = [
-    (0.75, 0.5, 0.125, "holds"),  # exactly 2·SE worse still counts as no worse
-    (0.75 + EPS, 0.5, 0.125, "does not hold"),
-    (0.25, 0.5, 0.0, "holds"),  # better is no worse
-    (0.5, 0.5, 0.0, "holds"),
-    (1.0, 0.5, 0.125, "does not hold"),
-]
+def test_decide_boundary_just_inside_and_outside():
+    """Upper end of the interval just below / just above 0."""
+    spread = 0.1
+    for eps, want in ((1e-9, "holds"), (-1e-9, "inconclusive")):
+        shift = -(spread * HALF) - eps
+        assert demo.decide(_vals(0.5, shift, spread), _vals(0.5))["verdict"] == want
 
 
-@pytest.mark.parametrize("mwm,base,se,want", BETTER)
-def test_verdict_better(mwm, base, se, want):
-    assert demo._verdict(mwm, base, se, "better") == want
+@pytest.mark.parametrize("hi_end,lo_end,want", [
+    (0.5, None, "holds"),  # upper end at half the margin
+    (1.5, None, "inconclusive"),  # upper end beyond the margin, lower end below it
+    (None, 1.5, "does not hold"),  # the whole interval beyond the margin
+])
+def test_decide_no_worse_against_the_margin(hi_end, lo_end, want):
+    m, spread = NONINFERIORITY_MARGIN, NONINFERIORITY_MARGIN
+    shift = hi_end * m - spread * HALF if hi_end is not None else lo_end * m + spread * HALF
+    d = demo.decide(_vals(0.5, shift, spread), _vals(0.5), kind="no worse", margin=m)
+    assert d["verdict"] == want
 
 
-@pytest.mark.parametrize("mwm,base,se,want", NO_WORSE)
-def test_verdict_no_worse(mwm, base, se, want):
-    assert demo._verdict(mwm, base, se, "no worse") == want
+def test_decide_rejects_an_unknown_kind():
+    with pytest.raises(Exception, match="kind"):
+        demo.decide(_vals(0.5), _vals(0.5), kind="similar")
 
 
-def test_lpips_claims_use_the_right_baseline_and_the_combined_se():
-    """'better' compares MWM with Stage I at 5 steps, 'no worse' with Stage I at 25 steps; the SE
-    is hypot(0.03, 0.04) = 0.05, so the band is ±0.1."""
-    lp = {"8s": {M5: (0.25, 0.03), B5: (0.375, 0.04), B25: (0.125, 0.04)},  # 0.125 below B5; 0.125 above B25
-          "16s": {M5: (0.25, 0.03), B5: (0.3125, 0.04), B25: (0.1875, 0.04)}}  # 0.0625 below; 0.0625 above
+# ---------------------------------------------------------------------------- claims()
+def test_copy_last_frame_claims_compare_with_the_copy_row_in_both_metrics():
+    """Stage I DDIM 25 beats the copy on LPIPS at 1 s but not on PSNR; MWM is worse on LPIPS at 4 s."""
+    lp = {COPY: {"1s": _vals(0.3), "4s": _vals(0.4)},
+          B25: {"1s": _vals(0.3, -0.1, 0.01), "4s": _vals(0.4, -0.1, 0.01)},
+          M5: {"1s": _vals(0.3, -0.1, 0.01), "4s": _vals(0.4, +0.1, 0.01)}}
+    psnr = {COPY: {"1s": _vals(16.0), "4s": _vals(15.0)},
+            B25: {"1s": _vals(16.0, -1.0, 0.1), "4s": _vals(15.0, +1.0, 0.1)},
+            M5: {"1s": _vals(16.0, +1.0, 0.1), "4s": _vals(15.0, +1.0, 0.1)}}
+    out = demo.claims(_rows(lp, psnr))
+    assert len(out) == 8  # 2 rows × 2 horizons × 2 metrics; no far horizon, no navigation
+    assert _find(out, B25, "copying", "at 1 s", "LPIPS")["verdict"] == "holds"
+    assert _find(out, B25, "copying", "at 1 s", "PSNR")["verdict"] == "does not hold"
+    assert _find(out, B25, "copying", "at 4 s", "PSNR")["verdict"] == "holds"
+    assert _find(out, M5, "copying", "at 4 s", "LPIPS")["verdict"] == "does not hold"
+    c = _find(out, M5, "copying", "at 1 s", "PSNR")
+    assert c["verdict"] == "holds" and c["diff"] == pytest.approx(1.0) and c["n"] == N
+
+
+def test_far_horizon_claims_pick_the_right_pairs():
+    """The few-step gap is Stage I 25 vs Stage I 5; 'improves' is MWM 5 vs Stage I 5; 'no worse'
+    is MWM 5 vs Stage I 25 against the margin."""
+    lp = {B5: {"8s": _vals(0.6)}, B25: {"8s": _vals(0.45)}, M5: {"8s": _vals(0.455, 0.0, 0.0001)}}
     out = demo.claims(_rows(lp))
-    assert len(out) == 4  # two horizons x two claims; no navigation rows, no speed / SR claims
-    better8, better16 = _find(out, "improves", "8-step"), _find(out, "improves", "16-step")
-    worse8, worse16 = _find(out, "at least as good", "8 steps"), _find(out, "at least as good", "16 steps")
-    assert (better8["verdict"], better16["verdict"]) == ("holds", "inconclusive")
-    assert (worse8["verdict"], worse16["verdict"]) == ("does not hold", "holds")
-    assert (better8["baseline"], worse8["baseline"]) == (0.375, 0.125) and better8["mwm"] == 0.25
-    for c in out:
-        assert c["se"] == pytest.approx(0.05, rel=1e-12)
+    gap = _find(out, "few-step gap", "8 steps")
+    assert gap["verdict"] == "holds" and gap["diff"] == pytest.approx(-0.15)
+    imp = _find(out, "improves", "8-step")
+    assert imp["verdict"] == "holds" and imp["diff"] == pytest.approx(-0.145)
+    nw = _find(out, "at least as good", "8 steps")
+    assert nw["verdict"] == "holds" and nw["diff"] == pytest.approx(0.005)  # within the 0.01 margin
+    lp[M5]["8s"] = _vals(0.5)
+    assert _find(demo.claims(_rows(lp)), "at least as good")["verdict"] == "does not hold"
 
 
-def test_lpips_claims_only_for_the_far_horizons_present():
-    lp = {"1s": {M5: (0.0, 0.01), B5: (1.0, 0.01), B25: (1.0, 0.01)},
-          "16s": {M5: (0.25, 0.0), B5: (0.5, 0.0), B25: (0.5, 0.0)}}
-    out = demo.claims(_rows(lp))
-    assert len(out) == 2 and all("16" in c["claim"] for c in out)
-    assert [c["verdict"] for c in out] == ["holds", "holds"]
+def _nav(ms_b25=400.0, ms_m5=100.0, succ_m5=None, succ_b5=None):
+    def mode(succ, ms):
+        return {"ms_per_plan": ms, "success_values": list(succ)}
+    succ_m5 = [1.0] * N if succ_m5 is None else succ_m5
+    succ_b5 = [0.0] * N if succ_b5 is None else succ_b5
+    return {M5: {m: mode(succ_m5, ms_m5) for m in ("open", "closed")},
+            B5: {m: mode(succ_b5, 100.0) for m in ("open", "closed")},
+            B25: {m: mode([0.0] * N, ms_b25) for m in ("open", "closed")}}
 
 
-# ---------------------------------------------------------------------------- speed and success
-def _nav(ms_b25=400.0, ms_m5=100.0, sr_m5=(0.5, 0.25, 0.75), sr_b5=(0.5, 0.25, 0.75)):
-    row = lambda sr, ms: {"open": (*sr, ms), "closed": (*sr, ms)}  # noqa: E731
-    m, b5, b25 = row(sr_m5, ms_m5), row(sr_b5, 100.0), row((0.5, 0.25, 0.75), ms_b25)
-    return {mode: {M5: m[mode], B5: b5[mode], B25: b25[mode]} for mode in ("open", "closed")}
-
-
-@pytest.mark.parametrize("ms_b25,want", [(400.0, "holds"), (400.0 - EPS, "does not hold"),
-                                         (800.0, "holds"), (100.0, "does not hold")])
+@pytest.mark.parametrize("ms_b25,want", [(400.0, "holds"), (400.0 - 1e-9, "does not hold"), (100.0, "does not hold")])
 def test_speed_claim_at_4x(ms_b25, want):
-    out = demo.claims(_rows({"8s": {M5: (0.5, 0.0), B5: (0.5, 0.0), B25: (0.5, 0.0)}}, _nav(ms_b25=ms_b25)))
-    c = _find(out, "faster")
+    c = _find(demo.claims(_rows({B25: {"1s": _vals(0.5)}}, nav=_nav(ms_b25=ms_b25))), "faster")
     assert c["verdict"] == want and c["ratio"] == ms_b25 / 100.0
 
 
-@pytest.mark.parametrize("sr_m5,sr_b5,want", [
-    ((0.75, 0.5, 0.875), (0.25, 0.125, 0.5), "inconclusive"),  # intervals touch at 0.5: overlap
-    ((0.75, 0.5, 0.875), (0.25, 0.125, 0.5 - EPS), "holds"),  # disjoint, MWM higher
-    ((0.25, 0.125, 0.375), (0.75, 0.5, 0.875), "does not hold"),  # disjoint, MWM lower
-    ((0.5, 0.25, 0.75), (0.5, 0.25, 0.75), "inconclusive"),  # the same
-    ((0.625, 0.25, 0.875), (0.375, 0.125, 0.625), "inconclusive"),  # different SR, overlapping
-    ((0.25, 0.125, 0.5), (0.75, 0.5, 0.875), "inconclusive"),  # touching the other way round
-    ((0.5, 0.25, 0.625), (0.75, 0.5, 0.875), "inconclusive"),  # the baseline's interval reaches above MWM's
-    ((0.25, 0.125, 0.5 - EPS), (0.75, 0.5, 0.875), "does not hold"),
+@pytest.mark.parametrize("succ_m5,succ_b5,want", [
+    ([1.0] * N, [0.0] * N, "holds"),
+    ([0.0] * N, [1.0] * N, "does not hold"),
+    ([1, 0, 1, 0, 1, 0, 1, 0, 1], [0, 1, 0, 1, 0, 1, 0, 1, 1], "inconclusive"),  # 5/9 vs 5/9
+    ([1, 1, 1, 1, 1, 1, 0, 0, 0], [1, 1, 1, 1, 1, 1, 0, 0, 0], "inconclusive"),  # the same episodes
 ])
-def test_success_rate_claims_by_wilson_overlap(sr_m5, sr_b5, want):
-    out = demo.claims(_rows({"8s": {M5: (0.5, 0.0), B5: (0.5, 0.0), B25: (0.5, 0.0)}}, _nav(sr_m5=sr_m5, sr_b5=sr_b5)))
+def test_success_claims_are_paired_per_episode(succ_m5, succ_b5, want):
+    out = demo.claims(_rows({B25: {"1s": _vals(0.5)}}, nav=_nav(succ_m5=succ_m5, succ_b5=succ_b5)))
     for mode in ("open", "closed"):
         c = _find(out, "planning success", f"({mode} loop)")
-        assert c["verdict"] == want and (c["mwm"], c["baseline"]) == (sr_m5[0], sr_b5[0])
+        assert c["verdict"] == want and c["n"] == N
+        assert c["diff"] == pytest.approx(np.mean(succ_m5) - np.mean(succ_b5))
 
 
-def test_verdicts_are_reported_as_found_in_the_report():
-    lp = {"8s": {M5: (0.25, 0.0), B5: (0.5, 0.0), B25: (0.125, 0.0)}}
-    out = demo.claims(_rows(lp, _nav(ms_b25=50.0)))
+def test_verdicts_and_intervals_are_reported_as_found():
+    out = demo.claims(_rows({B5: {"8s": _vals(0.6)}, B25: {"1s": _vals(0.5), "8s": _vals(0.45)}}, nav=_nav(ms_b25=50.0)))
     res = {"rows": {}, "settings": {"rollout_samples": 1, "plan_samples": 1, "nav_episodes": 1, "seed": 0,
                                     "success_radius": 0.5, "replan_every": 1},
            "cem": {"num_samples": 1, "repeats": 1, "iterations": 1, "topk": 1, "len_traj": 8},
            "mode": "test", "world_seed": 0, "seconds": 1.0, "device": "cpu", "claims": out, "figures": [],
            "models": "-"}
     text = demo.report_markdown(res)
-    for claim, verdict in _verdicts(out).items():
-        assert f"**{verdict}**: {claim}" in text
+    for c in out:
+        assert f"**{c['verdict']}**: {c['claim']}" in text
+        if "ci95" in c:
+            assert f"[{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}], n = {c['n']}" in text
 
 
 def test_the_claims_as_worded():
-    """The report's (and README's) sentences, in order: for each far horizon the two LPIPS
-    claims, then speed and the open- and closed-loop success claims."""
-    lp = {h: {M5: (0.25, 0.0), B5: (0.5, 0.0), B25: (0.125, 0.0)} for h in ("8s", "16s")}
-    assert [c["claim"] for c in demo.claims(_rows(lp, _nav()))] == [
+    """The report's (and README's) sentences, in order."""
+    hs = ("1s", "4s", "8s")
+    lp = {name: {h: _vals(0.5) for h in hs} for name in (B5, B25, M5, COPY)}
+    got = [c["claim"] for c in demo.claims(_rows(lp, nav=_nav()))]
+    assert got == [
+        f"{B25} predicts better than copying the last frame at 1 s (LPIPS)",
+        f"{B25} predicts better than copying the last frame at 1 s (PSNR)",
+        f"{B25} predicts better than copying the last frame at 4 s (LPIPS)",
+        f"{B25} predicts better than copying the last frame at 4 s (PSNR)",
+        f"{M5} predicts better than copying the last frame at 1 s (LPIPS)",
+        f"{M5} predicts better than copying the last frame at 1 s (PSNR)",
+        f"{M5} predicts better than copying the last frame at 4 s (LPIPS)",
+        f"{M5} predicts better than copying the last frame at 4 s (PSNR)",
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 8 steps (LPIPS)",
         "post-training improves 8-step rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 8 steps (LPIPS)",
-        "post-training improves 16-step rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 16 steps (LPIPS)",
+        "5-step MWM is at least as good as the 25-step baseline at 8 steps (LPIPS, margin 0.01)",
         "5-step MWM plans at least 4x faster than the 25-step baseline",
-        "planning success follows (open loop): MWM SR above Stage I DDIM 5 SR",
-        "planning success follows (closed loop): MWM SR above Stage I DDIM 5 SR",
+        "planning success follows (open loop): MWM succeeds more often than Stage I DDIM 5",
+        "planning success follows (closed loop): MWM succeeds more often than Stage I DDIM 5",
     ]

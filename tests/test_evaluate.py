@@ -115,6 +115,46 @@ def test_eval_rollout(wm, ds, tmp_path):
         E.eval_rollout(wm, ds, E.RolloutEvalConfig(samplers=("ddim2",), rollout_fps=(3,), num_future=8), spec=SIM)
 
 
+def test_eval_rollout_baselines_on_the_same_samples(wm, ds, tmp_path):
+    """Copy-last-frame and mean-frame are scored on the rows the model is, at its horizons; their
+    per-sample values are recomputed here from the samples themselves, and the paired difference
+    is the mean of the per-sample differences."""
+    from mwmjax.data.samples import RolloutSamples
+    from mwmjax.evaluate.common import select_rows
+
+    lp = (random_lpips(), LPIPSConfig())
+    cfg = E.RolloutEvalConfig(samplers=("ddim2",), modes=("rollout",), horizons_s=(1, 2), num_future=8, batch_size=2,
+                              max_samples=3, strips=0)
+    r = E.eval_rollout(wm, ds, cfg, lpips=lp, out_dir=tmp_path, spec=SIM)
+    b = RolloutSamples(SIM, context_size=wm.cfg.context_size, num_future=8)
+    samples = [b.sample(ds, row) for row in select_rows(b.index(ds), 3)]
+    last = np.stack([s["obs"][-1] for s in samples])
+    mean_img = E.mean_frame(ds, cfg.mean_frames)
+    assert mean_img.shape == last.shape[1:]
+    for h, f in (("1s", 4), ("2s", 8)):
+        truth = np.stack([s["future"][f - 1] for s in samples])
+        copy = r["runs"]["copy last frame"]["horizons"][h]
+        want = np.minimum(np.asarray(M.psnr(jnp.asarray(last), jnp.asarray(truth))), M.PSNR_CAP_DB)
+        np.testing.assert_allclose(copy["psnr"]["values"], want, rtol=1e-5)
+        mean = r["runs"]["mean frame"]["horizons"][h]
+        want = np.asarray(M.psnr(jnp.broadcast_to(jnp.asarray(mean_img), truth.shape), jnp.asarray(truth)))
+        np.testing.assert_allclose(mean["psnr"]["values"], want, rtol=1e-5)
+        model = r["runs"]["DDIM 2 rollout 1fps"]["horizons"][h]
+        d = E.paired(r, "DDIM 2 rollout 1fps", "copy last frame", "lpips", h)
+        assert d["n"] == 3
+        assert d["diff"] == pytest.approx(np.mean(np.subtract(model["lpips"]["values"], copy["lpips"]["values"])), abs=1e-9)
+    md = (tmp_path / "rollout.md").read_text()
+    assert "| copy last frame |" in md and "| mean frame |" in md and 'Paired difference to "copy last frame"' in md
+
+
+def test_psnr_cap():
+    x = jnp.zeros((2, 4, 4, 3))
+    assert np.isinf(np.asarray(M.psnr(x, x))).all()
+    np.testing.assert_allclose(np.asarray(M.psnr(x, x, max_db=M.PSNR_CAP_DB)), 10 * np.log10(12 * 255.0**2), rtol=1e-6)
+    y = x + 0.5  # 20·log10(2/0.5) = 12.04 dB, below the cap: unchanged
+    np.testing.assert_allclose(np.asarray(M.psnr(x, y, max_db=M.PSNR_CAP_DB)), np.asarray(M.psnr(x, y)), rtol=0)
+
+
 CEM = P.CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S2)
 
 

@@ -36,7 +36,7 @@ def test_training_lowers_the_reconstruction_error():
     Gradient ascent, or an update that ignores the gradient, fails this."""
     lcfg = LPIPSConfig("alex")
     lp = init_lpips(jax.random.PRNGKey(3), lcfg)
-    tc = TV.VAETrainConfig(lr=2e-3, warmup=5, total_steps=40, lpips_weight=0.1)
+    tc = TV.VAETrainConfig(lr=2e-3, warmup=5, steps=40, lpips_weight=0.1)
     step = TV.make_train_step(CFG, tc, lcfg)
     state = TV.init_state(vae.init_vae(jax.random.PRNGKey(0), CFG))
     x = jnp.asarray(_images(8, 32))
@@ -62,3 +62,53 @@ def test_config_refuses_a_loss_with_nothing_to_reconstruct():
         TV.VAETrainConfig(l1_weight=0.0, lpips_weight=0.0)
     with pytest.raises(MWMError, match=">= 0"):
         TV.VAETrainConfig(kl_weight=-1.0)
+
+
+def test_run_vae_end_to_end_writes_a_diffusers_folder_load_vae_reads(tmp_path):
+    """`mwm train vae` at toy size: built-in-world frames, 6 steps (4 on crops, then 2 more on whole
+    frames from the first phase's folder), the fitted shift and scale in config.json, the folder
+    read back by load_vae and the tokenizer path with the same reconstructions, the held-out
+    reconstruction report, and an exact resume."""
+    from pathlib import Path
+
+    from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer
+    from mwmjax.train import loop
+
+    fx = Path(__file__).parent / "fixtures"
+    base = {"stage": "vae", "seed": 0,
+            "data": {"source": "sim", "dataset": "sim", "image_size": 32, "num_workers": 0,
+                     "sim": {"seed": 3, "num_traj": 2, "traj_len": 12}},
+            "lpips": {"net": "alex", "path": str(fx / "alexnet_features_random.pth"),
+                      "lin_path": str(fx / "lpips_alex_lin_v0.1.pth")},
+            "log": {"every": 1, "ckpt_every": 2, "sample_every": 4},
+            "vae": {"arch": {"block_out_channels": [8, 8], "layers_per_block": 1, "norm_num_groups": 4},
+                    "batch_size": 2, "steps": 4, "crop": 16, "lr": 1e-3, "warmup": 1, "lpips_weight": 0.0,
+                    "fit_frames": 16, "eval_frames": 8}}
+    out = loop.run_vae(base, tmp_path / "a", progress=False)
+    folder = Path(out["model"])
+    params, cfg = vae.load_vae(folder)
+    assert cfg.block_out_channels == (8, 8) and cfg.shift_factor is not None and cfg.scaling_factor > 0
+    assert (tmp_path / "a" / "samples" / "step_000004.png").exists()
+    ev = out["eval"]
+    assert ev["n"] == 8 and np.isfinite(ev["psnr"]) and 0 <= ev["lpips"]
+    x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (2, 32, 32, 3)), jnp.float32)
+    ours = vae.decode(jax.device_get(out["state"]["params"]), cfg, vae.encode(out["state"]["params"], cfg, x)[0])
+    np.testing.assert_allclose(np.asarray(vae.decode(params, cfg, vae.encode(params, cfg, x)[0])), np.asarray(ours),
+                               rtol=0, atol=1e-6)
+    _, tok = resolve_tokenizer(TokenizerConfig(kind="vae", vae_path=str(folder)))
+    assert tok.vae.shift_factor == cfg.shift_factor and tok.vae.scaling_factor == cfg.scaling_factor
+
+    # phase 2 continues from the folder on whole frames; 1 step, checkpoint, resume for the 2nd
+    phase2 = {**base, "vae": {**base["vae"], "init": str(folder), "crop": None, "steps": 2}}
+    full = loop.run_vae(phase2, tmp_path / "b", progress=False)
+    loop.run_vae(phase2, tmp_path / "c", max_steps=1, progress=False)
+    resumed = loop.run_vae(phase2, tmp_path / "c", resume=True, progress=False)
+    for a, b in zip(jax.tree_util.tree_leaves(full["state"]["params"]), jax.tree_util.tree_leaves(resumed["state"]["params"])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_vae_crop_must_fit_the_frames():
+    from mwmjax.data import FrameSamples
+
+    with pytest.raises(MWMError, match="crop"):
+        FrameSamples(crop=0)

@@ -1,4 +1,4 @@
-"""`mwm train stage1|acc --config YAML --out DIR [--resume] [--steps N] [--set section.key=value ...]`."""
+"""`mwm train stage1|acc|vae --config YAML --out DIR [--resume] [--steps N] [--set section.key=value ...]`."""
 
 from __future__ import annotations
 
@@ -6,10 +6,11 @@ import json
 
 
 def register(sub):
-    p = sub.add_parser("train", help="Stage I pretraining or Stage II ACC + ICSD post-training")
+    p = sub.add_parser("train", help="Stage I pretraining, Stage II ACC + ICSD post-training, or the VAE tokenizer")
     tsub = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
     for stage, help_ in (("stage1", "teacher-forced diffusion pretraining of the CDiT"),
-                         ("acc", "ACC + ICSD post-training of LoRA adapters on a frozen base model")):
+                         ("acc", "ACC + ICSD post-training of LoRA adapters on a frozen base model"),
+                         ("vae", "an SD-VAE-architecture tokenizer (L1 + LPIPS + KL), written as a diffusers folder")):
         q = tsub.add_parser(stage, help=help_)
         q.add_argument("--config", required=True,
                        help="run config YAML (see experiments/configs/) or a shipped one by name (demo_stage1, demo_acc)")
@@ -34,7 +35,7 @@ def run(args) -> int:
         raise MWMError(f"{args.config} is a {cfg.stage!r} config; run it with `mwm train {cfg.stage}`")
     cfg = override(cfg, *args.set)
     init_distributed()
-    fn = loop.run_stage1 if args.stage == "stage1" else loop.run_acc
+    fn = {"stage1": loop.run_stage1, "acc": loop.run_acc, "vae": loop.run_vae}[args.stage]
     out = fn(cfg, args.out, resume=args.resume, max_steps=args.steps, progress=not args.no_progress)
     print(json.dumps({"step": out["step"], "model": out["model"], **{k: round(v, 6) for k, v in out["last"].items()}}))
     return 0

@@ -10,7 +10,7 @@ from mwmjax.data.nwm_format import (
     TrajectoryDataset,
     load_dataset_spec,
 )
-from mwmjax.data.samples import AccSamples, PlanningSamples, RolloutSamples, Stage1Samples
+from mwmjax.data.samples import AccSamples, FrameSamples, PlanningSamples, RolloutSamples, Stage1Samples
 
 __all__ = [
     "AccSamples",
@@ -18,6 +18,7 @@ __all__ = [
     "BadFrameError",
     "BatchIterator",
     "DatasetSpec",
+    "FrameSamples",
     "NWMFolderDataset",
     "PlanningSamples",
     "RolloutSamples",

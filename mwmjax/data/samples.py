@@ -22,6 +22,7 @@ t − s·(ctx−1), ..., t − s, t with s the dataset's context_spacing (NWM: s
 - AccSamples (MWM Stage II): ctx frames + N (8) sorted distinct future offsets in [1, window]
   (window 16), per-step deltas between consecutive chosen frames (the first from the current
   pose; their cumulative sum is each target's normalised pose), rel_t = offset gap / 128.
+- FrameSamples (tokenizer training): one frame, optionally a random square crop of it.
 """
 
 from __future__ import annotations
@@ -232,3 +233,29 @@ class AccSamples:
             "deltas": _f32(get_delta(act)),
             "rel_t": _f32(gaps / REL_T_SCALE),
         }
+
+
+@dataclass(frozen=True)
+class FrameSamples:
+    """Single frames for training a tokenizer (`mwm train vae`): every frame of every trajectory,
+    optionally cut to a random `crop`×`crop` square (a cheap early phase at a smaller size)."""
+
+    crop: int | None = None
+
+    def __post_init__(self):
+        if self.crop is not None and self.crop < 1:
+            raise MWMError(f"crop must be None or >= 1, got {self.crop}")
+
+    def index(self, ds, on_bad: str = "error", skipped: list | None = None) -> np.ndarray:
+        return build_index(ds, 0, 0, 1, on_bad, "frame", skipped)
+
+    def sample(self, ds, row, rng: np.random.Generator) -> dict:
+        """→ images (H, W, 3), or (crop, crop, 3)."""
+        img = ds.frames(int(row[0]), np.array([int(row[1])]))[0]
+        if self.crop is not None:
+            h, w = img.shape[:2]
+            if self.crop > min(h, w):
+                raise MWMError(f"crop {self.crop} is larger than the {h}x{w} frames; lower vae.crop")
+            y, x = rng.integers(0, h - self.crop + 1), rng.integers(0, w - self.crop + 1)
+            img = img[y:y + self.crop, x:x + self.crop]
+        return {"images": _f32(img)}

@@ -6,7 +6,8 @@
   `fps` frames per second (per-frame deltas summed over each stride, rel_t = stride / 128),
   *time* mode jumps to each horizon (rel_t = frames / 128); LPIPS, PSNR, SSIM (and FID with
   user-supplied Inception weights; DreamSim is reported unavailable) against the true frame at
-  each horizon (1, 2, 4, 8, 16 s), per sampler; milliseconds per rollout.
+  each horizon (1, 2, 4, 8, 16 s), per sampler; milliseconds per rollout; the copy-last-frame
+  and mean-frame baselines on the same samples, and `paired` differences with 95 % intervals.
 - `eval_plan`: the paper's Table III protocol: CEM (120 samples, 1 iteration, 3 repeats scored by
   the best, 8 steps) towards the frame 8 ahead; ATE, RPE (translation), final position and yaw
   error as NWM computes them (positions in the dataset's spacing units).
@@ -36,12 +37,20 @@ from mwmjax.evaluate.figures import (
 )
 from mwmjax.evaluate.nav import NavConfig, eval_nav, execute, nav_episodes, nav_markdown
 from mwmjax.evaluate.planning import eval_plan, plan_markdown, plan_metrics
-from mwmjax.evaluate.rollout import HORIZONS_S, RolloutEvalConfig, eval_rollout, rollout_markdown
+from mwmjax.evaluate.rollout import (
+    BASELINES,
+    HORIZONS_S,
+    RolloutEvalConfig,
+    eval_rollout,
+    mean_frame,
+    paired,
+    rollout_markdown,
+)
 from mwmjax.files import jsonable, write_json, write_text
 
 __all__ = [
-    "BLUE", "GREEN", "GREY", "HORIZONS_S", "ORANGE", "RED", "NavConfig", "RolloutEvalConfig", "candidates_figure",
-    "eval_nav", "eval_plan", "eval_rollout", "execute", "jsonable", "lpips_fn", "markdown_table", "nav_episodes",
-    "nav_markdown", "plan_markdown", "plan_metrics", "rollout_markdown", "rollout_strip", "select_rows", "slug",
+    "BASELINES", "BLUE", "GREEN", "GREY", "HORIZONS_S", "ORANGE", "RED", "NavConfig", "RolloutEvalConfig", "candidates_figure",
+    "eval_nav", "eval_plan", "eval_rollout", "execute", "jsonable", "lpips_fn", "markdown_table", "mean_frame", "nav_episodes",
+    "nav_markdown", "paired", "plan_markdown", "plan_metrics", "rollout_markdown", "rollout_strip", "select_rows", "slug",
     "topdown_map", "trajectory_plot", "write_json", "write_png", "write_text",
 ]

@@ -153,6 +153,7 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
         steady = plan_s
         results["modes"][mode] = {
             "success_rate": succ / e, "success_ci95": [lo, hi], "successes": succ,
+            "success_per_episode": (ne <= nav.success_radius).astype(np.float64),
             "navigation_error": summary(ne), "ne_per_episode": ne, "final_poses": path[:, -1],
             "collisions": hits.sum(1),
             "collisions_per_episode": summary(hits.sum(1)), "episodes_with_collision": float(np.mean(hits.any(1))),

@@ -1,6 +1,13 @@
 """Rollout quality, the paper's Tables I–II protocol (NWM's): per sampler and mode, LPIPS, PSNR,
 SSIM (and FID with user-supplied Inception weights) against the true frame at each horizon, and
-milliseconds per rollout. Writes rollout.json, rollout.md and strips of truth over prediction."""
+milliseconds per rollout. Writes rollout.json, rollout.md and strips of truth over prediction.
+
+Two model-free baselines are scored on the same samples and horizons: "copy last frame" (the
+newest context frame, i.e. predicting no motion) and "mean frame" (one constant image, the
+pixel mean of the evaluated data). A model that does not beat them has learnt nothing about
+the actions. Every metric keeps its per-sample values (`values`), so two runs are compared by
+their paired differences (`paired`, mwmjax.stats). PSNR is capped at the 8-bit floor
+(metrics.PSNR_CAP_DB), so a copied frame of a robot standing still stays finite."""
 
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ import numpy as np
 
 from mwmjax import metrics as M
 from mwmjax import plan as P
+from mwmjax import stats
 from mwmjax.data.samples import RolloutSamples
 from mwmjax.data.transforms import to_uint8
 from mwmjax.errors import MWMError
@@ -23,6 +31,7 @@ from mwmjax.files import write_json, write_text
 from mwmjax.model import SamplerConfig, WorldModel
 
 HORIZONS_S = (1, 2, 4, 8, 16)
+BASELINES = ("copy last frame", "mean frame")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,6 +50,8 @@ class RolloutEvalConfig:
     seed: int = 0
     strips: int = 3
     context: str = "latent"
+    baselines: bool = True  # also score BASELINES on the same samples
+    mean_frames: int = 512  # frames of the evaluated data the mean frame averages
 
     def __post_init__(self):
         for m in self.modes:
@@ -82,6 +93,35 @@ def _rollout_runs(cfg: RolloutEvalConfig, fps: float) -> list[dict]:
     return runs
 
 
+def mean_frame(ds, n: int) -> np.ndarray:
+    """The pixel mean (H, W, 3) of up to n frames spread evenly over every trajectory of ds."""
+    lens = np.array([ds.traj_len(i) for i in range(ds.num_trajectories)])
+    flat = np.unique(np.linspace(0, lens.sum() - 1, min(n, int(lens.sum()))).round().astype(np.int64))
+    traj = np.searchsorted(np.cumsum(lens), flat, side="right")
+    t = flat - np.concatenate([[0], np.cumsum(lens)[:-1]])[traj]
+    frames = [ds.frames(int(i), np.array([int(f)]))[0] for i, f in zip(traj, t)]
+    return np.mean(frames, axis=0, dtype=np.float64).astype(np.float32)
+
+
+def paired(results: dict, a: str, b: str, metric: str, horizon: str, **kw) -> dict:
+    """The paired difference a − b of two runs (or baselines) of `results` in `metric` at
+    `horizon` ("4s"): stats.paired_ci of their per-sample values."""
+    va = results["runs"][a]["horizons"][horizon][metric]["values"]
+    vb = results["runs"][b]["horizons"][horizon][metric]["values"]
+    return stats.paired_ci(va, vb, **kw)
+
+
+def _score(acc: dict, hi: int, pred, truth, n: int, lp) -> None:
+    """Append the real rows' PSNR, SSIM and LPIPS of pred vs truth (B, H, W, 3) at horizon index hi."""
+    # Metrics on the whole padded batch (one compilation), then the real rows kept.
+    a, b = jnp.asarray(pred), jnp.asarray(truth)
+    acc["psnr"][hi] += np.asarray(M.psnr(a, b, max_db=M.PSNR_CAP_DB))[:n].tolist()
+    if min(a.shape[1:3]) >= 11:
+        acc["ssim"][hi] += np.asarray(M.ssim(a, b))[:n].tolist()
+    if lp is not None:
+        acc["lpips"][hi] += np.asarray(lp(a, b))[:n].tolist()
+
+
 def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, inception=None,
                  out_dir=None, spec=None, log=print) -> dict:
     """Rollout and time-mode prediction quality per horizon and sampler (see the module doc).
@@ -100,6 +140,10 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
     acc = {r["name"]: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]], "ssim": [[] for _ in r["frames"]],
                        "ms": [], "compile_s": None, "pred_u8": [[] for _ in r["frames"]], "true_u8": [[] for _ in r["frames"]],
                        "strips": []} for r in runs}
+    # the baselines at every horizon any run scores, as (horizon, frame) pairs
+    base_h = sorted({(h, f) for r in runs for h, f in zip(r["horizons"], r["frames"])}, key=lambda x: x[1])
+    base_acc = {b: {m: [[] for _ in base_h] for m in ("lpips", "psnr", "ssim")} for b in (BASELINES if cfg.baselines else ())}
+    mean_img = mean_frame(ds, cfg.mean_frames) if cfg.baselines else None
     key = jax.random.PRNGKey(cfg.seed)
     for bi, (batch, n) in enumerate(batches(ds, builder, rows, cfg.batch_size)):
         obs = jnp.asarray(batch["obs"])
@@ -126,19 +170,17 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
             pred = np.asarray(decode(wm, z[:, jnp.asarray(idx)]))  # (B, K, H, W, 3), padded rows included
             truth = future[:, [f - 1 for f in run["frames"]]]
             for hi in range(len(run["frames"])):
-                # Metrics on the whole padded batch (one compilation), then the real rows kept.
-                a, b = jnp.asarray(pred[:, hi]), jnp.asarray(truth[:, hi])
-                acc[name]["psnr"][hi] += np.asarray(M.psnr(a, b))[:n].tolist()
-                if min(a.shape[1:3]) >= 11:
-                    acc[name]["ssim"][hi] += np.asarray(M.ssim(a, b))[:n].tolist()
-                if lp is not None:
-                    acc[name]["lpips"][hi] += np.asarray(lp(a, b))[:n].tolist()
+                _score(acc[name], hi, pred[:, hi], truth[:, hi], n, lp)
                 if inception is not None:
                     acc[name]["pred_u8"][hi].append(to_uint8(pred[:n, hi]))
                     acc[name]["true_u8"][hi].append(to_uint8(truth[:n, hi]))
             for j in range(n):
                 if len(acc[name]["strips"]) < cfg.strips:
                     acc[name]["strips"].append((to_uint8(batch["obs"][j, -1]), to_uint8(truth[j]), to_uint8(pred[j])))
+        for bname, bacc in base_acc.items():
+            const = batch["obs"][:, -1] if bname == "copy last frame" else np.broadcast_to(mean_img, batch["obs"][:, -1].shape)
+            for hi, (_, f) in enumerate(base_h):
+                _score(bacc, hi, const, future[:, f - 1], n, lp)
         log(f"rollout eval: batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
 
     results: dict = {"protocol": "rollout", "dataset": spec.name, "num_samples": int(len(rows)), "skipped": skipped,
@@ -149,8 +191,7 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
         a = acc[run["name"]]
         per_h = {}
         for hi, (h, f) in enumerate(zip(run["horizons"], run["frames"])):
-            entry = {"frames": f, "psnr": summary(a["psnr"][hi]), "ssim": summary(a["ssim"][hi]),
-                     "lpips": summary(a["lpips"][hi]) if lp is not None else {"mean": None, "reason": "no LPIPS weights"}}
+            entry = _entry(f, a, hi, lp is not None)
             if inception is not None:
                 entry["fid"] = M.fid_from_images(np.concatenate(a["pred_u8"][hi]).astype(np.float32) / 127.5 - 1,
                                                  np.concatenate(a["true_u8"][hi]).astype(np.float32) / 127.5 - 1,
@@ -163,6 +204,10 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
         results["runs"][run["name"]] = {"sampler": run["sampler"].name, "mode": run["mode"], "fps": run["fps"],
                                         "stride": run["stride"], "horizons": per_h,
                                         "ms_per_rollout": float(np.mean(steady)), "compile_s": a["compile_s"]}
+    for bname, bacc in base_acc.items():
+        per_h = {f"{h:g}s": _entry(f, bacc, hi, lp is not None) for hi, (h, f) in enumerate(base_h)}
+        results["runs"][bname] = {"sampler": None, "mode": "baseline", "fps": None, "stride": None, "horizons": per_h,
+                                  "ms_per_rollout": None, "compile_s": None}
     if out_dir is not None:
         out = Path(out_dir)
         for run in runs:
@@ -174,6 +219,14 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
         write_json(out / "rollout.json", results)
         write_text(out / "rollout.md", rollout_markdown(results))
     return results
+
+
+def _entry(frames: int, acc: dict, hi: int, has_lpips: bool) -> dict:
+    """One horizon's summaries, each with its per-sample values (for paired comparisons)."""
+    def s(metric):
+        return {**summary(acc[metric][hi]), "values": [float(v) for v in acc[metric][hi]]}
+    return {"frames": frames, "psnr": s("psnr"), "ssim": s("ssim"),
+            "lpips": s("lpips") if has_lpips else {"mean": None, "reason": "no LPIPS weights"}}
 
 
 def rollout_markdown(results: dict) -> str:
@@ -189,6 +242,24 @@ def rollout_markdown(results: dict) -> str:
                 vals.append(e.get("fid") if metric == "fid" else e.get("mean"))
             rows.append([name] + vals)
         out.append(f"\n## {metric.upper()} per horizon\n\n" + markdown_table(["run"] + hs, rows))
+    base = "copy last frame"
+    if base in runs and runs[base]["horizons"]:
+        rows = []
+        for name, r in runs.items():
+            if r["mode"] == "baseline":
+                continue
+            for metric in ("lpips", "psnr"):
+                cells = []
+                for h in hs:
+                    if (h not in r["horizons"] or h not in runs[base]["horizons"]
+                            or len(r["horizons"][h][metric].get("values") or ()) < 2):
+                        cells.append(None)
+                        continue
+                    d = paired(results, name, base, metric, h)
+                    cells.append(f"{d['diff']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]")
+                rows.append([name, metric.upper()] + cells)
+        out.append(f"\n## Paired difference to \"{base}\" (run − baseline, mean and 95 % t-interval; "
+                   "LPIPS: lower is better, PSNR: higher is better)\n\n" + markdown_table(["run", "metric"] + hs, rows))
     out.append("\n## Time\n\n" + markdown_table(["run", "ms / rollout", "compile s"],
                                                   [[n, r["ms_per_rollout"], r["compile_s"]] for n, r in runs.items()]))
     out.append(f"\nDreamSim: unavailable — {results['dreamsim']['reason']}.\n")

@@ -1,16 +1,20 @@
 """Stage II: ACC post-training with ICSD (docs/design.md §4), one jitted step.
 
 Per training sample: ground-truth context latents, N future targets with their actions and
-relative times. One truncation index k is drawn per step from the training step subset (the
-inference schedule, DDIM 5 by default). For each future frame, in a `lax.scan` carrying the
-rolling context:
-  1. DDIM (η = 0) from Gaussian noise down to t_k under stop-gradient;
+relative times. One truncation index k is drawn per step, uniformly over the training subset:
+`subset="reference"` is MWM's code, timesteps {100, 200, …, 900}; `"inference"` the sampler's
+own DDIM-`train_steps` timesteps ({0, 250, 500, 749, 999} for 5). For each future frame, in a
+`lax.scan` carrying the rolling context:
+  1. DDIM (η = 0) on the subset from Gaussian noise at its top step down to t_k, under
+     stop-gradient, with the model in training mode (a fresh LoRA dropout mask per call, as torch
+     draws one per forward);
   2. x̂0 at t_k *with gradient* (only the LoRA parameters are differentiated);
-  3. ICSD: the deterministic DDIM chain continued from t_k to the end (stop-gradient) gives the
-     state that few-step inference would produce; it is pushed into the context
+  3. ICSD: the state pushed into the context is what inference produces — DDIM-`train_steps`
+     from the frame's start noise with the current adapters, no dropout, stop-gradient
      (`context_state="x0"` pushes x̂0 itself, as MWM's code does — kept for the ablation).
-Loss = mean over frames of LPIPS(decode(x̂0), target) with images in [−1, 1] (L1/L2 variants).
-k is traced: one compilation serves every k.
+Loss = mean over frames of LPIPS(decode(x̂0), target) with images in [−1, 1] (L1/L2 variants on
+latents); with a VAE tokenizer the decoded frame is clipped to [−1, 1] first, as the reference
+does (`lpips_clip`). k is traced: one compilation serves every k.
 
 Batch: ctx_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H, W, 3) images
 or target_latents (B, N, h, w, c) (decoded through the tokenizer, as the reference does);
@@ -36,6 +40,9 @@ from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 
 CONTEXT_STATES = ("ic", "x0")
 LOSSES = ("lpips", "l1", "l2")
+SUBSETS = ("reference", "inference")
+LPIPS_CLIPS = ("vae", "always", "never")
+REFERENCE_TIMESTEPS = tuple(range(100, 1000, 100))  # MWM's train_sf.py truncation subset
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,10 +55,12 @@ class ACCConfig:
     lr: float = 2e-4
     weight_decay: float = 0.0
     clip_norm: float | None = 10.0
-    train_steps: int = 5  # the training step subset: NWM's respacing str(train_steps) (DDIM 5 inference)
+    train_steps: int = 5  # the inference sampler trained for: DDIM with this many steps (ICSD's state)
+    subset: str = "reference"  # truncation subset: "reference" {100, …, 900} (MWM) | "inference" (DDIM-train_steps)
     context_state: str = "ic"  # "ic": ICSD's inference-consistent state; "x0": x̂0 (MWM's code)
     loss: str = "lpips"  # "lpips" on decoded frames; "l1" / "l2" on latents
     lpips_scale: str = "[-1,1]"  # "[0,255]" reproduces the MWM reference's decode scale (parity only)
+    lpips_clip: str = "vae"  # clip the decoded frame before LPIPS: with a VAE tokenizer (the reference) | always | never
     lora: lora.LoRAConfig = lora.LoRAConfig()
     devices: int = 1  # data-parallel devices (0: all)
 
@@ -62,12 +71,23 @@ class ACCConfig:
             raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
         if self.lpips_scale not in ("[-1,1]", "[0,255]"):
             raise ValueError(f"lpips_scale must be '[-1,1]' or '[0,255]', got {self.lpips_scale!r}")
+        if self.subset not in SUBSETS:
+            raise ValueError(f"subset must be one of {SUBSETS}, got {self.subset!r}")
+        if self.lpips_clip not in LPIPS_CLIPS:
+            raise ValueError(f"lpips_clip must be one of {LPIPS_CLIPS}, got {self.lpips_clip!r}")
 
     @property
     def adamw(self) -> optim.AdamWConfig:
         return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
 
     def schedule(self) -> D.Schedule:
+        """The truncation subset's schedule (k indexes it)."""
+        if self.subset == "reference":
+            return D.schedule_from_steps(list(REFERENCE_TIMESTEPS))
+        return self.inference_schedule()
+
+    def inference_schedule(self) -> D.Schedule:
+        """The sampler post-training targets (DDIM-train_steps): ICSD's state comes from it."""
         return D.make_schedule(str(self.train_steps))
 
 
@@ -106,7 +126,8 @@ class RolloutBatch:
     rel_t: jax.Array
 
 
-def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_params, lpips_cfg: LPIPSConfig):
+def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_params, lpips_cfg: LPIPSConfig,
+               clip: bool = False):
     """Per-sample loss and latent mse of one frame -> ((B,), (B,)).
 
     x0, target_latent: (B, h, w, c); pred_img, target_img: (B, H, W, 3) in [−1, 1]. "lpips" compares
@@ -122,8 +143,10 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
         # The reference clips the decode and feeds LPIPS 0..255 pixels although LPIPS expects [−1, 1].
         pred_img = (jnp.clip(pred_img, -1, 1) + 1) * 127.5
         target_img = (jnp.clip(target_img, -1, 1) + 1) * 127.5
-    # Production: [−1, 1] and no clip — a clip zeroes the gradient of exactly the out-of-range
-    # pixels that post-training must pull back (with a pixel tokenizer, latents are pixels).
+    elif clip:
+        # The reference clips the VAE decode. With a pixel tokenizer (latents are pixels) a clip
+        # would zero the gradient of exactly the out-of-range pixels post-training must pull back.
+        pred_img = jnp.clip(pred_img, -1, 1)
     return lpips(lpips_params, lpips_cfg, pred_img, target_img), mse
 
 
@@ -137,28 +160,33 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
     """
     cfg, model_cfg = setup.acc, setup.model
     s = cfg.schedule() if schedule is None else schedule
+    s_inf = cfg.inference_schedule()
     top = s.num_steps - 1
     fixed_lora = jax.tree_util.tree_map(jax.lax.stop_gradient, lora_params)
+    clip = cfg.lpips_clip == "always" or (cfg.lpips_clip == "vae" and setup.tokenizer.kind == "vae")
 
     def step(context, inp):
         tau, noise, y, r, target, target_latent = inp
+
+        def denoiser(adapters, key):
+            """fn(x, t); with a key, a fresh dropout mask per call (folded with the timestep)."""
+            def fn(x, t):
+                kt = None if key is None else jax.random.fold_in(key, t[0])
+                return cdit.apply(lora.inject(frozen.params, adapters, cfg.lora, kt), model_cfg, x, t, y, context, r)
+            return fn
+
         dk = None if dropout_key is None else jax.random.fold_in(dropout_key, tau)
-        live = lora.inject(frozen.params, lora_params, cfg.lora, dk)
-        fixed = lora.inject(frozen.params, fixed_lora, cfg.lora, dk)
-        fn_live = lambda x, t: cdit.apply(live, model_cfg, x, t, y, context, r)  # noqa: E731
-        fn_fixed = lambda x, t: cdit.apply(fixed, model_cfg, x, t, y, context, r)  # noqa: E731
-        x_k = jax.lax.stop_gradient(D.sample(fn_fixed, s, noise, start=top, stop=k + 1))
+        chain_key, live_key = (None, None) if dk is None else jax.random.split(dk)
+        x_k = jax.lax.stop_gradient(D.sample(denoiser(fixed_lora, chain_key), s, noise, start=top, stop=k + 1))
         t_k = jnp.full((x_k.shape[0],), s.timestep_map[k])
-        eps, _ = D.split_output(fn_live(x_k, t_k), x_k.shape[-1])
+        eps, _ = D.split_output(denoiser(lora_params, live_key)(x_k, t_k), x_k.shape[-1])
         x0 = D.predict_xstart(s, x_k, k, eps)
         if cfg.context_state == "ic":
-            x0_sg = jax.lax.stop_gradient(x0)
-            x_prev = D.ddim_step_from_x0(s, x0_sg, x_k, k)
-            state = jax.lax.stop_gradient(D.sample(fn_fixed, s, x_prev, start=k - 1, stop=0))
+            state = jax.lax.stop_gradient(D.sample(denoiser(fixed_lora, None), s_inf, noise))
         else:
             state = jax.lax.stop_gradient(x0)
         pred_img = tokenizer_decode(frozen.tok_params, setup.tokenizer, x0)
-        loss, mse = frame_loss(x0, target_latent, pred_img, target, cfg, frozen.lpips, setup.lpips)
+        loss, mse = frame_loss(x0, target_latent, pred_img, target, cfg, frozen.lpips, setup.lpips, clip)
         context = jnp.concatenate([context[:, 1:], state[:, None]], axis=1)
         return context, (loss, mse, state)
 

@@ -48,7 +48,7 @@ def save(run_dir, *, stage: str, step: int, state, key, iterator_state: dict, co
     return path
 
 
-def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "data")):
+def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "vae", "data")):
     """-> (state, key, step, iterator_state). Refuses a checkpoint of another stage or whose config
     (`mwmjax.config.to_dict` of the run's RunConfig) differs in the sections that define the
     computation (`check_keys`)."""

@@ -1,7 +1,7 @@
 """The run config: one typed value for a training run, read from YAML, saved in its checkpoints.
 
 Sections (YAML key: dataclass):
-    stage      "stage1" | "acc": which `mwm train` command the file is for (optional)
+    stage      "stage1" | "acc" | "vae": which `mwm train` command the file is for (optional)
     seed       the run's seed: initialisation, data order and every per-step key
     model      cdit.CDiTConfig (`preset: CDiT-XL/2` may stand for its size fields)
     init       InitConfig: from scratch, NWM's checkpoint or a world model of an earlier run
@@ -9,7 +9,8 @@ Sections (YAML key: dataclass):
     data       DataConfig, with the built-in world's recordings in `data.sim` (SimDataConfig)
     train      stage1.Stage1Config (Stage I)
     acc        acc.ACCConfig (Stage II; its LoRA adapters in `acc.lora`)
-    lpips      lpips.LPIPSWeights (the ACC loss, and the planner's scorer in `mwm demo`)
+    vae        train.vae.VAETrainConfig (`mwm train vae`: the tokenizer, its architecture in `vae.arch`)
+    lpips      lpips.LPIPSWeights (the ACC and VAE losses, and the planner's scorer in `mwm demo`)
     log        LogConfig
     cem        plan.CEMConfig (planning when the run is evaluated, e.g. by `mwm demo`)
 
@@ -36,8 +37,9 @@ from mwmjax.plan import CEMConfig
 from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer
 from mwmjax.train.acc import ACCConfig
 from mwmjax.train.stage1 import Stage1Config
+from mwmjax.train.vae import VAETrainConfig
 
-STAGES = ("stage1", "acc")
+STAGES = ("stage1", "acc", "vae")
 SOURCES = ("nwm", "sim")
 
 
@@ -116,6 +118,7 @@ class RunConfig:
     data: DataConfig = DataConfig()
     train: Stage1Config = Stage1Config()
     acc: ACCConfig = ACCConfig()
+    vae: VAETrainConfig = VAETrainConfig()
     lpips: LPIPSWeights = LPIPSWeights()
     log: LogConfig = LogConfig()
     cem: CEMConfig = CEMConfig()

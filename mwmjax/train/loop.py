@@ -24,10 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import cdit, config, lora
-from mwmjax.data import AccSamples, BatchIterator, Stage1Samples
+from mwmjax.data import AccSamples, BatchIterator, FrameSamples, Stage1Samples
 from mwmjax.data.transforms import encode_image, to_uint8
 from mwmjax.errors import MWMError
-from mwmjax.files import write_bytes
+from mwmjax.files import write_bytes, write_json
 from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
 from mwmjax.train import acc, checkpoint, parallel, stage1
 from mwmjax.train.config import RunConfig, dataset, load_config, tokenizer
@@ -95,18 +95,25 @@ def _identity(batch: dict) -> dict:
 
 @dataclasses.dataclass(frozen=True)
 class StageRun:
-    """What the loop needs from a stage: its data, its compiled step and its world model."""
+    """What the loop needs from a stage: its data, its compiled step and its sample grids."""
 
-    stage: str  # "stage1" | "acc": the checkpoint's tag and the progress bar's label
+    stage: str  # "stage1" | "acc" | "vae": the checkpoint's tag and the progress bar's label
     dataset: Any
     builder: Any  # a sample builder (mwmjax.data.samples)
     batch_size: int
     total: int  # run until this many steps in all
     step: Callable  # (state, device batch, key) -> (state, metrics)
-    world_model: Callable  # state -> WorldModel, for sample grids and evaluation
-    truth_key: str  # the batch field sample grids show as the truth
-    sample_steps: int  # DDIM steps of the sample grids
+    grid: Callable  # (state, host batch, step) -> image rows for samples/step_XXXXXX.png
+    world_model: Callable | None = None  # state -> WorldModel, for the evaluation hook
     prepare: Callable = _identity  # host batch -> the batch `step` takes
+
+
+def _model_grid(world_model: Callable, truth_key: str, steps: int) -> Callable:
+    """Sample grids of a world model: context | DDIM-`steps` prediction | truth."""
+    def grid(state, hb, step):
+        return grid_rows(world_model(state), np.asarray(hb["obs"]), np.asarray(hb["actions"][:, 0]),
+                         np.asarray(hb["rel_t"][:, 0]), np.asarray(hb[truth_key][:, 0]), jax.random.PRNGKey(step), steps)
+    return grid
 
 
 @dataclasses.dataclass(frozen=True)
@@ -147,14 +154,10 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
                 _append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
                 bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
             bar.update(1)
-            wm = None
             if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
-                wm = run.world_model(state)
-                rows = grid_rows(wm, np.asarray(hb["obs"]), np.asarray(hb["actions"][:, 0]), np.asarray(hb["rel_t"][:, 0]),
-                                 np.asarray(hb[run.truth_key][:, 0]), jax.random.PRNGKey(step), run.sample_steps)
-                write_grid(run_dir / "samples" / f"step_{step:06d}.png", rows)
+                write_grid(run_dir / "samples" / f"step_{step:06d}.png", run.grid(state, hb, step))
             if eval_fn is not None and lg.eval_every and step % lg.eval_every == 0:
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(wm or run.world_model(state), step)})
+                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(run.world_model(state), step)})
             if step % lg.ckpt_every == 0 or step == run.total:
                 checkpoint.save(run_dir, stage=run.stage, step=step, state=state, key=start.key,
                                 iterator_state=it.state_dict(), config=saved)
@@ -186,10 +189,13 @@ def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = No
         start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(
             start.state, mesh, fsdp=t.fsdp)))
     step_fn = stage1.make_train_step(stage1.Stage1Setup(model_cfg, tok_cfg, t))
+
+    def wm_of(st):
+        return WorldModel(st["ema"], model_cfg, tok_params, tok_cfg, spec)
+
     run = StageRun("stage1", ds, builder, t.batch_size, t.steps if max_steps is None else min(t.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch, key, tok_params),
-                   world_model=lambda st: WorldModel(st["ema"], model_cfg, tok_params, tok_cfg, spec),
-                   truth_key="goals", sample_steps=cfg.log.sample_steps)
+                   grid=_model_grid(wm_of, "goals", cfg.log.sample_steps), world_model=wm_of)
     state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec)
     save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": config.to_dict(cfg)})
@@ -238,13 +244,69 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
         start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(start.state, mesh)))
         frozen = parallel.put_tree(frozen, parallel.param_shardings(frozen, mesh))
     step_fn = acc.make_acc_step(acc.ACCSetup(base.cfg, base.tok_cfg, a, lpips_cfg))
+
+    def wm_of(st):
+        return base.replace(params=acc.merged_params(base.params, st["lora"], a))
+
     run = StageRun("acc", ds, builder, a.batch_size, a.steps if max_steps is None else min(a.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch, key, frozen),
-                   world_model=lambda st: base.replace(params=acc.merged_params(base.params, st["lora"], a)),
-                   truth_key="targets", sample_steps=a.train_steps, prepare=_rename_deltas)
+                   grid=_model_grid(wm_of, "targets", a.train_steps), world_model=wm_of, prepare=_rename_deltas)
     state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     adapters = jax.device_get(state["lora"])
     lora.save_peft(run_dir / "adapter", adapters, a.lora, base.params)
     merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, a)))
     save_model(run_dir / "model.safetensors", merged, extra={"stage": "acc", "step": step, "config": config.to_dict(cfg)})
     return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
+
+
+def _frames(ds, n: int, seed: int) -> np.ndarray:
+    """n frames (n, H, W, 3) drawn without replacement (all if fewer) from every trajectory of ds."""
+    rows = FrameSamples().index(ds)
+    pick = np.random.default_rng(seed).permutation(len(rows))[:n]
+    return np.stack([ds.frames(int(i), np.array([int(t)]))[0] for i, t in rows[np.sort(pick), :2]]).astype(np.float32)
+
+
+def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
+            eval_fn: Callable | None = None) -> dict:
+    """Train the SD-VAE-architecture tokenizer (the run config's `vae` section) on the data's
+    frames, fit its latent shift and scale, and write it as a diffusers folder `run_dir/vae`
+    (load it with `tokenizer: {kind: vae, vae_path: run_dir/vae}`). Held-out reconstruction
+    PSNR and LPIPS go to `run_dir/vae_eval.json`."""
+    from mwmjax import vae as V
+    from mwmjax.train import vae as TV
+
+    if eval_fn is not None:
+        raise MWMError("run_vae has no evaluation hook; its held-out reconstruction is measured at the end")
+    cfg = load_config(cfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    v = cfg.vae
+    arch = v.arch
+    if v.init:
+        init_params, arch = V.load_vae(v.init)
+    ds, _ = dataset(cfg, "train")
+    size = ds.frames(0, np.array([0])).shape[1]
+    if size % arch.downsample_factor or (v.crop or size) % arch.downsample_factor:
+        raise MWMError(f"frames ({size}) and vae.crop ({v.crop}) must be multiples of the VAE's downsampling "
+                       f"factor {arch.downsample_factor}")
+    lpips_params, lpips_cfg = cfg.lpips.load()
+    start = _start(cfg, run_dir, "vae", resume,
+                   lambda key: TV.init_state(init_params if v.init else V.init_vae(jax.random.fold_in(key, 11), arch)))
+    step_fn = TV.make_train_step(arch, v, lpips_cfg)
+    recon = jax.jit(lambda p, x: jnp.clip(V.decode(p, arch, V.encode(p, arch, x)[0]), -1, 1))
+
+    def grid(state, hb, step):
+        x = np.asarray(hb["images"][:4])
+        return [list(x), list(np.asarray(recon(state["params"], jnp.asarray(x))))]
+
+    run = StageRun("vae", ds, FrameSamples(v.crop), v.batch_size, v.steps if max_steps is None else min(v.steps, max_steps),
+                   step=lambda st, batch, key: step_fn(st, batch["images"], key, lpips_params), grid=grid)
+    state, step, last = _drive(run, start, cfg, run_dir, None, progress=progress, eval_fn=None)
+    params = jax.device_get(state["params"])
+    shift, scale = TV.fit_latent_stats(params, arch, _frames(ds, v.fit_frames, cfg.seed))
+    arch = dataclasses.replace(arch, shift_factor=shift, scaling_factor=scale)
+    folder = V.save_vae(run_dir / "vae", params, arch, sample_size=size)
+    test, _ = dataset(cfg, "test")
+    ev = TV.reconstruction_metrics(params, arch, _frames(test, v.eval_frames, cfg.seed + 1), lpips_params, lpips_cfg)
+    write_json(run_dir / "vae_eval.json", {"step": step, "split": "test", **ev})
+    return {"step": step, "last": last, "model": str(folder), "state": state, "eval": ev}

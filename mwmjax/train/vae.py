@@ -25,21 +25,33 @@ import numpy as np
 from mwmjax import optim, vae
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, lpips
+from mwmjax.metrics import PSNR_CAP_DB
 
 
 @dataclasses.dataclass(frozen=True)
 class VAETrainConfig:
+    """A VAE training run (`mwm train vae`, the run config's `vae` section): the architecture,
+    where it starts, the batches and the objective's weights."""
+
+    arch: vae.VAEConfig = vae.VAEConfig()  # SD 1.x's by default; CPU runs set smaller block_out_channels
+    init: str | None = None  # a diffusers AutoencoderKL folder to continue from (e.g. an earlier phase)
+    batch_size: int = 8
+    crop: int | None = None  # train on random crop×crop squares (a cheap early phase); None: whole frames
+    fit_frames: int = 2048  # training frames the latent shift and scale are fitted on
+    eval_frames: int = 256  # held-out frames the reconstruction PSNR / LPIPS are reported on
     lr: float = 5e-4
     weight_decay: float = 0.0
     clip_norm: float | None = 1.0
     warmup: int = 100
-    total_steps: int = 4000
+    steps: int = 4000
     lr_schedule: str = "warmup_cosine"  # as Stage1Config: "constant" | "warmup_constant" | "warmup_cosine"
     l1_weight: float = 1.0
     lpips_weight: float = 1.0
     kl_weight: float = 1e-6
 
     def __post_init__(self):
+        if self.batch_size < 1 or self.steps < 1:
+            raise MWMError(f"vae.batch_size and vae.steps must be >= 1, got {self.batch_size} and {self.steps}")
         if min(self.l1_weight, self.lpips_weight, self.kl_weight) < 0:
             raise MWMError("VAE loss weights must be >= 0")
         if self.l1_weight == 0 and self.lpips_weight == 0:
@@ -106,3 +118,25 @@ def fit_latent_stats(params: dict, cfg: vae.VAEConfig, images: Any, batch_size: 
     if not std > 0:
         raise MWMError("cannot fit the VAE latent scale: the posterior means have zero variance")
     return float(mean), 1.0 / std
+
+
+def reconstruction_metrics(params: dict, cfg: vae.VAEConfig, images: Any, lpips_params, lpips_cfg: LPIPSConfig,
+                           batch_size: int = 64) -> dict:
+    """Mean PSNR (dB, capped at the 8-bit floor) and LPIPS of the posterior-mean reconstructions
+    of `images` (N, H, W, 3) in [−1, 1], with their per-image standard errors."""
+    from mwmjax.metrics import psnr
+
+    @jax.jit
+    def one(p, x):
+        rec = jnp.clip(vae.decode(p, cfg, vae.encode(p, cfg, x)[0]), -1, 1)
+        return psnr(rec, x, max_db=PSNR_CAP_DB), lpips(lpips_params, lpips_cfg, rec, x)
+
+    images = np.asarray(images, np.float32)
+    ps, ls = [], []
+    for i in range(0, len(images), batch_size):
+        p_, l_ = one(params, jnp.asarray(images[i:i + batch_size]))
+        ps.append(np.asarray(p_))
+        ls.append(np.asarray(l_))
+    ps, ls = np.concatenate(ps), np.concatenate(ls)
+    se = lambda a: float(a.std(ddof=1) / np.sqrt(len(a))) if len(a) > 1 else float("nan")  # noqa: E731
+    return {"psnr": float(ps.mean()), "psnr_se": se(ps), "lpips": float(ls.mean()), "lpips_se": se(ls), "n": len(ps)}
