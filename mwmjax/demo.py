@@ -54,6 +54,8 @@ class DemoSettings:
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
+    rollout_context: str = "pixel"  # NWM's rollout: each prediction decoded, clipped and re-encoded
+    rollout_actions: str = "relative"  # Stage I's action meaning at every rollout step (as ACC trains)
     seed: int = 0
     overrides: tuple[str, ...] = ()
 
@@ -120,7 +122,7 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     """Rollout LPIPS per horizon, planning ATE/RPE, navigation SR/NE/collisions/ms for one model and sampler."""
     rcfg = E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
                                num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
-                               seed=st.seed, strips=2)
+                               seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
     ro = E.eval_rollout(wm, test_ds, rcfg, lpips=lp, out_dir=out, log=log)
     run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
     row = _rollout_row(run)

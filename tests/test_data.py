@@ -415,7 +415,7 @@ def test_planning_samples(arrays):
 
 def test_acc_samples(arrays):
     ds, poses = arrays
-    b = AccSamples(SIM)  # N = 8 in a 16-frame window
+    b = AccSamples(SIM, actions="nwm")  # N = 8 in a 16-frame window, NWM's rollout deltas
     idx = b.index(ds)
     rng = np.random.default_rng(1)
     firsts = set()
@@ -431,6 +431,36 @@ def test_acc_samples(arrays):
         np.testing.assert_allclose(s["deltas"][0], cum[0], atol=1e-6)  # the first delta is from the current pose
         firsts.add(int(offsets[0]))
     assert len(firsts) > 2
+
+
+def test_acc_samples_fixed_gap_and_relative_actions(arrays):
+    """gap=4: the targets are the frames 4, 8, …, 32 ahead (the 1-fps rollout stride at 4 Hz) with
+    rel_t 4/128 each; "relative" actions: each target's pose in the previous target's frame
+    (the first in the current frame), normalised — Stage I's meaning, as MWM's code feeds it."""
+    ds, poses = arrays
+    b = AccSamples(SIM, num_future=8, window=32, gap=4)
+    assert b.actions == "relative"
+    rng = np.random.default_rng(2)
+    idx = b.index(ds)
+    for row in idx[rng.choice(len(idx), 10)]:
+        i, t = row[:2]
+        s = b.sample(ds, row, rng)
+        offsets = decode_t(s["targets"], i) - t
+        np.testing.assert_array_equal(offsets, 4 * np.arange(1, 9))
+        np.testing.assert_allclose(s["rel_t"], 4 / 128)
+        frames = np.concatenate([[t], t + offsets])
+        for j in range(8):
+            want = A.normalize_actions(A.relative_poses(poses[i][frames[j + 1]][None], poses[i][frames[j]], 0.25))[0]
+            np.testing.assert_allclose(s["deltas"][j], want, atol=1e-5)
+    # "relative" and "nwm" agree on the first step only
+    nwm = AccSamples(SIM, num_future=8, window=32, gap=4, actions="nwm").sample(ds, idx[5], rng)
+    rel = b.sample(ds, idx[5], rng)
+    np.testing.assert_allclose(nwm["deltas"][0], rel["deltas"][0], atol=1e-6)
+    assert not np.allclose(nwm["deltas"][1:], rel["deltas"][1:], atol=1e-3)
+    with pytest.raises(MWMError, match="window"):
+        AccSamples(SIM, num_future=8, window=16, gap=4)
+    with pytest.raises(MWMError, match="actions"):
+        AccSamples(SIM, actions="absolute")
 
 
 def test_builders_are_pure(arrays):

@@ -147,6 +147,20 @@ def test_eval_rollout_baselines_on_the_same_samples(wm, ds, tmp_path):
     assert "| copy last frame |" in md and "| mean frame |" in md and 'Paired difference to "copy last frame"' in md
 
 
+def test_eval_rollout_relative_actions(wm, ds):
+    """"relative" feeds each stride's pose in the previous stride's frame (Stage I's meaning):
+    the first step's action is NWM's summed delta, so the 1 s predictions agree and the 2 s ones
+    do not."""
+    kw = dict(samplers=("ddim2",), modes=("rollout",), horizons_s=(1, 2), num_future=8, batch_size=2, max_samples=2,
+              strips=0, baselines=False)
+    nwm = E.eval_rollout(wm, ds, E.RolloutEvalConfig(**kw), spec=SIM)["runs"]["DDIM 2 rollout 1fps"]["horizons"]
+    rel = E.eval_rollout(wm, ds, E.RolloutEvalConfig(actions="relative", **kw), spec=SIM)["runs"]["DDIM 2 rollout 1fps"]
+    np.testing.assert_allclose(rel["horizons"]["1s"]["psnr"]["values"], nwm["1s"]["psnr"]["values"], rtol=1e-5)
+    assert not np.allclose(rel["horizons"]["2s"]["psnr"]["values"], nwm["2s"]["psnr"]["values"], rtol=1e-4)
+    with pytest.raises(MWMError, match="actions"):
+        E.RolloutEvalConfig(actions="absolute")
+
+
 def test_psnr_cap():
     x = jnp.zeros((2, 4, 4, 3))
     assert np.isinf(np.asarray(M.psnr(x, x))).all()

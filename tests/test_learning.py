@@ -99,11 +99,11 @@ def demo_acc():
     return step, state, batch, frozen, c
 
 
-@pytest.mark.parametrize("seed", [1000, 1001])  # k = 1 and k = 4 (the top step, where x̂0 amplifies ε ×157)
+@pytest.mark.parametrize("seed", [1000, 1001])  # k = 2 (t = 300) and k = 8 (t = 900, the subset's top)
 def test_acc_steps_lower_the_acc_loss(demo_acc, seed):
     """Four ACC updates on one batch with one key (so one truncation index and one set of start
-    noises: a deterministic objective) lower that loss by at least 10 %. Measured 0.074 -> 0.058
-    (k = 1) and 0.161 -> 0.129 (k = 4); with the update's sign flipped the loss rises instead."""
+    noises: a deterministic objective) lower that loss by at least 10 %. Measured 0.050 -> 0.040
+    (k = 2) and 0.124 -> 0.096 (k = 8); with the update's sign flipped the loss rises instead."""
     step, state, batch, frozen, c = demo_acc
     key = jax.random.PRNGKey(seed)
     losses = []

@@ -90,6 +90,16 @@ def normalize_actions(actions, action_min=ACTION_MIN, action_max=ACTION_MAX):
     return xp.concatenate([normalize_data(actions[..., :2], action_min, action_max), actions[..., 2:]], axis=-1)
 
 
+def step_actions(poses, metric_waypoint_spacing: float, action_min=ACTION_MIN, action_max=ACTION_MAX):
+    """poses: (..., K+1, 3) world poses of a chain of frames → (..., K, 3): the normalised pose of
+    each frame in the previous one's frame — Stage I's action meaning applied step by step (what
+    MWM's post-training feeds, and the "relative" rollout convention)."""
+    xp = _xp(poses)
+    poses = xp.asarray(poses)
+    act = relative_poses(poses[..., 1:, None, :], poses[..., :-1, :], metric_waypoint_spacing)[..., 0, :]
+    return normalize_actions(act, action_min, action_max)
+
+
 def get_delta(actions):
     """actions: (..., L, D) → (..., L, D): row 0 kept, row i = actions[i] − actions[i−1]
     (NWM get_delta_np, batched)."""

@@ -19,9 +19,12 @@ t − s·(ctx−1), ..., t − s, t with s the dataset's context_spacing (NWM: s
   the normalised future poses (their cumulative sum is the normalised pose of each future frame).
 - PlanningSamples (NWM TrajectoryEvalDataset): ctx frames, the goal frame `goal_offset` (8)
   ahead, ground-truth actions (8, 3) and goal pose (3,), unnormalised (spacing units).
-- AccSamples (MWM Stage II): ctx frames + N (8) sorted distinct future offsets in [1, window]
-  (window 16), per-step deltas between consecutive chosen frames (the first from the current
-  pose; their cumulative sum is each target's normalised pose), rel_t = offset gap / 128.
+- AccSamples (MWM Stage II): ctx frames + N (8) future targets — sorted distinct offsets drawn in
+  [1, window] (window 16, MWM's code), or every `gap` frames (gap, 2·gap, …: the evaluation's
+  rollout stride) — and one action per target: "relative" (MWM's code, Stage I's meaning: the
+  target's normalised pose in the previous chosen frame, the first in the current frame) or
+  "nwm" (NWM's rollout deltas: differences of the start-frame normalised poses); rel_t = offset
+  gap / 128.
 - FrameSamples (tokenizer training): one frame, optionally a random square crop of it.
 """
 
@@ -31,11 +34,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mwmjax.data.actions import get_delta, normalize_actions, relative_poses
+from mwmjax.data.actions import get_delta, normalize_actions, relative_poses, step_actions
 from mwmjax.data.nwm_format import DatasetSpec, check_on_bad, report_bad, traj_name
 from mwmjax.errors import MWMError
 
 REL_T_SCALE = 128.0  # NWM's fixed relative-time divisor
+ACC_ACTIONS = ("relative", "nwm")
 
 
 def context_times(t: int, context_size: int, spacing: int) -> np.ndarray:
@@ -139,7 +143,8 @@ class RolloutSamples:
         return build_index(ds, begin, self.num_future, self.traj_stride, on_bad, "rollout", skipped)
 
     def sample(self, ds, row, rng: np.random.Generator | None = None) -> dict:
-        """→ obs (ctx, H, W, 3), future (L, H, W, 3), deltas (L, 3), traj (), t ()."""
+        """→ obs (ctx, H, W, 3), future (L, H, W, 3), deltas (L, 3), poses (1 + L, 3) world poses of
+        the current and future frames, traj (), t ()."""
         i, t = int(row[0]), int(row[1])
         fut_t = t + 1 + np.arange(self.num_future, dtype=np.int64)
         ctx_t = context_times(t, self.context_size, self.spec.context_spacing)
@@ -151,6 +156,7 @@ class RolloutSamples:
             "obs": imgs[: self.context_size],
             "future": imgs[self.context_size :],
             "deltas": _f32(get_delta(act)),
+            "poses": np.asarray(poses[np.concatenate([[t], fut_t])], np.float64),
             "traj": np.int32(i),
             "t": np.int32(t),
         }
@@ -199,16 +205,23 @@ class PlanningSamples:
 
 @dataclass(frozen=True)
 class AccSamples:
-    """Stage II (ACC post-training) samples: N sorted distinct future frames in a window."""
+    """Stage II (ACC post-training) samples: N future frames in a window, with per-step actions."""
 
     spec: DatasetSpec
     context_size: int = 4
     num_future: int = 8
     window: int = 16
+    gap: int | None = None  # None: random sorted offsets in [1, window]; g: offsets g, 2g, …, N·g
+    actions: str = "relative"  # "relative" (Stage I's meaning, MWM's code) | "nwm" (NWM's rollout deltas)
     traj_stride: int = 1
 
     def __post_init__(self):
         _check_common(self.context_size, self.traj_stride)
+        if self.actions not in ACC_ACTIONS:
+            raise MWMError(f"ACC actions must be one of {ACC_ACTIONS}, got {self.actions!r}")
+        if self.gap is not None and (self.gap < 1 or self.gap * self.num_future > self.window):
+            raise MWMError(f"gap {self.gap} × num_future {self.num_future} must be within window {self.window} "
+                           "(raise data.window or lower data.gap)")
         if not 1 <= self.num_future <= self.window:
             raise MWMError(f"num_future ({self.num_future}) must be in [1, window={self.window}]")
 
@@ -216,21 +229,30 @@ class AccSamples:
         begin = (self.context_size - 1) * self.spec.context_spacing
         return build_index(ds, begin, self.window, self.traj_stride, on_bad, "ACC", skipped)
 
+    def offsets(self, rng: np.random.Generator) -> np.ndarray:
+        """(N,) sorted future offsets of one sample."""
+        if self.gap is not None:
+            return self.gap * np.arange(1, self.num_future + 1)
+        return np.sort(rng.choice(self.window, size=self.num_future, replace=False)) + 1
+
     def sample(self, ds, row, rng: np.random.Generator) -> dict:
         """→ obs (ctx, H, W, 3), targets (N, H, W, 3), deltas (N, 3), rel_t (N,)."""
         i, t = int(row[0]), int(row[1])
-        offsets = np.sort(rng.choice(self.window, size=self.num_future, replace=False)) + 1
+        offsets = self.offsets(rng)
         tgt_t = t + offsets
         ctx_t = context_times(t, self.context_size, self.spec.context_spacing)
         imgs = ds.frames(i, np.concatenate([ctx_t, tgt_t]))
         poses = ds.poses(i)
-        act = relative_poses(poses[tgt_t], poses[t], self.spec.metric_waypoint_spacing)
-        act = normalize_actions(act, self.spec.action_min, self.spec.action_max)
+        sp, lo, hi = self.spec.metric_waypoint_spacing, self.spec.action_min, self.spec.action_max
+        if self.actions == "relative":
+            deltas = step_actions(poses[np.concatenate([[t], tgt_t])], sp, lo, hi)
+        else:
+            deltas = get_delta(normalize_actions(relative_poses(poses[tgt_t], poses[t], sp), lo, hi))
         gaps = np.diff(offsets, prepend=0)
         return {
             "obs": imgs[: self.context_size],
             "targets": imgs[self.context_size :],
-            "deltas": _f32(get_delta(act)),
+            "deltas": _f32(deltas),
             "rel_t": _f32(gaps / REL_T_SCALE),
         }
 

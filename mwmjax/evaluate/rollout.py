@@ -22,6 +22,7 @@ import numpy as np
 from mwmjax import metrics as M
 from mwmjax import plan as P
 from mwmjax import stats
+from mwmjax.data.actions import step_actions
 from mwmjax.data.samples import RolloutSamples
 from mwmjax.data.transforms import to_uint8
 from mwmjax.errors import MWMError
@@ -32,6 +33,7 @@ from mwmjax.model import SamplerConfig, WorldModel
 
 HORIZONS_S = (1, 2, 4, 8, 16)
 BASELINES = ("copy last frame", "mean frame")
+ROLLOUT_ACTIONS = ("nwm", "relative")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +52,7 @@ class RolloutEvalConfig:
     seed: int = 0
     strips: int = 3
     context: str = "latent"
+    actions: str = "nwm"  # rollout actions: "nwm" (per-frame deltas summed per stride, NWM's eval) | "relative"
     baselines: bool = True  # also score BASELINES on the same samples
     mean_frames: int = 512  # frames of the evaluated data the mean frame averages
 
@@ -61,6 +64,8 @@ class RolloutEvalConfig:
             SamplerConfig.parse(s)
         if self.batch_size < 1:
             raise MWMError(f"batch_size must be >= 1, got {self.batch_size}")
+        if self.actions not in ROLLOUT_ACTIONS:
+            raise MWMError(f"rollout actions must be one of {ROLLOUT_ACTIONS}, got {self.actions!r}")
 
 
 def _rollout_runs(cfg: RolloutEvalConfig, fps: float) -> list[dict]:
@@ -161,7 +166,10 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
                 exe, acc[name]["compile_s"] = P.compiled(P.rollout_time_jit, args, horizons=run["frames"], sampler=s)
                 idx = list(range(len(run["frames"])))
             else:
-                args = (wm, ctx, P.stride_actions(deltas, run["stride"]), jnp.float32(run["stride"] / P.REL_T_SCALE), k)
+                acts = (P.stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
+                    step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
+                                 spec.action_max), jnp.float32))
+                args = (wm, ctx, acts, jnp.float32(run["stride"] / P.REL_T_SCALE), k)
                 exe, acc[name]["compile_s"] = P.compiled(P.rollout_jit, args, sampler=s, context=cfg.context, return_all=True)
                 idx = [f // run["stride"] - 1 for f in run["frames"]]
             t0 = time.perf_counter()

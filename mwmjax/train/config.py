@@ -89,7 +89,9 @@ class DataConfig:
     max_goal_offset: int = 64
     len_traj_pred: int = 64  # Stage I's index stops this many frames before a trajectory's end
     num_future: int = 8  # ACC: future targets per sample ...
-    window: int = 16  # ... chosen within this many frames
+    window: int = 16  # ... chosen within this many frames ...
+    gap: int | None = None  # ... at random sorted offsets (None, MWM's code) or every `gap` frames
+    acc_actions: str = "relative"  # ACC actions: "relative" (Stage I's meaning, MWM's code) | "nwm" (NWM's deltas)
     sim: SimDataConfig = SimDataConfig()
 
     def __post_init__(self):

@@ -235,7 +235,8 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     ds, spec = dataset(cfg, "train")
     a, d = cfg.acc, cfg.data
     lpips_params, lpips_cfg = _lpips_for(cfg)
-    builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d.num_future, window=d.window)
+    builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d.num_future, window=d.window, gap=d.gap,
+                         actions=d.acc_actions)
     start = _start(cfg, run_dir, "acc", resume,
                    lambda key: acc.init_state(jax.random.fold_in(key, 7), base.params, a))
     frozen = acc.Frozen(base.params, base.tok_params, lpips_params)
