@@ -226,7 +226,8 @@ def report_markdown(res: dict) -> str:
             continue
         for mode in ("open", "closed"):
             m = r[mode]
-            lines.append("| " + " | ".join([name if mode == "open" else ""] + (quality if mode == "open" else [""] * len(quality)) + [
+            first = mode == "open"
+            lines.append("| " + " | ".join([name if first else ""] + (quality if first else [""] * len(quality)) + [
                 mode, f"{m['sr']:.2f} [{m['ci'][0]:.2f}, {m['ci'][1]:.2f}]", _fmt(m["ne"]), _fmt(m["collisions"], 2),
                 _fmt(r["ate"]) if mode == "open" else "", _fmt(r["rpe"]) if mode == "open" else "",
                 f"{m['ms_per_plan']:.0f}"]) + " |")

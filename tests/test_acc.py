@@ -26,7 +26,7 @@ def test_loss_matches_mwm_reference(fixtures):
     schedule = D.schedule_from_steps(list(d["timestep_map"]))
     c = acc.ACCConfig(context_state="x0", lpips_scale="[0,255]", lora=lora.LoRAConfig(r=4, dropout=0.0))
     adapters = lora.init(jax.random.PRNGKey(0), params, c.lora)  # B = 0: the adapted model is the base model
-    ctx, targets, tl = acc.prepare_batch({"ctx_latents": nhwc(d["x_cond"]), "target_latents": nhwc(d["target"])},
+    ctx, targets, tl = acc.prepare_batch({"obs_latents": nhwc(d["x_cond"]), "target_latents": nhwc(d["target"])},
                                          tok_params, tok_cfg)
     start_noise = nhwc(d["noise"])[0::6]  # the frame's start draw; the 5 DDIM draws are multiplied by σ = 0
     loss, (per, mse, _) = jax.jit(acc.rollout_loss, static_argnums=(2,))(

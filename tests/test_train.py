@@ -124,3 +124,35 @@ def test_data_parallel_step_equals_single_device(tmp_path):
     r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True, env=env,
                        timeout=600)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
+
+
+def test_pre_encoded_latents_train_exactly_as_images(tmp_path):
+    """data.latents: the dataset is encoded once through the tokenizer and cached; Stage I and
+    ACC on the cached latents give the losses of encoding every batch (the posterior mean is what
+    encode returns; ACC checked with its latent loss), the cache is reused while its tag matches and rebuilt when the tokenizer
+    changes, and sample grids are drawn from decoded latents."""
+    from mwmjax.data.latents import load_latents
+
+    cache = tmp_path / "latents.npz"
+    plain, cached = tmp_path / "plain", tmp_path / "cached"
+    loop.run_stage1(TINY, plain, max_steps=3, progress=False)
+    cfg = override(load_config(TINY), f"data.latents={cache}", "log.sample_every=3")
+    loop.run_stage1(cfg, cached, max_steps=3, progress=False)
+    np.testing.assert_allclose(_losses(cached), _losses(plain), rtol=1e-5)
+    assert (cached / "samples" / "step_000003.png").exists()
+    lds, tag = load_latents(cache)
+    assert lds.latent_shape == (16, 16, 3) and tag["tokenizer"]["pool"] == 2
+    stamp = cache.stat().st_mtime_ns
+    loop.run_stage1(cfg, tmp_path / "again", max_steps=1, progress=False)
+    assert cache.stat().st_mtime_ns == stamp  # reused
+    loop.run_stage1(override(cfg, "tokenizer.scale=0.5"), tmp_path / "other", max_steps=1, progress=False)
+    assert cache.stat().st_mtime_ns != stamp and load_latents(cache)[1]["tokenizer"]["scale"] == 0.5
+
+    acc_cfg = override(with_value(load_config(TINY), "init.world_model", str(plain / "model.safetensors")),
+                       "data.num_future=3", "data.window=4", "acc.batch_size=2", "acc.steps=2", "acc.loss=l2",
+                       "acc.lora.r=4", "log.every=1")
+    # (with the LPIPS loss the targets would differ by design: from latents they are the decoded
+    # latents, as MWM's code compares, instead of the full-resolution frames)
+    loop.run_acc(acc_cfg, tmp_path / "acc_plain", progress=False)
+    loop.run_acc(override(acc_cfg, f"data.latents={tmp_path / 'acc_latents.npz'}"), tmp_path / "acc_cached", progress=False)
+    np.testing.assert_allclose(_losses(tmp_path / "acc_cached"), _losses(tmp_path / "acc_plain"), rtol=1e-4)

@@ -16,7 +16,7 @@ Loss = mean over frames of LPIPS(decode(x̂0), target) with images in [−1, 1] 
 latents); with a VAE tokenizer the decoded frame is clipped to [−1, 1] first, as the reference
 does (`lpips_clip`). k is traced: one compilation serves every k.
 
-Batch: ctx_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H, W, 3) images
+Batch: obs_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H, W, 3) images
 or target_latents (B, N, h, w, c) (decoded through the tokenizer, as the reference does);
 actions (B, N, 3); rel_t (B, N).
 
@@ -206,7 +206,7 @@ def prepare_batch(batch: dict, tok_params, tok_cfg: TokenizerConfig):
         out = f(tok_params, tok_cfg, a.reshape((b * n,) + a.shape[2:]))
         return out.reshape((b, n) + out.shape[1:])
 
-    ctx = batch["ctx_latents"] if "ctx_latents" in batch else over_frames(tokenizer_encode, batch["obs"])
+    ctx = batch["obs_latents"] if "obs_latents" in batch else over_frames(tokenizer_encode, batch["obs"])
     tl = batch["target_latents"] if "target_latents" in batch else over_frames(tokenizer_encode, batch["targets"])
     targets = batch["targets"] if "targets" in batch else over_frames(tokenizer_decode, tl)
     return ctx, targets, tl

@@ -84,6 +84,9 @@ class DataConfig:
     image_size: int = 224
     on_bad: str = "skip"  # a bad trajectory or frame is skipped (and logged) or an error
     num_workers: int = 2  # prefetching threads
+    # A file: encode the dataset once through the tokenizer, cache it there and train on latents
+    # (ACC's LPIPS targets are then the decoded latents, as MWM's code compares).
+    latents: str | None = None
     goals_per_obs: int = 4  # Stage I: goals per observation ...
     min_goal_offset: int = -64  # ... at frame offsets drawn from [min, max]
     max_goal_offset: int = 64

@@ -25,10 +25,12 @@ import numpy as np
 
 from mwmjax import cdit, config, lora
 from mwmjax.data import AccSamples, BatchIterator, FrameSamples, Stage1Samples
+from mwmjax.data.latents import RENAME, cached_latents, encode_dataset, latent_batch
 from mwmjax.data.transforms import encode_image, to_uint8
 from mwmjax.errors import MWMError
 from mwmjax.files import write_bytes, write_json
 from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
+from mwmjax.tokenizer import tokenizer_encode
 from mwmjax.train import acc, checkpoint, parallel, stage1
 from mwmjax.train.config import RunConfig, dataset, load_config, tokenizer
 
@@ -109,11 +111,36 @@ class StageRun:
 
 
 def _model_grid(world_model: Callable, truth_key: str, steps: int) -> Callable:
-    """Sample grids of a world model: context | DDIM-`steps` prediction | truth."""
+    """Sample grids of a world model: context | DDIM-`steps` prediction | truth (a pre-encoded
+    batch, with `*_latents` fields, is decoded for the picture)."""
     def grid(state, hb, step):
-        return grid_rows(world_model(state), np.asarray(hb["obs"]), np.asarray(hb["actions"][:, 0]),
-                         np.asarray(hb["rel_t"][:, 0]), np.asarray(hb[truth_key][:, 0]), jax.random.PRNGKey(step), steps)
+        wm = world_model(state)
+
+        def images(key):
+            if key in hb:
+                return np.asarray(hb[key][:4])
+            return np.asarray(wm.decode(jnp.asarray(hb[RENAME[key]][:4])))
+
+        return grid_rows(wm, images("obs"), np.asarray(hb["actions"][:, 0]), np.asarray(hb["rel_t"][:, 0]),
+                         images(truth_key)[:, 0], jax.random.PRNGKey(step), steps)
     return grid
+
+
+def _latent_cache(cfg: RunConfig, ds, tok_params, tok_cfg, log=print):
+    """ds pre-encoded through the tokenizer into cfg.data.latents (reused while the tokenizer,
+    its weights and the data settings are unchanged), or ds itself when no cache is configured."""
+    path = cfg.data.latents
+    if not path:
+        return ds, _identity
+    weights = None
+    if tok_cfg.vae_path:
+        files = sorted(Path(tok_cfg.vae_path).glob("*")) if Path(tok_cfg.vae_path).is_dir() else [Path(tok_cfg.vae_path)]
+        weights = [[f.name, f.stat().st_size, f.stat().st_mtime_ns] for f in files]
+    tag = {"tokenizer": config.to_dict(tok_cfg), "weights": weights,
+           "data": {k: v for k, v in config.to_dict(cfg.data).items() if k not in ("latents", "num_workers")}}
+    enc = jax.jit(lambda x: tokenizer_encode(tok_params, tok_cfg, x))
+    lds = cached_latents(path, tag, lambda: encode_dataset(ds, lambda x: enc(jnp.asarray(x))), log=log)
+    return lds, latent_batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +206,7 @@ def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = No
     model_cfg, t, d = cfg.model, cfg.train, cfg.data
     tok_params, tok_cfg = tokenizer(cfg)
     ds, spec = dataset(cfg, "train")
+    ds, prepare = _latent_cache(cfg, ds, tok_params, tok_cfg)
     builder = Stage1Samples(spec, context_size=model_cfg.context_size, goals_per_obs=d.goals_per_obs,
                             min_goal_offset=d.min_goal_offset, max_goal_offset=d.max_goal_offset,
                             len_traj_pred=d.len_traj_pred)
@@ -195,7 +223,7 @@ def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = No
 
     run = StageRun("stage1", ds, builder, t.batch_size, t.steps if max_steps is None else min(t.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch, key, tok_params),
-                   grid=_model_grid(wm_of, "goals", cfg.log.sample_steps), world_model=wm_of)
+                   grid=_model_grid(wm_of, "goals", cfg.log.sample_steps), world_model=wm_of, prepare=prepare)
     state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec)
     save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": config.to_dict(cfg)})
@@ -221,6 +249,7 @@ def _base_model(cfg: RunConfig) -> WorldModel:
 
 
 def _rename_deltas(hb: dict) -> dict:
+    hb = dict(hb)
     hb["actions"] = hb.pop("deltas")
     return hb
 
@@ -233,6 +262,7 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     run_dir.mkdir(parents=True, exist_ok=True)
     base = _base_model(cfg)
     ds, spec = dataset(cfg, "train")
+    ds, to_latents = _latent_cache(cfg, ds, base.tok_params, base.tok_cfg)
     a, d = cfg.acc, cfg.data
     lpips_params, lpips_cfg = _lpips_for(cfg)
     builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d.num_future, window=d.window, gap=d.gap,
@@ -251,7 +281,8 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
 
     run = StageRun("acc", ds, builder, a.batch_size, a.steps if max_steps is None else min(a.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch, key, frozen),
-                   grid=_model_grid(wm_of, "targets", a.train_steps), world_model=wm_of, prepare=_rename_deltas)
+                   grid=_model_grid(wm_of, "targets", a.train_steps), world_model=wm_of,
+                   prepare=lambda hb: _rename_deltas(to_latents(hb)))
     state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     adapters = jax.device_get(state["lora"])
     lora.save_peft(run_dir / "adapter", adapters, a.lora, base.params)
