@@ -54,6 +54,7 @@ class DemoSettings:
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
+    nav_rows: tuple[str, ...] = ("Stage I · DDIM 5", "MWM · DDIM 5")  # rows navigated (the success claim's)
     rollout_context: str = "pixel"  # NWM's rollout: each prediction decoded, clipped and re-encoded
     rollout_actions: str = "relative"  # Stage I's action meaning at every rollout step (as ACC trains)
     seed: int = 0
@@ -118,8 +119,9 @@ def baseline_rows(rollout: dict) -> dict:
 
 
 def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
-                 log=print, nav: bool = True) -> dict:
-    """Rollout LPIPS per horizon, planning ATE/RPE, navigation SR/NE/collisions/ms for one model and sampler."""
+                 log=print, nav: bool = True, navigate: bool = True) -> dict:
+    """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan, and with
+    navigate also navigation SR/NE/collisions, for one model and sampler."""
     rcfg = E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
                                num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
                                seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
@@ -133,7 +135,10 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     cem = dataclasses.replace(cem, sampler=SamplerConfig.parse(sampler))
     pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log)
-    row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl)
+    row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl,
+               ms_per_plan=pl["timing"]["ms_per_plan_call"])
+    if not navigate:
+        return row
     nv = E.eval_nav(wm, world, cem, E.NavConfig(episodes=st.nav_episodes, modes=("open", "closed"),
                                                 replan_every=st.replan_every, success_radius=st.success_radius,
                                                 seed=st.seed + 1, figures=2, traj_len=48), scorer=scorer,
@@ -202,11 +207,12 @@ def claims(rows: dict) -> list[dict]:
         add(f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} steps "
             f"(LPIPS, margin {NONINFERIORITY_MARGIN})",
             rows[M5]["lpips_values"][h], rows[B25]["lpips_values"][h], kind="no worse", margin=NONINFERIORITY_MARGIN)
-    if "open" in rows[M5]:
-        ratio = rows[B25]["open"]["ms_per_plan"] / rows[M5]["open"]["ms_per_plan"]
+    if "ms_per_plan" in rows[M5] and "ms_per_plan" in rows[B25]:
+        ratio = rows[B25]["ms_per_plan"] / rows[M5]["ms_per_plan"]
         out.append({"claim": "5-step MWM plans at least 4x faster than the 25-step baseline",
                     "verdict": "holds" if ratio >= 4.0 else "does not hold",
-                    "mwm": rows[M5]["open"]["ms_per_plan"], "baseline": rows[B25]["open"]["ms_per_plan"], "ratio": ratio})
+                    "mwm": rows[M5]["ms_per_plan"], "baseline": rows[B25]["ms_per_plan"], "ratio": ratio})
+    if "open" in rows[M5] and "open" in rows[B5]:
         for mode in ("open", "closed"):
             add(f"planning success follows ({mode} loop): MWM succeeds more often than Stage I DDIM 5",
                 rows[M5][mode]["success_values"], rows[B5][mode]["success_values"], lower_is_better=False)
@@ -221,8 +227,9 @@ def report_markdown(res: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():
         quality = [_fmt(r["lpips"].get(h)) for h in hs] + [_fmt(r["psnr"].get(h), 2) for h in hs]
-        if "open" not in r:  # a baseline, or a row evaluated without navigation
-            lines.append("| " + " | ".join([name] + quality + ["—"] * 7) + " |")
+        if "open" not in r:  # a baseline (rollouts only), or a row planned but not navigated
+            plan = [_fmt(r["ate"]), _fmt(r["rpe"]), f"{r['ms_per_plan']:.0f}"] if "ate" in r else ["—"] * 3
+            lines.append("| " + " | ".join([name] + quality + ["—"] * 4 + plan) + " |")
             continue
         for mode in ("open", "closed"):
             m = r[mode]
@@ -325,7 +332,8 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
         name = f"{model_name} · {'DDIM ' + sampler[4:] if sampler.startswith('ddim') else sampler.upper()}"
         log(f"demo: evaluating {name}")
         sub = out / E.slug(name)
-        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log)
+        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log,
+                                  navigate=name in st.nav_rows)
         for pattern in ("rollout_*.png", "nav_map_0.png", "nav_candidates_0.png", "plan_candidates_0.png"):
             figures += [str(p.relative_to(out)) for p in sorted(sub.glob(pattern))[:1]]
     rows = {**baseline_rows(next(iter(rows.values()))["rollout"]), **rows}

@@ -133,9 +133,9 @@ def _nav(ms_b25=400.0, ms_m5=100.0, succ_m5=None, succ_b5=None):
         return {"ms_per_plan": ms, "success_values": list(succ)}
     succ_m5 = [1.0] * N if succ_m5 is None else succ_m5
     succ_b5 = [0.0] * N if succ_b5 is None else succ_b5
-    return {M5: {m: mode(succ_m5, ms_m5) for m in ("open", "closed")},
-            B5: {m: mode(succ_b5, 100.0) for m in ("open", "closed")},
-            B25: {m: mode([0.0] * N, ms_b25) for m in ("open", "closed")}}
+    return {M5: {"ms_per_plan": ms_m5, **{m: mode(succ_m5, ms_m5) for m in ("open", "closed")}},
+            B5: {"ms_per_plan": 100.0, **{m: mode(succ_b5, 100.0) for m in ("open", "closed")}},
+            B25: {"ms_per_plan": ms_b25}}  # planned (for its speed), not navigated
 
 
 @pytest.mark.parametrize("ms_b25,want", [(400.0, "holds"), (400.0 - 1e-9, "does not hold"), (100.0, "does not hold")])

@@ -140,6 +140,8 @@ def register(sub):
     r.add_argument("--batch-size", type=int)
     r.add_argument("--max-samples", type=int, help="default: every sample of the split")
     r.add_argument("--context", choices=("latent", "pixel"))
+    r.add_argument("--actions", choices=("nwm", "relative"),
+                   help="rollout actions: NWM's summed start-frame deltas, or each step's pose in the previous frame")
     r.add_argument("--inception-weights", default=None, help="pytorch-fid's Inception .pth for FID (else unavailable)")
     r.add_argument("--out", required=True)
     r.set_defaults(func=run_rollout)
@@ -192,7 +194,8 @@ def run_rollout(a) -> int:
         inception = load_inception(a.inception_weights)
     rc = E.RolloutEvalConfig(seed=a.seed, **given(a, {
         "samplers": "samplers", "modes": "modes", "rollout_fps": "rollout_fps", "horizons": "horizons_s",
-        "num_future": "num_future", "batch_size": "batch_size", "max_samples": "max_samples", "context": "context"}))
+        "num_future": "num_future", "batch_size": "batch_size", "max_samples": "max_samples", "context": "context",
+        "actions": "actions"}))
     res = E.eval_rollout(wm, ds, rc, lpips=(params, cfg), inception=inception, out_dir=a.out, spec=spec)
     res["lpips_weights"] = src
     E.write_json(f"{a.out}/rollout.json", res)
