@@ -223,7 +223,7 @@ def report_markdown(res: dict) -> str:
     rows = res["rows"]
     hs = [f"{h}s" for h in HORIZONS]
     head = (["model (sampler)"] + [f"LPIPS@{h[:-1]}" for h in hs] + [f"PSNR@{h[:-1]}" for h in hs]
-            + ["loop", "SR [95% CI]", "NE (m)", "coll./ep", "ATE", "RPE", "ms per plan"])
+            + ["loop", "SR [95% CI]", "NE (m)", "coll./ep", "ATE", "RPE", "ms per plan (planning eval)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, r in rows.items():
         quality = [_fmt(r["lpips"].get(h)) for h in hs] + [_fmt(r["psnr"].get(h), 2) for h in hs]
@@ -236,8 +236,8 @@ def report_markdown(res: dict) -> str:
             first = mode == "open"
             lines.append("| " + " | ".join([name if first else ""] + (quality if first else [""] * len(quality)) + [
                 mode, f"{m['sr']:.2f} [{m['ci'][0]:.2f}, {m['ci'][1]:.2f}]", _fmt(m["ne"]), _fmt(m["collisions"], 2),
-                _fmt(r["ate"]) if mode == "open" else "", _fmt(r["rpe"]) if mode == "open" else "",
-                f"{m['ms_per_plan']:.0f}"]) + " |")
+                _fmt(r["ate"]) if first else "", _fmt(r["rpe"]) if first else "",
+                f"{r['ms_per_plan']:.0f}" if first else ""]) + " |")
     st, cem = res["settings"], res["cem"]
     text = [f"# mwm demo — {res['mode']}\n",
             f"Built-in world (seed {res['world_seed']}), held-out episodes: rollouts on {st['rollout_samples']} "
@@ -273,15 +273,17 @@ def report_markdown(res: dict) -> str:
 
 
 def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
-    """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, and Stage I
-    only / ACC only / both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
+    """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, the truncation
+    subset (MWM's {100, …, 900} vs the sampler's DDIM-5 steps), and Stage I only / ACC only / both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
     from mwmjax import cdit
     from mwmjax.model import save_model
     from mwmjax.train import loop
 
     variants = {"ACC loss L2 (latent)": ("acc.loss=l2",), "ACC loss L1 (latent)": ("acc.loss=l1",),
                 "ACC loss LPIPS": ("acc.loss=lpips",), "context x̂0 (MWM code)": ("acc.context_state=x0",),
-                "context IC state (ICSD)": ("acc.context_state=ic",), "ACC only (no Stage I)": ()}
+                "context IC state (ICSD)": ("acc.context_state=ic",),
+                "truncation subset {100..900} (MWM code)": ("acc.subset=reference",),
+                "truncation subset DDIM-5 steps": ("acc.subset=inference",), "ACC only (no Stage I)": ()}
     res = {"Stage I only": None}
     out.mkdir(parents=True, exist_ok=True)
     for name, changes in variants.items():

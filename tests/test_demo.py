@@ -3,7 +3,7 @@
 import json
 
 from mwmjax.cli import main
-from mwmjax.demo import HORIZONS, ROWS, check_finite
+from mwmjax.demo import COPY, HORIZONS, MEAN, QUICK, ROWS, check_finite
 
 
 def test_demo_quick_end_to_end(tmp_path, capsys):
@@ -13,17 +13,30 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     res = json.loads((out / "metrics.json").read_text())
     assert res["mode"] == "quick"
     names = list(res["rows"])
-    assert len(names) == len(ROWS) == 4
+    assert names[:2] == [COPY, MEAN] and len(names) == len(ROWS) + 2
+    hs = [f"{h}s" for h in HORIZONS]
+    n = res["settings"]["rollout_samples"]
     for name, row in res["rows"].items():
         assert name in report
-        assert sorted(row["lpips"], key=lambda h: float(h[:-1])) == [f"{h}s" for h in HORIZONS]
-        for mode in ("open", "closed"):
-            m = row[mode]
-            assert 0.0 <= m["sr"] <= 1.0 and m["ci"][0] <= m["sr"] <= m["ci"][1]
-            assert m["ms_per_plan"] > 0 and m["ne"] >= 0
-        assert row["ate"] >= 0 and row["rpe"] >= 0
+        assert sorted(row["lpips"], key=lambda h: float(h[:-1])) == hs and sorted(row["psnr"], key=lambda h: float(h[:-1])) == hs
+        assert all(len(row["lpips_values"][h]) == n for h in hs)  # every row on the same n samples
+        if name in QUICK.nav_rows:
+            for mode in ("open", "closed"):
+                m = row[mode]
+                assert 0.0 <= m["sr"] <= 1.0 and m["ci"][0] <= m["sr"] <= m["ci"][1]
+                assert m["ms_per_plan"] > 0 and m["ne"] >= 0 and len(m["success_values"]) == res["settings"]["nav_episodes"]
+        else:
+            assert "open" not in row
+        if name not in (COPY, MEAN):
+            assert row["ate"] >= 0 and row["rpe"] >= 0 and row["ms_per_plan"] > 0
+    # the copy row is the same in every model row's own evaluation (the same samples)
+    for name in names[2:]:
+        copy = res["details"][name]["rollout"]["runs"]["copy last frame"]["horizons"]["1s"]["lpips"]["values"]
+        assert copy == res["rows"][COPY]["lpips_values"]["1s"]
     assert check_finite(res["rows"]) == [] and check_finite(res["claims"]) == []
     assert {c["verdict"] for c in res["claims"]} <= {"holds", "does not hold", "inconclusive"}
+    for c in res["claims"]:
+        assert "ratio" in c or (c["n"] >= 2 and c["ci95"][0] <= c["diff"] <= c["ci95"][1])
     assert "## The paper's claims, as measured here" in report
     for fig in res["figures"]:
         assert (out / fig).stat().st_size > 0 and fig in report
@@ -31,7 +44,8 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert "report.md" in capsys.readouterr().out
     abl = res["ablations"]
     assert set(abl) == {"Stage I only", "ACC loss L2 (latent)", "ACC loss L1 (latent)", "ACC loss LPIPS",
-                        "context x̂0 (MWM code)", "context IC state (ICSD)", "ACC only (no Stage I)"}
+                        "context x̂0 (MWM code)", "context IC state (ICSD)", "truncation subset {100..900} (MWM code)",
+                        "truncation subset DDIM-5 steps", "ACC only (no Stage I)"}
     assert check_finite(abl) == [] and "## Ablations" in report
 
 
