@@ -274,7 +274,8 @@ def report_markdown(res: dict) -> str:
 
 def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
     """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, the truncation
-    subset (MWM's {100, …, 900} vs the sampler's DDIM-5 steps), and Stage I only / ACC only / both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
+    subset (MWM's {100, …, 900} vs the sampler's DDIM-5 steps), and Stage I only / ACC only /
+    both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
     from mwmjax import cdit
     from mwmjax.model import save_model
     from mwmjax.train import loop
