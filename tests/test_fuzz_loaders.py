@@ -148,13 +148,13 @@ def json_mutations(raw: bytes, rng: random.Random, flips: int) -> list[Mutation]
     out.append(("invalid UTF-8", lambda b: b[:10] + b"\xff\xfe" + b[10:]))
     for key, value in doc.items():
         out.append((f"JSON without {key!r}", lambda b, k=key: json.dumps({x: y for x, y in doc.items() if x != k}).encode()))
-        for wrong in _wrong_values(value, rng):
+        for wrong in _wrong_values(value):
             out.append((f"JSON {key!r}: {json.dumps(wrong)[:24]}",
                         lambda b, k=key, w=wrong: json.dumps({**doc, k: w}).encode()))
     return out
 
 
-def _wrong_values(v, rng: random.Random) -> list:
+def _wrong_values(v) -> list:
     if isinstance(v, bool):
         return ["yes", 2]
     if isinstance(v, int):
@@ -374,7 +374,6 @@ def run_reader(reader: Reader, tmp: Path, seed: int, flips: int, zeros: int) -> 
 def test_damaged_files_are_refused_or_loaded_correctly(reader, tmp_path):
     n, failures = run_reader(reader, tmp_path, seed=0, flips=3, zeros=1)
     assert n >= 20
-    print(f"{reader.name}: {n} mutations")
     assert not failures, f"{len(failures)} of {n} mutations:\n" + "\n".join(failures[:30])
 
 
