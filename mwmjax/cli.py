@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "mwmjax.commands.data",
     "mwmjax.commands.weights",
     "mwmjax.commands.train",
+    "mwmjax.commands.sweep",
     "mwmjax.commands.demo",
     "mwmjax.commands.eval",
     "mwmjax.commands.serve",

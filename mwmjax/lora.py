@@ -85,13 +85,15 @@ def _replace(tree: dict, path: str, fn) -> dict:
     return new
 
 
-def inject(params: dict, lora: dict, cfg: LoRAConfig, dropout_key: jax.Array | None = None) -> dict:
-    """Base params with the adapters attached for `nn.linear`; dropout only when a key is given."""
+def inject(params: dict, lora: dict, cfg: LoRAConfig, dropout_key: jax.Array | None = None, scale=None) -> dict:
+    """Base params with the adapters attached for `nn.linear`; dropout only when a key is given.
+    scale: α/r, cfg.scale unless given (a traced value: a sweep's per-run α)."""
+    scale = cfg.scale if scale is None else scale
     for j, (path, ab) in enumerate(sorted(lora.items())):
         lead = ab["A"].shape[:-2]
 
         def attach(lin, ab=ab, lead=lead, j=j):
-            new = {**lin, "lora_A": ab["A"], "lora_B": ab["B"], "lora_scale": jnp.full(lead, cfg.scale, jnp.float32)}
+            new = {**lin, "lora_A": ab["A"], "lora_B": ab["B"], "lora_scale": jnp.full(lead, scale, jnp.float32)}
             if dropout_key is not None and cfg.dropout > 0:
                 k = jax.random.fold_in(dropout_key, j)
                 keys = jax.random.split(k, int(np.prod(lead))).reshape(lead + (2,)) if lead else k

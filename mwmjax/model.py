@@ -147,6 +147,25 @@ def load_model(path) -> tuple[WorldModel, dict]:
     return wm, meta.get("extra", {})
 
 
+def stack_models(wms) -> WorldModel:
+    """K world models of one architecture, tokenizer and dataset as one value whose params carry
+    a leading model axis (K, ...) — e.g. a sweep's runs, evaluated together under `jax.vmap`
+    (`mwmjax.evaluate.rollout.eval_rollout_models`). Their tokenizer parameters must be equal."""
+    wms = list(wms)
+    if not wms:
+        raise MWMError("stack_models needs at least one world model")
+    first = wms[0]
+    for i, wm in enumerate(wms[1:], 1):
+        if (wm.cfg, wm.tok_cfg, wm.spec) != (first.cfg, first.tok_cfg, first.spec):
+            raise MWMError(f"world model {i} differs from model 0 in its CDiT, tokenizer or dataset config; "
+                           "only models of one architecture stack")
+        a, b = jax.tree_util.tree_leaves(first.tok_params), jax.tree_util.tree_leaves(wm.tok_params)
+        if len(a) != len(b) or not all(x.shape == y.shape and bool(jnp.array_equal(x, y)) for x, y in zip(a, b)):
+            raise MWMError(f"world model {i} has other tokenizer weights than model 0; models that stack share one tokenizer")
+    params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[wm.params for wm in wms])
+    return first.replace(params=params)
+
+
 def describe(wm: WorldModel) -> str:
     return json.dumps({"cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
                        "params": cdit.num_params(wm.params)})

@@ -89,16 +89,21 @@ def adamw_update(
     params: PyTree,
     cfg: AdamWConfig,
     lr: float | jax.Array | None = None,
+    weight_decay: float | jax.Array | None = None,
+    clip_norm: float | jax.Array | None = None,
 ) -> tuple[PyTree, AdamWState, dict]:
     """One AdamW step. grads/params: the same pytree; `lr` (may be traced, e.g. from a schedule)
-    overrides cfg.lr. jit with `cfg` static: jax.jit(adamw_update, static_argnums=3).
+    overrides cfg.lr, `weight_decay` and `clip_norm` (may be traced: a sweep's per-run values)
+    override cfg's; whether to clip at all stays cfg.clip_norm's choice (None: never).
+    jit with `cfg` static: jax.jit(adamw_update, static_argnums=3).
 
     Returns (new_params, new_state, stats) with stats = {"grad_norm": pre-clip global norm,
     "clip_coef": the scale applied (1 without clipping), "lr": the learning rate used}."""
     lr = jnp.asarray(cfg.lr if lr is None else lr, jnp.float32)
+    weight_decay = cfg.weight_decay if weight_decay is None else weight_decay
     grad_norm = global_norm(grads)
     if cfg.clip_norm is not None:
-        clip_coef = jnp.minimum(cfg.clip_norm / (grad_norm + 1e-6), 1.0)
+        clip_coef = jnp.minimum((cfg.clip_norm if clip_norm is None else clip_norm) / (grad_norm + 1e-6), 1.0)
     else:
         clip_coef = jnp.ones((), jnp.float32)
 
@@ -110,7 +115,7 @@ def adamw_update(
     one_minus_pow = lambda b: -jnp.expm1(t * math.log(b)) if b > 0 else jnp.ones((), jnp.float32)
     step_size = lr / one_minus_pow(b1)
     bc2_sqrt = jnp.sqrt(one_minus_pow(b2))
-    decay = 1.0 - lr * cfg.weight_decay
+    decay = 1.0 - lr * weight_decay
 
     def leaf(p, g, m, v):
         g = g.astype(jnp.float32)

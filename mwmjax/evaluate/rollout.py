@@ -12,6 +12,7 @@ their paired differences (`paired`, mwmjax.stats). PSNR is capped at the 8-bit f
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
@@ -272,3 +273,114 @@ def rollout_markdown(results: dict) -> str:
                                                   [[n, r["ms_per_rollout"], r["compile_s"]] for n, r in runs.items()]))
     out.append(f"\nDreamSim: unavailable — {results['dreamsim']['reason']}.\n")
     return "".join(out)
+
+
+# ============================================================================ K models at once
+@functools.partial(jax.jit, static_argnames=("sampler", "context"))
+def _rollout_models(params, wm: WorldModel, ctx, actions, rel_t, keys, sampler: SamplerConfig, context: str):
+    """P.rollout of every model of a stacked params tree (K, ...) in one call -> (K, B, T, h, w, c)."""
+    return jax.vmap(lambda p: P.rollout(wm.replace(params=p), ctx, actions, rel_t, keys, sampler, context=context))(params)
+
+
+@functools.partial(jax.jit, static_argnames=("horizons", "sampler"))
+def _rollout_time_models(params, wm: WorldModel, ctx, deltas, keys, horizons: tuple[int, ...], sampler: SamplerConfig):
+    """P.rollout_time of every model of a stacked params tree -> (K, B, len(horizons), h, w, c)."""
+    return jax.vmap(lambda p: P.rollout_time(wm.replace(params=p), ctx, deltas, horizons, keys, sampler))(params)
+
+
+def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, names=None, out_dir=None,
+                        spec=None, log=print) -> list[dict]:
+    """`eval_rollout` for K world models at once (a sweep's runs, a demo's ablations): their
+    stacked parameters (`model.stack_models`) go through each sampler and mode as one compiled,
+    vmapped call per batch. Every model sees the samples and the per-row noise `eval_rollout`
+    gives one model, so result k equals `eval_rollout(wms[k], ...)` to float tolerance and any two
+    are compared by their paired per-sample differences (`paired`).
+
+    wms: K world models of one architecture and tokenizer. Returns one results dict per model in
+    `eval_rollout`'s format (the baselines scored once and shared; no FID or strips;
+    ms_per_rollout is the batch time over K × batch rows). With out_dir, each is written to
+    out_dir/<slug(name)>/rollout.{json,md} (names: default "model 0", "model 1", ...)."""
+    from mwmjax.model import stack_models
+
+    wms = list(wms)
+    stacked = stack_models(wms)
+    k_models = len(wms)
+    names = list(names) if names is not None else [f"model {i}" for i in range(k_models)]
+    if len(names) != k_models:
+        raise MWMError(f"eval_rollout_models: {len(names)} names for {k_models} models")
+    wm = wms[0]
+    spec = spec or getattr(ds, "spec", None) or wm.spec
+    builder = RolloutSamples(spec, context_size=wm.cfg.context_size, num_future=cfg.num_future)
+    skipped: list[str] = []
+    rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
+    runs = _rollout_runs(cfg, float(spec.fps))
+    lp = lpips_fn(*lpips) if lpips is not None else None
+    encode = encode_jit(wm)
+    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    new = lambda r: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]],
+                     "ssim": [[] for _ in r["frames"]], "ms": [], "compile_s": None}
+    accs = [{r["name"]: new(r) for r in runs} for _ in range(k_models)]
+    base_h = sorted({(h, f) for r in runs for h, f in zip(r["horizons"], r["frames"])}, key=lambda x: x[1])
+    base_acc = {b: {m: [[] for _ in base_h] for m in ("lpips", "psnr", "ssim")} for b in (BASELINES if cfg.baselines else ())}
+    mean_img = mean_frame(ds, cfg.mean_frames) if cfg.baselines else None
+    key = jax.random.PRNGKey(cfg.seed)
+    for bi, (batch, n) in enumerate(batches(ds, builder, rows, cfg.batch_size)):
+        ctx = encode(wm, jnp.asarray(batch["obs"]))
+        deltas = jnp.asarray(batch["deltas"])
+        future = batch["future"]
+        for run in runs:
+            name, s = run["name"], run["sampler"]
+            k = jax.random.split(jax.random.fold_in(key, bi), cfg.batch_size)  # as eval_rollout: common random numbers
+            if run["mode"] == "time":
+                args = (stacked.params, wm, ctx, deltas, k)
+                exe, compile_s = P.compiled(_rollout_time_models, args, horizons=run["frames"], sampler=s)
+                idx = list(range(len(run["frames"])))
+            else:
+                acts = (P.stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
+                    step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
+                                 spec.action_max), jnp.float32))
+                args = (stacked.params, wm, ctx, acts, jnp.float32(run["stride"] / P.REL_T_SCALE), k)
+                exe, compile_s = P.compiled(_rollout_models, args, sampler=s, context=cfg.context)
+                idx = [f // run["stride"] - 1 for f in run["frames"]]
+            t0 = time.perf_counter()
+            z = block(exe(*args))
+            ms = (time.perf_counter() - t0) * 1000.0 / (cfg.batch_size * k_models)
+            pred = np.asarray(decode(wm, z[:, :, jnp.asarray(idx)]))  # (K, B, horizons, H, W, 3)
+            truth = future[:, [f - 1 for f in run["frames"]]]
+            for m, a in enumerate(accs):
+                a[name]["ms"].append(ms)
+                a[name]["compile_s"] = compile_s
+                for hi in range(len(run["frames"])):
+                    _score(a[name], hi, pred[m, :, hi], truth[:, hi], n, lp)
+        for bname, bacc in base_acc.items():
+            const = batch["obs"][:, -1] if bname == "copy last frame" else np.broadcast_to(mean_img, batch["obs"][:, -1].shape)
+            for hi, (_, f) in enumerate(base_h):
+                _score(bacc, hi, const, future[:, f - 1], n, lp)
+        log(f"rollout eval ({k_models} models): batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
+
+    baselines = {bname: {"sampler": None, "mode": "baseline", "fps": None, "stride": None, "ms_per_rollout": None,
+                         "compile_s": None,
+                         "horizons": {f"{h:g}s": _entry(f, bacc, hi, lp is not None) for hi, (h, f) in enumerate(base_h)}}
+                 for bname, bacc in base_acc.items()}
+    no_fid = M.fid_unavailable("eval_rollout_models does not compute FID; score one model with eval_rollout for it")
+    out = []
+    for model_name, a in zip(names, accs):
+        res: dict = {"protocol": "rollout", "model": model_name, "dataset": spec.name, "num_samples": int(len(rows)),
+                     "skipped": skipped, "config": dataclasses.asdict(cfg), "data_fps": float(spec.fps),
+                     "lpips_weights": None if lpips is None else getattr(lpips, "source", "given"),
+                     "dreamsim": M.dreamsim(), "runs": {}}
+        for run in runs:
+            r = a[run["name"]]
+            per_h = {f"{h:g}s": {**_entry(f, r, hi, lp is not None), "fid": no_fid}
+                     for hi, (h, f) in enumerate(zip(run["horizons"], run["frames"]))}
+            res["runs"][run["name"]] = {"sampler": run["sampler"].name, "mode": run["mode"], "fps": run["fps"],
+                                        "stride": run["stride"], "horizons": per_h,
+                                        "ms_per_rollout": float(np.mean(r["ms"])), "compile_s": r["compile_s"]}
+        res["runs"].update(baselines)
+        if out_dir is not None:
+            d = Path(out_dir) / slug(model_name)
+            d.mkdir(parents=True, exist_ok=True)
+            write_json(d / "rollout.json", res)
+            write_text(d / "rollout.md", rollout_markdown(res))
+        out.append(res)
+    return out

@@ -20,6 +20,11 @@ Batch: obs_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H,
 or target_latents (B, N, h, w, c) (decoded through the tokenizer, as the reference does);
 actions (B, N, 3); rel_t (B, N).
 
+The step reads its float settings from `ACCHypers` (traced: learning rate, weight decay, clip
+norm, the LoRA scale α/r), so one compiled step serves any of their values and
+`mwmjax.train.sweep` vmaps it over runs. The truncation subset changes the schedule's length, so
+it is a program choice (a sweep over it compiles one step per subset).
+
 The step's inputs come in three bundles: `ACCSetup` (the static configs it is compiled for),
 `Frozen` (the parameters it never changes) and `RolloutBatch` (one batch, latents and images).
 """
@@ -27,11 +32,11 @@ The step's inputs come in three bundles: `ACCSetup` (the static configs it is co
 from __future__ import annotations
 
 import dataclasses
-import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mwmjax import cdit, lora, optim
 from mwmjax import diffusion as D
@@ -103,6 +108,27 @@ class ACCSetup:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class ACCHypers:
+    """The ACC settings the step reads as traced values: () float32 each ((K,) stacked in a
+    sweep). clip_norm is read only when acc.clip_norm is set; lora_scale is α/r (r, a shape, is
+    static). `PATHS`: the config key each field follows."""
+
+    lr: Any
+    weight_decay: Any
+    clip_norm: Any
+    lora_scale: Any
+
+    PATHS: ClassVar[dict[str, str]] = {"lr": "acc.lr", "weight_decay": "acc.weight_decay",
+                                       "clip_norm": "acc.clip_norm", "lora_scale": "acc.lora.alpha"}
+
+    @staticmethod
+    def of(cfg: ACCConfig) -> ACCHypers:
+        f = lambda v: np.float32(np.inf if v is None else v)
+        return ACCHypers(f(cfg.lr), f(cfg.weight_decay), f(cfg.clip_norm), f(cfg.lora.scale))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class Frozen:
     """What ACC reads but never differentiates or changes: the backbone, the tokenizer and the
     LPIPS parameters (None when unused)."""
@@ -151,12 +177,12 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
 
 
 def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBatch, k, start_noise, dropout_key,
-                 schedule: D.Schedule | None = None):
+                 schedule: D.Schedule | None = None, lora_scale=None):
     """The ACC objective for one batch at truncation index k.
 
     start_noise: (N, B, h, w, c) · k: () int respaced index · dropout_key: None (no dropout) or a
-    key. Returns (mean loss, (loss (B,), latent mse (B,), the states pushed into the context
-    (B, N, h, w, c))).
+    key · lora_scale: α/r (None: the config's). Returns (mean loss, (loss (B,), latent mse (B,),
+    the states pushed into the context (B, N, h, w, c))).
     """
     cfg, model_cfg = setup.acc, setup.model
     s = cfg.schedule() if schedule is None else schedule
@@ -172,7 +198,7 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
             """fn(x, t); with a key, a fresh dropout mask per call (folded with the timestep)."""
             def fn(x, t):
                 kt = None if key is None else jax.random.fold_in(key, t[0])
-                return cdit.apply(lora.inject(frozen.params, adapters, cfg.lora, kt), model_cfg, x, t, y, context, r)
+                return cdit.apply(lora.inject(frozen.params, adapters, cfg.lora, kt, lora_scale), model_cfg, x, t, y, context, r)
             return fn
 
         dk = None if dropout_key is None else jax.random.fold_in(dropout_key, tau)
@@ -223,10 +249,13 @@ def truncation_index(key: jax.Array, num_steps: int) -> jax.Array:
     return jax.random.randint(key, (), 0, num_steps)
 
 
-def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: ACCSetup) -> tuple[dict, dict]:
+def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: ACCSetup,
+             hypers: ACCHypers | None = None) -> tuple[dict, dict]:
     """One ACC + ICSD update of the LoRA adapters. The truncation index, start noises and
-    dropout masks come from key."""
+    dropout masks come from key; hypers: the float settings (None: `ACCHypers.of(setup.acc)`,
+    folded in as constants)."""
     cfg = setup.acc
+    h = ACCHypers.of(cfg) if hypers is None else hypers
     s = cfg.schedule()
     kk, kn, kd = jax.random.split(key, 3)
     ctx, targets, target_latents = prepare_batch(batch, frozen.tok_params, setup.tokenizer)
@@ -236,17 +265,20 @@ def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: AC
     dropout_key = kd if cfg.lora.dropout > 0 else None
     data = RolloutBatch(ctx, targets, target_latents, batch["actions"], batch["rel_t"])
     (loss, (per, mse, _)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(
-        state["lora"], frozen, setup, data, k, noise, dropout_key, s
+        state["lora"], frozen, setup, data, k, noise, dropout_key, s, h.lora_scale
     )
-    lr = optim.constant(state["opt"].step, cfg.lr)
-    new_lora, opt, stats = optim.adamw_update(grads, state["opt"], state["lora"], cfg.adamw, lr=lr)
+    lr = optim.constant(state["opt"].step, h.lr)
+    new_lora, opt, stats = optim.adamw_update(grads, state["opt"], state["lora"], cfg.adamw, lr=lr,
+                                              weight_decay=h.weight_decay, clip_norm=h.clip_norm)
     metrics = {"loss": loss, "latent_mse": jnp.mean(mse), "k": k, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
     return {"lora": new_lora, "opt": opt}, metrics
 
 
 def make_acc_step(setup: ACCSetup, donate: bool = True):
-    """jit(acc_step) with `setup` bound: f(state, batch, key, frozen) -> (state, metrics)."""
-    return jax.jit(functools.partial(acc_step, setup=setup), donate_argnums=(0,) if donate else ())
+    """jit(acc_step) with `setup` bound: f(state, batch, key, frozen, hypers=None) -> (state, metrics)."""
+    def step(state, batch, key, frozen, hypers=None):
+        return acc_step(state, batch, key, frozen, setup, hypers)
+    return jax.jit(step, donate_argnums=(0,) if donate else ())
 
 
 def merged_params(base_params: dict, lora_params: dict, cfg: ACCConfig) -> dict:

@@ -104,10 +104,27 @@ class StageRun:
     builder: Any  # a sample builder (mwmjax.data.samples)
     batch_size: int
     total: int  # run until this many steps in all
-    step: Callable  # (state, device batch, key) -> (state, metrics)
+    step: Callable | None  # (state, device batch, key) -> (state, metrics)
     grid: Callable  # (state, host batch, step) -> image rows for samples/step_XXXXXX.png
     world_model: Callable | None = None  # state -> WorldModel, for the evaluation hook
     prepare: Callable = _identity  # host batch -> the batch `step` takes
+
+
+@dataclasses.dataclass(frozen=True)
+class Trainable:
+    """A Stage I or ACC run before it starts, in the pieces `mwm train` (one run) and `mwm sweep`
+    (K runs stacked, `mwmjax.train.sweep`) both use. The update is one pure function,
+    `update(state, batch, key, shared, setup, hypers) -> (state, metrics)`: a run compiles it for
+    itself, a sweep vmaps it over the run axis. Everything here but the per-run values (seed,
+    `hypers_of`, what `finish` writes) is shared by every run of a sweep group."""
+
+    run: StageRun  # data, batch size, steps, sample grids (its step is bound by the caller)
+    setup: Any  # Stage1Setup | ACCSetup: the static configs the compiled update is specialised on
+    update: Callable  # stage1.train_step | acc.acc_step
+    shared: Any  # what the update reads and never changes: tokenizer params | acc.Frozen
+    hypers_of: Callable  # RunConfig -> its traced float settings (Stage1Hypers | ACCHypers)
+    fresh: Callable  # base key -> the initial state
+    finish: Callable  # (cfg, state, run_dir, step) -> the path of the world model written
 
 
 def _model_grid(world_model: Callable, truth_key: str, steps: int) -> Callable:
@@ -196,13 +213,8 @@ def _mesh(devices: int):
     return parallel.make_mesh(devices) if devices != 1 else None
 
 
-def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
-               eval_fn: Callable | None = None) -> dict:
-    """Stage I pretraining (cfg: a RunConfig, a YAML path or a mapping).
-    Returns {"step", "last": last metrics, "model": path, "state"}."""
-    cfg = load_config(cfg)
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+def stage1_trainable(cfg: RunConfig) -> Trainable:
+    """Stage I of `cfg` (a RunConfig) as its pieces: data, initial state, update, outputs."""
     model_cfg, t, d = cfg.model, cfg.train, cfg.data
     tok_params, tok_cfg = tokenizer(cfg)
     ds, spec = dataset(cfg, "train")
@@ -210,24 +222,45 @@ def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = No
     builder = Stage1Samples(spec, context_size=model_cfg.context_size, goals_per_obs=d.goals_per_obs,
                             min_goal_offset=d.min_goal_offset, max_goal_offset=d.max_goal_offset,
                             len_traj_pred=d.len_traj_pred)
-    start = _start(cfg, run_dir, "stage1", resume,
-                   lambda key: stage1.init_state(_initial_params(cfg, model_cfg, jax.random.fold_in(key, 1_000_003))))
-    mesh = _mesh(t.devices)
-    if mesh is not None:
-        start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(
-            start.state, mesh, fsdp=t.fsdp)))
-    step_fn = stage1.make_train_step(stage1.Stage1Setup(model_cfg, tok_cfg, t))
 
     def wm_of(st):
         return WorldModel(st["ema"], model_cfg, tok_params, tok_cfg, spec)
 
-    run = StageRun("stage1", ds, builder, t.batch_size, t.steps if max_steps is None else min(t.steps, max_steps),
-                   step=lambda st, batch, key: step_fn(st, batch, key, tok_params),
+    def finish(run_cfg, state, run_dir, step):
+        wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec)
+        path = Path(run_dir) / "model.safetensors"
+        save_model(path, wm, extra={"stage": "stage1", "step": step, "config": config.to_dict(run_cfg)})
+        return str(path)
+
+    run = StageRun("stage1", ds, builder, t.batch_size, t.steps, step=None,
                    grid=_model_grid(wm_of, "goals", cfg.log.sample_steps), world_model=wm_of, prepare=prepare)
+    return Trainable(run, stage1.Stage1Setup(model_cfg, tok_cfg, t), stage1.train_step, tok_params,
+                     lambda c: stage1.Stage1Hypers.of(c.train),
+                     lambda key: stage1.init_state(_initial_params(cfg, model_cfg, jax.random.fold_in(key, 1_000_003))),
+                     finish)
+
+
+def _total(run: StageRun, max_steps: int | None) -> StageRun:
+    return run if max_steps is None else dataclasses.replace(run, total=min(run.total, max_steps))
+
+
+def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
+               eval_fn: Callable | None = None) -> dict:
+    """Stage I pretraining (cfg: a RunConfig, a YAML path or a mapping).
+    Returns {"step", "last": last metrics, "model": path, "state"}."""
+    cfg = load_config(cfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tr = stage1_trainable(cfg)
+    start = _start(cfg, run_dir, "stage1", resume, tr.fresh)
+    mesh = _mesh(cfg.train.devices)
+    if mesh is not None:
+        start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(
+            start.state, mesh, fsdp=cfg.train.fsdp)))
+    step_fn, hypers = stage1.make_train_step(tr.setup), tr.hypers_of(cfg)
+    run = dataclasses.replace(_total(tr.run, max_steps), step=lambda st, batch, key: step_fn(st, batch, key, tr.shared, hypers))
     state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
-    wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec)
-    save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": config.to_dict(cfg)})
-    return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
+    return {"step": step, "last": last, "model": tr.finish(cfg, state, run_dir, step), "state": state}
 
 
 def _lpips_for(cfg: RunConfig):
@@ -254,12 +287,8 @@ def _rename_deltas(hb: dict) -> dict:
     return hb
 
 
-def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
-            eval_fn: Callable | None = None) -> dict:
-    """Stage II ACC + ICSD post-training of LoRA adapters on a frozen base model."""
-    cfg = load_config(cfg)
-    run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+def acc_trainable(cfg: RunConfig) -> Trainable:
+    """Stage II of `cfg` (a RunConfig) as its pieces: data, initial adapters, update, outputs."""
     base = _base_model(cfg)
     ds, spec = dataset(cfg, "train")
     ds, to_latents = _latent_cache(cfg, ds, base.tok_params, base.tok_cfg)
@@ -267,28 +296,44 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     lpips_params, lpips_cfg = _lpips_for(cfg)
     builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d.num_future, window=d.window, gap=d.gap,
                          actions=d.acc_actions)
-    start = _start(cfg, run_dir, "acc", resume,
-                   lambda key: acc.init_state(jax.random.fold_in(key, 7), base.params, a))
-    frozen = acc.Frozen(base.params, base.tok_params, lpips_params)
-    mesh = _mesh(a.devices)
-    if mesh is not None:
-        start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(start.state, mesh)))
-        frozen = parallel.put_tree(frozen, parallel.param_shardings(frozen, mesh))
-    step_fn = acc.make_acc_step(acc.ACCSetup(base.cfg, base.tok_cfg, a, lpips_cfg))
 
     def wm_of(st):
         return base.replace(params=acc.merged_params(base.params, st["lora"], a))
 
-    run = StageRun("acc", ds, builder, a.batch_size, a.steps if max_steps is None else min(a.steps, max_steps),
-                   step=lambda st, batch, key: step_fn(st, batch, key, frozen),
+    def finish(run_cfg, state, run_dir, step):
+        ra = run_cfg.acc
+        adapters = jax.device_get(state["lora"])
+        lora.save_peft(Path(run_dir) / "adapter", adapters, ra.lora, base.params)
+        merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, ra)))
+        path = Path(run_dir) / "model.safetensors"
+        save_model(path, merged, extra={"stage": "acc", "step": step, "config": config.to_dict(run_cfg)})
+        return str(path)
+
+    run = StageRun("acc", ds, builder, a.batch_size, a.steps, step=None,
                    grid=_model_grid(wm_of, "targets", a.train_steps), world_model=wm_of,
                    prepare=lambda hb: _rename_deltas(to_latents(hb)))
+    return Trainable(run, acc.ACCSetup(base.cfg, base.tok_cfg, a, lpips_cfg), acc.acc_step,
+                     acc.Frozen(base.params, base.tok_params, lpips_params), lambda c: acc.ACCHypers.of(c.acc),
+                     lambda key: acc.init_state(jax.random.fold_in(key, 7), base.params, a), finish)
+
+
+def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None, progress: bool = True,
+            eval_fn: Callable | None = None) -> dict:
+    """Stage II ACC + ICSD post-training of LoRA adapters on a frozen base model."""
+    cfg = load_config(cfg)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    tr = acc_trainable(cfg)
+    start = _start(cfg, run_dir, "acc", resume, tr.fresh)
+    frozen = tr.shared
+    mesh = _mesh(cfg.acc.devices)
+    if mesh is not None:
+        start = dataclasses.replace(start, state=parallel.put_tree(start.state, parallel.param_shardings(start.state, mesh)))
+        frozen = parallel.put_tree(frozen, parallel.param_shardings(frozen, mesh))
+    step_fn, hypers = acc.make_acc_step(tr.setup), tr.hypers_of(cfg)
+    run = dataclasses.replace(_total(tr.run, max_steps), step=lambda st, batch, key: step_fn(st, batch, key, frozen, hypers))
     state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
-    adapters = jax.device_get(state["lora"])
-    lora.save_peft(run_dir / "adapter", adapters, a.lora, base.params)
-    merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, a)))
-    save_model(run_dir / "model.safetensors", merged, extra={"stage": "acc", "step": step, "config": config.to_dict(cfg)})
-    return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
+    return {"step": step, "last": last, "model": tr.finish(cfg, state, run_dir, step), "state": state}
 
 
 def _frames(ds, n: int, seed: int) -> np.ndarray:

@@ -2,9 +2,15 @@
 the "data" axis; parameters are replicated, or (fsdp) each large leaf is split along its first
 axis that divides evenly, ZeRO-3 style, and XLA gathers it where it is used. Multi-host runs call
 `jax.distributed.initialize()` first and see every host's devices in one mesh.
+
+A sweep (`mwmjax.train.sweep`) stacks K runs on a leading axis: its mesh has axes ("runs",
+"data"), every stacked leaf is split over "runs" (whole runs per device) and each run's batch
+over "data" where devices are left over (`runs_mesh`, `shard_runs`).
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import numpy as np
@@ -71,3 +77,25 @@ def shard_batch(batch: dict, mesh: Mesh) -> dict:
 
 def put_tree(tree, shardings):
     return jax.tree_util.tree_map(lambda a, s: jax.device_put(a, s), tree, shardings)
+
+
+def runs_mesh(num_devices: int | None, runs: int, batch_size: int) -> Mesh | None:
+    """A ("runs", "data") mesh for K stacked runs: as many devices on "runs" as divide both the
+    device count and K, then as many of the rest on "data" as divide the batch. None when that
+    is one device. num_devices: None or 0 for all."""
+    devs = jax.devices()
+    n = len(devs) if num_devices in (None, 0) else num_devices
+    if n > len(devs):
+        raise MWMError(f"asked for {n} devices but JAX sees {len(devs)} ({jax.default_backend()})")
+    r = math.gcd(runs, n)
+    d = math.gcd(batch_size, n // r)
+    if r * d == 1:
+        return None
+    return Mesh(np.asarray(devs[: r * d]).reshape(r, d), ("runs", "data"))
+
+
+def shard_runs(tree, mesh: Mesh, batch: bool = False):
+    """Put a stacked tree (every leaf (K, ...)) on the mesh split over "runs"; with `batch`, the
+    second axis (each run's batch) also over "data"."""
+    spec = P("runs", "data") if batch else P("runs")
+    return jax.tree_util.tree_map(lambda a: jax.device_put(a, NamedSharding(mesh, spec)), tree)

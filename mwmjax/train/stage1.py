@@ -1,5 +1,9 @@
 """Stage I: teacher-forced diffusion pretraining of the CDiT, one jitted step.
 
+The step reads its float settings from `Stage1Hypers` (traced values, built from the config by
+`Stage1Hypers.of`), so one compiled step serves any learning rate, weight decay, clip norm or EMA
+decay, and `mwmjax.train.sweep` runs K of them as the same step under `jax.vmap`.
+
 Batch layout as NWM: each observation carries `ctx` context frames and G goals; the goals are
 flattened into the batch, each paired with its observation's context.
     obs: (B, ctx, H, W, 3) images in [-1, 1] (or "obs_latents" (B, ctx, h, w, c))
@@ -9,11 +13,11 @@ flattened into the batch, each paired with its observation's context.
 from __future__ import annotations
 
 import dataclasses
-import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mwmjax import cdit, optim
 from mwmjax import diffusion as D
@@ -48,14 +52,37 @@ class Stage1Config:
         return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
 
 
-def learning_rate(cfg, step):
-    """The schedule named by cfg.lr_schedule at `step` (updates applied so far)."""
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Stage1Hypers:
+    """The Stage I settings the step reads as traced values: () float32 each ((K,) stacked in a
+    sweep). clip_norm is read only when train.clip_norm is set (None, no clipping, is a program
+    choice). `PATHS`: the config key of each field."""
+
+    lr: Any  # the base learning rate the schedule scales
+    weight_decay: Any
+    clip_norm: Any
+    ema_decay: Any
+
+    PATHS: ClassVar[dict[str, str]] = {"lr": "train.lr", "weight_decay": "train.weight_decay",
+                                       "clip_norm": "train.clip_norm", "ema_decay": "train.ema_decay"}
+
+    @staticmethod
+    def of(cfg: Stage1Config) -> Stage1Hypers:
+        f = lambda v: np.float32(np.inf if v is None else v)
+        return Stage1Hypers(f(cfg.lr), f(cfg.weight_decay), f(cfg.clip_norm), f(cfg.ema_decay))
+
+
+def learning_rate(cfg, step, base_lr=None):
+    """The schedule named by cfg.lr_schedule at `step` (updates applied so far), scaling base_lr
+    (cfg.lr unless given; may be traced)."""
+    lr = cfg.lr if base_lr is None else base_lr
     if cfg.lr_schedule == "constant":
-        return optim.constant(step, cfg.lr)
+        return optim.constant(step, lr)
     if cfg.lr_schedule == "warmup_constant":
-        return optim.warmup_constant(step, cfg.lr, cfg.warmup)
+        return optim.warmup_constant(step, lr, cfg.warmup)
     if cfg.lr_schedule == "warmup_cosine":
-        return optim.warmup_cosine(step, cfg.lr, cfg.warmup, cfg.steps)
+        return optim.warmup_cosine(step, lr, cfg.warmup, cfg.steps)
     raise ValueError(f"unknown lr_schedule {cfg.lr_schedule!r}")
 
 
@@ -89,7 +116,7 @@ def loss_fn(params, model_cfg: cdit.CDiTConfig, schedule: D.Schedule, x_cond, x_
     n = x_start.shape[0]
     i = jax.random.randint(kt, (n,), 0, schedule.num_steps)
     noise = jax.random.normal(kn, x_start.shape, x_start.dtype)
-    fn = lambda x, t: cdit.apply(params, model_cfg, x, t, y, x_cond, rel_t)  # noqa: E731
+    fn = lambda x, t: cdit.apply(params, model_cfg, x, t, y, x_cond, rel_t)
     terms = D.training_losses(fn, schedule, x_start, i, noise)
     return jnp.mean(terms["loss"]), {"mse": jnp.mean(terms["mse"]), "vb": jnp.mean(terms["vb"])}
 
@@ -103,9 +130,12 @@ class Stage1Setup:
     train: Stage1Config
 
 
-def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup: Stage1Setup) -> tuple[dict, dict]:
-    """One Stage I update (jit it with `setup` static: `make_train_step`)."""
+def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup: Stage1Setup,
+               hypers: Stage1Hypers | None = None) -> tuple[dict, dict]:
+    """One Stage I update (jit it with `setup` static: `make_train_step`). hypers: the float
+    settings (None: `Stage1Hypers.of(setup.train)`, folded in as constants)."""
     train_cfg = setup.train
+    h = Stage1Hypers.of(train_cfg) if hypers is None else hypers
     schedule = D.make_schedule(None, train_cfg.num_diffusion_steps)
     kenc, kloss = jax.random.split(key)
     ctx, goals = encode_batch(batch, tok_params, setup.tokenizer)
@@ -113,13 +143,16 @@ def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup:
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state["params"], setup.model, schedule, x_cond, x_start, y, rel_t, kloss
     )
-    lr = learning_rate(train_cfg, state["opt"].step)
-    params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], train_cfg.adamw, lr=lr)
-    ema = optim.ema_update(state["ema"], params, train_cfg.ema_decay)
+    lr = learning_rate(train_cfg, state["opt"].step, h.lr)
+    params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], train_cfg.adamw, lr=lr,
+                                            weight_decay=h.weight_decay, clip_norm=h.clip_norm)
+    ema = optim.ema_update(state["ema"], params, h.ema_decay)
     metrics = {"loss": loss, **aux, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
     return {"params": params, "ema": ema, "opt": opt}, metrics
 
 
 def make_train_step(setup: Stage1Setup, donate: bool = True):
-    """jit(train_step) with `setup` bound: f(state, batch, key, tok_params) -> (state, metrics)."""
-    return jax.jit(functools.partial(train_step, setup=setup), donate_argnums=(0,) if donate else ())
+    """jit(train_step) with `setup` bound: f(state, batch, key, tok_params, hypers=None) -> (state, metrics)."""
+    def step(state, batch, key, tok_params, hypers=None):
+        return train_step(state, batch, key, tok_params, setup, hypers)
+    return jax.jit(step, donate_argnums=(0,) if donate else ())

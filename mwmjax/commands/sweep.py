@@ -1,0 +1,56 @@
+"""`mwm sweep stage1|acc --config CFG --grid KEY=V1,V2,... [--grid ...] --seeds N --out DIR [--set KEY=VALUE ...]`."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub):
+    p = sub.add_parser("sweep", help="train a grid of settings x seeds as stacked runs, one compiled step per group")
+    ssub = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
+    for stage, help_ in (("stage1", "Stage I runs"), ("acc", "ACC + ICSD post-training runs")):
+        q = ssub.add_parser(stage, help=help_)
+        q.add_argument("--config", required=True, help="base run config YAML (as `mwm train`) or a shipped one by name")
+        q.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                       help="a setting and its values; several --grid make the product, e.g. train.lr=3e-4,1e-3")
+        q.add_argument("--seeds", type=int, default=1, help="seeds per grid point: the config's seed + 0..N-1")
+        q.add_argument("--out", required=True, help="sweep directory (runs/<name>/, groups/, sweep.json, sweep.md)")
+        q.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                       help="override a config value for every run (YAML syntax)")
+        q.add_argument("--steps", type=int, default=None, help="stop every run after this many total steps")
+        q.add_argument("--devices", type=int, default=None,
+                       help="devices of the runs x data mesh (default: the config's train/acc.devices; 0: all)")
+        q.add_argument("--resume", action="store_true", help="continue the sweep in OUT from its group checkpoints")
+        q.add_argument("--no-progress", action="store_true", help="no progress bar")
+        q.set_defaults(func=run)
+
+
+def parse_grid(items: list[str]) -> dict[str, list[str]]:
+    """["train.lr=3e-4,1e-3", ...] -> {"train.lr": ["3e-4", "1e-3"], ...} (values stay YAML text)."""
+    from mwmjax.errors import MWMError
+
+    grid: dict[str, list[str]] = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise MWMError(f"--grid takes KEY=V1,V2,..., got {item!r}")
+        if key in grid:
+            raise MWMError(f"--grid {key} is given twice; list all its values in one --grid")
+        grid[key] = [v.strip() for v in values.split(",") if v.strip()]
+    return grid
+
+
+def run(args) -> int:
+    from mwmjax.config import override
+    from mwmjax.train import sweep
+    from mwmjax.train.config import load_config
+    from mwmjax.train.parallel import init_distributed
+
+    cfg = override(load_config(args.config), *args.set)
+    init_distributed()
+    summary = sweep.run_sweep(args.stage, cfg, parse_grid(args.grid), args.seeds, args.out, resume=args.resume,
+                              max_steps=args.steps, devices=args.devices, progress=not args.no_progress)
+    print(json.dumps({"runs": len(summary["runs"]), "groups": len(summary["groups"]), "compiles": summary["compiles"],
+                      "sweep": f"{args.out}/sweep.json"}))
+    return 0

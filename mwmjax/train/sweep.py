@@ -1,0 +1,315 @@
+"""Research sweeps as one compiled graph: K training runs stacked on a leading axis and advanced
+together by one `jax.vmap`-ed, jitted step.
+
+A sweep is a base run config, a grid of settings (the product of every `--grid KEY=V1,V2`) and
+N seeds (the config's seed + 0..N−1). Run k of a sweep is **the same run** as `mwm train` with
+its overrides: its own initial state from its seed, its own `BatchIterator` (the same data
+order), the same per-step keys `fold_in(PRNGKey(seed), step)` and the same step function —
+Stage I's `stage1.train_step` or ACC's `acc.acc_step`, which read their float settings
+(`Stage1Hypers`, `ACCHypers`: learning rate, weight decay, clip norm, EMA decay, LoRA α/r) as
+traced inputs. A solo run passes its own hypers unbatched; a sweep stacks them and vmaps the
+step over the run axis, so its numbers equal the solo runs' to float tolerance (vmap may change
+the order of float sums).
+
+Settings that change shapes or the program (model width, LoRA rank, loss kind, context state,
+the ACC truncation subset — a different schedule length —, whether to clip at all, the data, the
+tokenizer, the step count) split the runs into groups: runs whose configs agree everywhere but in
+the traced settings and the seed form one group, trained as one compiled step; groups run one
+after another. `compiles` counts the step compilations actually made.
+
+API:
+    plan(base, grid, seeds) -> [SweepRun]        the runs, their names and overrides
+    group_runs(stage, runs) -> [[run index]]      the groups, one compiled step each
+    stacked_step(update, setup) -> jitted f(states, batches, keys, hypers, shared)
+    run_sweep(stage, base, grid, seeds, out, ...) -> the summary written to sweep.json
+    seed_table(runs) -> final metrics per setting, mean ± 95 % t-interval over seeds
+    stack / unstack                               K pytrees <-> one with a leading run axis
+
+Outputs in `out`: `runs/<name>/metrics.jsonl` and `model.safetensors` (+ `adapter/` for ACC), as
+`mwm train` writes them; `groups/<g>/checkpoint.safetensors`, the whole group's stacked state,
+keys and every run's iterator position (atomic; `resume=True` continues it exactly); `sweep.json`
+(`runs` with name, seed, overrides and final metrics, `groups`, `compiles`, `table`) and
+`sweep.md`. The CLI is `mwm sweep stage1|acc --config CFG --grid KEY=V1,V2 --seeds N --out DIR`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import itertools
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import yaml
+
+from mwmjax import config
+from mwmjax.data import BatchIterator
+from mwmjax.errors import MWMError
+from mwmjax.files import write_json, write_text
+from mwmjax.stats import t_quantile
+from mwmjax.train import acc, checkpoint, loop, parallel, stage1
+from mwmjax.train.config import RunConfig, load_config
+
+# stage -> (its Trainable builder, its traced settings)
+STAGES = {"stage1": (loop.stage1_trainable, stage1.Stage1Hypers), "acc": (loop.acc_trainable, acc.ACCHypers)}
+NOT_TABLED = ("step", "steps_per_s", "lr", "k")  # bookkeeping, not results
+TRACE_COUNT: collections.Counter = collections.Counter()  # stacked-step traces (= compilations)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepRun:
+    name: str
+    seed: int
+    overrides: dict  # {dotted key: value} of the grid point (the seed apart)
+    cfg: RunConfig
+
+
+def _get(cfg, path: str):
+    for k in path.split("."):
+        cfg = getattr(cfg, k)
+    return cfg
+
+
+def _label(v) -> str:
+    return json.dumps(v) if isinstance(v, (list, tuple, dict)) else str(v)
+
+
+def plan(base: RunConfig, grid: dict[str, list], seeds: int) -> list[SweepRun]:
+    """Every grid point (the product, in the order given) × seeds base.seed + 0..seeds−1. Grid
+    values are Python values or YAML scalars as text ("3e-4"); each is converted to its field's
+    type, and the run's overrides record the converted value."""
+    if seeds < 1:
+        raise MWMError(f"a sweep needs at least one seed, got --seeds {seeds}")
+    for key, values in grid.items():
+        if not values:
+            raise MWMError(f"grid key {key!r} has no values; write it as {key}=V1,V2,...")
+    runs = []
+    for point in itertools.product(*grid.values()):
+        cfg = base
+        for key, v in zip(grid, point):
+            cfg = config.with_value(cfg, key, yaml.safe_load(v) if isinstance(v, str) else v)
+        overrides = {key: config.to_dict(_get(cfg, key)) for key in grid}
+        for s in range(seeds):
+            seed = base.seed + s
+            parts = [f"{k}={_label(v)}" for k, v in overrides.items()] + [f"seed={seed}"]
+            name = "_".join(parts).replace("/", "-").replace(" ", "")
+            runs.append(SweepRun(name, seed, overrides, config.with_value(cfg, "seed", seed)))
+    names = [r.name for r in runs]
+    if len(set(names)) != len(names):
+        raise MWMError("the grid names two runs alike (a value given twice?); give each value once")
+    return runs
+
+
+def _program(stage: str, cfg: RunConfig) -> str:
+    """What a compiled step depends on: the config without its seed and traced settings (whether
+    clipping happens at all stays, as it changes the program)."""
+    d = config.to_dict(cfg)
+    del d["seed"]
+    for path in STAGES[stage][1].PATHS.values():
+        *head, leaf = path.split(".")
+        node = d
+        for k in head:
+            node = node[k]
+        if node[leaf] is not None:
+            node[leaf] = "<traced>"
+    return json.dumps(d, sort_keys=True)
+
+
+def group_runs(stage: str, runs: list[SweepRun]) -> list[list[int]]:
+    """Indices of the runs that share one compiled step, groups in order of first appearance."""
+    groups: dict[str, list[int]] = {}
+    for i, r in enumerate(runs):
+        groups.setdefault(_program(stage, r.cfg), []).append(i)
+    return list(groups.values())
+
+
+def stack(trees: list) -> Any:
+    """K pytrees of equal structure -> one with a leading run axis (K, ...) on every leaf."""
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+
+
+def unstack(tree, k: int) -> Any:
+    """Run k of a stacked pytree."""
+    return jax.tree_util.tree_map(lambda a: a[k], tree)
+
+
+def stacked_step(update, setup, donate: bool = True):
+    """The per-run `update(state, batch, key, shared, setup, hypers)` vmapped over the run axis
+    and jitted: f(states, batches, keys, hypers, shared) -> (states, metrics), every argument but
+    `shared` (the frozen values every run reads) with a leading run axis."""
+    def one(state, batch, key, hypers, shared):
+        return update(state, batch, key, shared, setup, hypers)
+
+    def step(states, batches, keys, hypers, shared):
+        TRACE_COUNT["step"] += 1
+        return jax.vmap(one, in_axes=(0, 0, 0, 0, None))(states, batches, keys, hypers, shared)
+
+    return jax.jit(step, donate_argnums=(0,) if donate else ())
+
+
+def _step_keys(keys, step: int):
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, step)
+
+
+def _fingerprint(runs: list[SweepRun]) -> dict:
+    """What a group checkpoint must match to be resumed: every run's config."""
+    return {"runs": [config.to_dict(r.cfg) for r in runs]}
+
+
+def _train_group(stage: str, runs: list[SweepRun], out: Path, gi: int, *, resume: bool, max_steps, devices,
+                 progress: bool) -> None:
+    """Train one group's runs as one stacked state and write each run's outputs."""
+    build, _ = STAGES[stage]
+    cfg0 = runs[0].cfg
+    tr = build(cfg0)
+    run = tr.run if max_steps is None else dataclasses.replace(tr.run, total=min(tr.run.total, max_steps))
+    gdir, tag = out / "groups" / str(gi), f"sweep-{stage}"
+    dirs = [out / "runs" / r.name for r in runs]
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    its = [BatchIterator(run.dataset, run.builder, run.batch_size, seed=r.cfg.seed, num_workers=cfg0.data.num_workers)
+           for r in runs]
+    if resume and (gdir / checkpoint.FILENAME).exists():
+        state, keys, step, it_states = checkpoint.load(gdir, stage=tag, config=_fingerprint(runs), check_keys=("runs",))
+        for it, s in zip(its, it_states["runs"]):
+            it.load_state_dict(s)
+    else:
+        keys = np.stack([np.asarray(jax.random.PRNGKey(r.cfg.seed)) for r in runs])
+        state, step = stack([tr.fresh(jax.random.PRNGKey(r.cfg.seed)) for r in runs]), 0
+    hypers = stack([tr.hypers_of(r.cfg) for r in runs])
+    shared = tr.shared
+    mesh = parallel.runs_mesh(devices, len(runs), run.batch_size)
+    if mesh is not None:
+        state, keys, hypers = (parallel.shard_runs(x, mesh) for x in (state, keys, hypers))
+        shared = parallel.put_tree(shared, parallel.param_shardings(shared, mesh))
+    else:
+        state = jax.device_put(state)
+    fn = stacked_step(tr.update, tr.setup)
+    lg = cfg0.log
+    try:
+        bar = loop._progress(run.total, step, f"sweep {stage} group {gi}", progress)
+        t0, n0 = time.perf_counter(), step
+        while step < run.total:
+            hbs = [run.prepare(next(it)) for it in its]
+            batch = {k: np.stack([hb[k] for hb in hbs]) for k in hbs[0] if k not in ("traj", "t")}
+            batch = parallel.shard_runs(batch, mesh, batch=True) if mesh is not None else jax.device_put(batch)
+            k = _step_keys(keys, step)
+            state, m = fn(state, batch, parallel.shard_runs(k, mesh) if mesh is not None else k, hypers, shared)
+            step += 1
+            if step % lg.every == 0 or step == run.total:
+                m = jax.device_get(m)
+                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
+                for i, d in enumerate(dirs):
+                    loop._append_jsonl(d / "metrics.jsonl", {"step": step, **{n: float(v[i]) for n, v in m.items()},
+                                                             "steps_per_s": rate})
+                bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}", it_s=f"{rate:.2f}")
+            bar.update(1)
+            if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
+                for i, d in enumerate(dirs):
+                    loop.write_grid(d / "samples" / f"step_{step:06d}.png", run.grid(unstack(state, i), hbs[i], step))
+            if step % lg.ckpt_every == 0 or step == run.total:
+                checkpoint.save(gdir, stage=tag, step=step, state=state, key=keys,
+                                iterator_state={"runs": [it.state_dict() for it in its]}, config=_fingerprint(runs))
+        bar.close()
+    finally:
+        for it in its:
+            it.close()
+    host = jax.device_get(state)
+    for i, (r, d) in enumerate(zip(runs, dirs)):
+        tr.finish(r.cfg, unstack(host, i), d, step)
+
+
+def _final(run_dir: Path) -> dict:
+    """The last metrics row of a run."""
+    path = run_dir / "metrics.jsonl"
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+    rows = [r for r in rows if "loss" in r]
+    if not rows:
+        raise MWMError(f"{path} holds no metrics; the run did not train (rerun the sweep without --resume)")
+    return rows[-1]
+
+
+def seed_table(runs: list[dict], level: float = 0.95) -> list[dict]:
+    """Final metrics per setting (runs with equal overrides, i.e. differing only by seed): for
+    each metric the mean over seeds and its `level` t-interval (mean ± t·sd/√n; None for one
+    seed). runs: sweep.json's run entries ({"overrides", "final"})."""
+    settings: dict[str, list[dict]] = {}
+    for r in runs:
+        settings.setdefault(json.dumps(r["overrides"], sort_keys=True), []).append(r)
+    table = []
+    for members in settings.values():
+        n = len(members)
+        metrics = {}
+        for name in (m for m in members[0]["final"] if m not in NOT_TABLED):
+            v = np.array([r["final"][name] for r in members], np.float64)
+            mean = float(v.mean())
+            if n > 1:
+                half = t_quantile(level, n - 1) * float(v.std(ddof=1)) / math.sqrt(n)
+                ci = [mean - half, mean + half]
+            else:
+                ci = None
+            metrics[name] = {"mean": mean, "ci95": ci, "values": v.tolist()}
+        table.append({"overrides": members[0]["overrides"], "n": n, "seeds": [r["seed"] for r in members],
+                      "metrics": metrics})
+    return table
+
+
+def sweep_markdown(summary: dict) -> str:
+    from mwmjax.evaluate.common import markdown_table
+
+    table = summary["table"]
+    metrics = list(table[0]["metrics"]) if table else []
+    keys = list(table[0]["overrides"]) if table else []
+
+    def cell(e):
+        if e["ci95"] is None:
+            return f"{e['mean']:.5g}"
+        return f"{e['mean']:.5g} ± {(e['ci95'][1] - e['ci95'][0]) / 2:.2g}"
+
+    rows = [[_label(t["overrides"][k]) for k in keys] + [t["n"]] + [cell(t["metrics"][m]) for m in metrics]
+            for t in table]
+    return (f"# Sweep — {summary['stage']}, {len(summary['runs'])} runs, {len(summary['groups'])} groups, "
+            f"{summary['compiles']} step compilations\n\nFinal metrics per setting: mean ± half-width of the 95 % "
+            "t-interval over seeds.\n\n" + markdown_table(keys + ["seeds"] + metrics, rows))
+
+
+def run_sweep(stage: str, base, grid: dict[str, list], seeds: int, out, *, resume: bool = False,
+              max_steps: int | None = None, devices: int | None = None, progress: bool = True) -> dict:
+    """Train every run of the sweep (see the module doc) and write its outputs into `out`.
+
+    base: a RunConfig, YAML path or mapping; grid: {dotted key: [values]}; devices: the mesh
+    size (None: the config's train.devices / acc.devices; 0: all). Returns the sweep.json summary."""
+    if stage not in STAGES:
+        raise MWMError(f"mwm sweep trains {' or '.join(STAGES)}, not {stage!r}")
+    base = load_config(base)
+    if base.stage not in (None, stage):
+        raise MWMError(f"the config is a {base.stage!r} config; sweep it with `mwm sweep {base.stage}`")
+    if stage == "stage1" and base.train.fsdp:
+        raise MWMError("a sweep shards whole runs over devices, not parameters: set train.fsdp=false")
+    out = Path(out)
+    if not resume and ((out / "groups").exists() or (out / "sweep.json").exists()):
+        raise MWMError(f"{out} already holds a sweep: pass --resume to continue it, or choose another --out")
+    runs = plan(base, grid, seeds)
+    groups = group_runs(stage, runs)
+    if devices is None:
+        devices = base.train.devices if stage == "stage1" else base.acc.devices
+    traces = TRACE_COUNT["step"]
+    for gi, members in enumerate(groups):
+        _train_group(stage, [runs[i] for i in members], out, gi, resume=resume, max_steps=max_steps, devices=devices,
+                     progress=progress)
+    entries = [{"name": r.name, "seed": r.seed, "overrides": r.overrides, "group": gi,
+                "final": _final(out / "runs" / r.name), "model": str(out / "runs" / r.name / "model.safetensors")}
+               for gi, members in enumerate(groups) for r in (runs[i] for i in members)]
+    entries.sort(key=lambda e: [r.name for r in runs].index(e["name"]))
+    summary = {"stage": stage, "grid": {k: list(vals) for k, vals in grid.items()},
+               "seeds": [base.seed + s for s in range(seeds)], "base_config": config.to_dict(base),
+               "runs": entries, "groups": [{"runs": [runs[i].name for i in members]} for members in groups],
+               "compiles": TRACE_COUNT["step"] - traces, "table": seed_table(entries)}
+    write_json(out / "sweep.json", summary)
+    write_text(out / "sweep.md", sweep_markdown(summary))
+    return summary
