@@ -71,6 +71,11 @@ def test_plan_names_overrides_and_seeds():
         sweep.plan(base, {"train.lr": ["1e-3", "0.001"]}, 1)
     with pytest.raises(MWMError, match="seed"):
         sweep.plan(base, {}, 0)
+    with pytest.raises(MWMError, match="no values"):
+        sweep.plan(base, {"train.lr": []}, 1)
+    listed = sweep.plan(base, [{"train.lr": "1e-3"}, {"train.lr": 1e-4, "train.ema_decay": 0.5}, {}], 1)
+    assert [r.overrides for r in listed] == [{"train.lr": 1e-3}, {"train.lr": 1e-4, "train.ema_decay": 0.5}, {}]
+    assert listed[2].name == "seed=0" and listed[1].cfg.train.ema_decay == 0.5 and listed[2].cfg == base
     assert parse_grid(["train.lr=3e-4, 1e-3", "acc.loss=l1,l2"]) == {"train.lr": ["3e-4", "1e-3"], "acc.loss": ["l1", "l2"]}
     for bad in (["train.lr"], ["=1,2"], ["a=1", "a=2"]):
         with pytest.raises(MWMError):
@@ -149,13 +154,6 @@ def test_sweep_resume_is_exact(tmp_path):
                         resume=True, progress=False)
 
 
-def test_two_groups_compile_twice(tmp_path):
-    cfg = load_config(TINY)
-    s = sweep.run_sweep("stage1", cfg, {"train.clip_norm": ["null", "1.0"]}, 1, tmp_path / "g", max_steps=1,
-                        progress=False)
-    assert len(s["groups"]) == 2 and s["compiles"] == 2 and [r["group"] for r in s["runs"]] == [0, 1]
-
-
 @pytest.fixture(scope="module")
 def base_model(tmp_path_factory):
     d = tmp_path_factory.mktemp("base")
@@ -185,11 +183,15 @@ def test_acc_sweep_runs_are_the_solo_runs(tmp_path, base_model):
         assert peft["lora_alpha"] == r["overrides"]["acc.lora.alpha"]
 
 
-def test_cli_sweep(tmp_path, capsys):
-    assert main(["sweep", "stage1", "--config", str(TINY), "--grid", "train.lr=3e-4,1e-3", "--seeds", "1", "--out",
+def test_cli_sweep_with_two_groups(tmp_path, capsys):
+    """Clipping on or off is a program choice: two groups, two compilations."""
+    assert main(["sweep", "stage1", "--config", str(TINY), "--grid", "train.clip_norm=null,1.0", "--seeds", "1", "--out",
                  str(tmp_path / "d"), "--steps", "1", "--set", "train.batch_size=2", "--no-progress"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out == {"runs": 2, "groups": 1, "compiles": 1, "sweep": f"{tmp_path / 'd'}/sweep.json"}
+    assert out == {"runs": 2, "groups": 2, "compiles": 2, "sweep": f"{tmp_path / 'd'}/sweep.json"}
+    s = json.loads((tmp_path / "d" / "sweep.json").read_text())
+    assert [r["group"] for r in s["runs"]] == [0, 1] and [r["overrides"] for r in s["runs"]] == [
+        {"train.clip_norm": None}, {"train.clip_norm": 1.0}]
     assert main(["sweep", "acc", "--config", str(TINY), "--out", str(tmp_path / "e")]) == 2
     assert "mwm sweep stage1" in capsys.readouterr().err
 

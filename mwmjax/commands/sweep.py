@@ -43,11 +43,15 @@ def parse_grid(items: list[str]) -> dict[str, list[str]]:
 
 def run(args) -> int:
     from mwmjax.config import override
+    from mwmjax.errors import MWMError
     from mwmjax.train import sweep
     from mwmjax.train.config import load_config
     from mwmjax.train.parallel import init_distributed
 
-    cfg = override(load_config(args.config), *args.set)
+    cfg = load_config(args.config)
+    if cfg.stage not in (None, args.stage):
+        raise MWMError(f"{args.config} is a {cfg.stage!r} config; sweep it with `mwm sweep {cfg.stage}`")
+    cfg = override(cfg, *args.set)
     init_distributed()
     summary = sweep.run_sweep(args.stage, cfg, parse_grid(args.grid), args.seeds, args.out, resume=args.resume,
                               max_steps=args.steps, devices=args.devices, progress=not args.no_progress)

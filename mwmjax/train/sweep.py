@@ -18,7 +18,8 @@ the traced settings and the seed form one group, trained as one compiled step; g
 after another. `compiles` counts the step compilations actually made.
 
 API:
-    plan(base, grid, seeds) -> [SweepRun]        the runs, their names and overrides
+    plan(base, grid, seeds) -> [SweepRun]        the runs, their names and overrides (grid: the
+                                                  product of {key: [values]}, or a list of settings)
     group_runs(stage, runs) -> [[run index]]      the groups, one compiled step each
     stacked_step(update, setup) -> jitted f(states, batches, keys, hypers, shared)
     run_sweep(stage, base, grid, seeds, out, ...) -> the summary written to sweep.json
@@ -79,21 +80,29 @@ def _label(v) -> str:
     return json.dumps(v) if isinstance(v, (list, tuple, dict)) else str(v)
 
 
-def plan(base: RunConfig, grid: dict[str, list], seeds: int) -> list[SweepRun]:
-    """Every grid point (the product, in the order given) × seeds base.seed + 0..seeds−1. Grid
-    values are Python values or YAML scalars as text ("3e-4"); each is converted to its field's
-    type, and the run's overrides record the converted value."""
+def points(grid: dict[str, list] | list[dict]) -> list[dict]:
+    """The settings of a sweep: a grid {key: [values]} is the product of its values (in the order
+    given); a list of {key: value} mappings is taken as it is (e.g. a set of named ablations)."""
+    if isinstance(grid, dict):
+        for key, values in grid.items():
+            if not values:
+                raise MWMError(f"grid key {key!r} has no values; write it as {key}=V1,V2,...")
+        return [dict(zip(grid, p)) for p in itertools.product(*grid.values())]
+    return [dict(p) for p in grid]
+
+
+def plan(base: RunConfig, grid: dict[str, list] | list[dict], seeds: int) -> list[SweepRun]:
+    """Every point of the grid (`points`) × seeds base.seed + 0..seeds−1. Values are Python
+    values or YAML scalars as text ("3e-4"); each is converted to its field's type, and the run's
+    overrides record the converted value."""
     if seeds < 1:
         raise MWMError(f"a sweep needs at least one seed, got --seeds {seeds}")
-    for key, values in grid.items():
-        if not values:
-            raise MWMError(f"grid key {key!r} has no values; write it as {key}=V1,V2,...")
     runs = []
-    for point in itertools.product(*grid.values()):
+    for point in points(grid):
         cfg = base
-        for key, v in zip(grid, point):
+        for key, v in point.items():
             cfg = config.with_value(cfg, key, yaml.safe_load(v) if isinstance(v, str) else v)
-        overrides = {key: config.to_dict(_get(cfg, key)) for key in grid}
+        overrides = {key: config.to_dict(_get(cfg, key)) for key in point}
         for s in range(seeds):
             seed = base.seed + s
             parts = [f"{k}={_label(v)}" for k, v in overrides.items()] + [f"seed={seed}"]
@@ -278,17 +287,16 @@ def sweep_markdown(summary: dict) -> str:
             "t-interval over seeds.\n\n" + markdown_table(keys + ["seeds"] + metrics, rows))
 
 
-def run_sweep(stage: str, base, grid: dict[str, list], seeds: int, out, *, resume: bool = False,
+def run_sweep(stage: str, base, grid: dict[str, list] | list[dict], seeds: int, out, *, resume: bool = False,
               max_steps: int | None = None, devices: int | None = None, progress: bool = True) -> dict:
     """Train every run of the sweep (see the module doc) and write its outputs into `out`.
 
-    base: a RunConfig, YAML path or mapping; grid: {dotted key: [values]}; devices: the mesh
+    base: a RunConfig, YAML path or mapping; grid: {dotted key: [values]} (their product) or a
+    list of {dotted key: value} settings (`points`); devices: the mesh
     size (None: the config's train.devices / acc.devices; 0: all). Returns the sweep.json summary."""
     if stage not in STAGES:
         raise MWMError(f"mwm sweep trains {' or '.join(STAGES)}, not {stage!r}")
     base = load_config(base)
-    if base.stage not in (None, stage):
-        raise MWMError(f"the config is a {base.stage!r} config; sweep it with `mwm sweep {base.stage}`")
     if stage == "stage1" and base.train.fsdp:
         raise MWMError("a sweep shards whole runs over devices, not parameters: set train.fsdp=false")
     out = Path(out)
@@ -306,7 +314,7 @@ def run_sweep(stage: str, base, grid: dict[str, list], seeds: int, out, *, resum
                 "final": _final(out / "runs" / r.name), "model": str(out / "runs" / r.name / "model.safetensors")}
                for gi, members in enumerate(groups) for r in (runs[i] for i in members)]
     entries.sort(key=lambda e: [r.name for r in runs].index(e["name"]))
-    summary = {"stage": stage, "grid": {k: list(vals) for k, vals in grid.items()},
+    summary = {"stage": stage, "grid": {k: list(v) for k, v in grid.items()} if isinstance(grid, dict) else points(grid),
                "seeds": [base.seed + s for s in range(seeds)], "base_config": config.to_dict(base),
                "runs": entries, "groups": [{"runs": [runs[i].name for i in members]} for members in groups],
                "compiles": TRACE_COUNT["step"] - traces, "table": seed_table(entries)}
