@@ -33,7 +33,7 @@ from mwmjax.tokenizer import pixel_tokenizer
 from mwmjax.train import acc, stage1, sweep
 
 # name -> (CDiT, space-to-depth, Stage I batch, goals, ACC batch); 32×32 frames.
-# demo: mwmjax/configs/demo_stage1.yaml / demo_acc.yaml; tiny: experiments/configs/tiny_stage1.yaml's sizes
+# demo: mwmjax/configs/demo_stage1.yaml / demo_acc.yaml; tiny: tiny_stage1.yaml's width, depth, context and batch
 MODELS = {
     "demo": (cdit.CDiTConfig(input_size=16, in_channels=12, hidden_size=64, depth=4, num_heads=4, context_size=4),
              2, 8, 4, 4),
