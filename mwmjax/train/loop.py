@@ -4,6 +4,10 @@ sample grids, evaluation hook, atomic checkpoints and exact resume.
 Per-step randomness is `fold_in(base_key, step)` and the data order is a function of (seed,
 position), so a run resumed from a checkpoint continues bit-for-bit.
 
+`stage1_trainable` / `acc_trainable` build a stage's pieces (`Trainable`: data, initial state, the
+pure update with its static setup, shared values and traced settings, the outputs); `run_stage1`
+/ `run_acc` drive one run from them and `mwmjax.train.sweep` stacks K.
+
 Outputs in the run directory: `metrics.jsonl`, `samples/step_XXXXXX.png` (context | prediction |
 truth), `checkpoint.safetensors` (resume), `model.safetensors` (the world model to evaluate and
 plan with: Stage I's EMA weights; Stage II's backbone with the adapters merged) and, for Stage II,
@@ -35,13 +39,13 @@ from mwmjax.train import acc, checkpoint, parallel, stage1
 from mwmjax.train.config import RunConfig, dataset, load_config, tokenizer
 
 
-def _progress(total: int, initial: int, desc: str, enabled: bool):
+def progress_bar(total: int, initial: int, desc: str, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, disable=not enabled, dynamic_ncols=True, leave=True)
 
 
-def _append_jsonl(path: Path, row: dict) -> None:
+def append_jsonl(path: Path, row: dict) -> None:
     with open(path, "a") as f:
         f.write(json.dumps(row) + "\n")
 
@@ -186,7 +190,7 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
     with BatchIterator(run.dataset, run.builder, run.batch_size, seed=cfg.seed, num_workers=cfg.data.num_workers) as it:
         if start.iterator is not None:
             it.load_state_dict(start.iterator)
-        bar = _progress(run.total, step, run.stage, progress)
+        bar = progress_bar(run.total, step, run.stage, progress)
         t0, n0 = time.perf_counter(), step
         while step < run.total:
             hb = run.prepare(next(it))
@@ -195,13 +199,13 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
             if step % lg.every == 0 or step == run.total:
                 last = {k: float(v) for k, v in m.items()}
                 rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
+                append_jsonl(run_dir / "metrics.jsonl", {"step": step, **last, "steps_per_s": rate})
                 bar.set_postfix(loss=f"{last['loss']:.4f}", it_s=f"{rate:.2f}")
             bar.update(1)
             if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
                 write_grid(run_dir / "samples" / f"step_{step:06d}.png", run.grid(state, hb, step))
             if eval_fn is not None and lg.eval_every and step % lg.eval_every == 0:
-                _append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(run.world_model(state), step)})
+                append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(run.world_model(state), step)})
             if step % lg.ckpt_every == 0 or step == run.total:
                 checkpoint.save(run_dir, stage=run.stage, step=step, state=state, key=start.key,
                                 iterator_state=it.state_dict(), config=saved)

@@ -170,52 +170,57 @@ def _fingerprint(runs: list[SweepRun]) -> dict:
     return {"runs": [config.to_dict(r.cfg) for r in runs]}
 
 
+def _start(tr, runs: list[SweepRun], its: list, gdir: Path, tag: str, resume: bool):
+    """-> (stacked state, stacked base keys (K, 2), step): the group's checkpoint (its iterators
+    moved to their saved positions) when resuming and one exists, else each run's fresh state."""
+    if resume and (gdir / checkpoint.FILENAME).exists():
+        state, keys, step, it_states = checkpoint.load(gdir, stage=tag, config=_fingerprint(runs), check_keys=("runs",))
+        for it, s in zip(its, it_states["runs"]):
+            it.load_state_dict(s)
+        return state, keys, step
+    keys = [jax.random.PRNGKey(r.cfg.seed) for r in runs]
+    return stack([tr.fresh(k) for k in keys]), stack(keys), 0
+
+
 def _train_group(stage: str, runs: list[SweepRun], out: Path, gi: int, *, resume: bool, max_steps, devices,
                  progress: bool) -> None:
-    """Train one group's runs as one stacked state and write each run's outputs."""
+    """Train one group's runs as one stacked state and write each run's outputs: the loop of
+    `loop._drive` with K iterators, K keys and per-run metrics rows."""
     build, _ = STAGES[stage]
-    cfg0 = runs[0].cfg
+    cfg0 = runs[0].cfg  # the group's runs differ from it only in seed and traced settings
     tr = build(cfg0)
     run = tr.run if max_steps is None else dataclasses.replace(tr.run, total=min(tr.run.total, max_steps))
-    gdir, tag = out / "groups" / str(gi), f"sweep-{stage}"
+    gdir, tag, lg = out / "groups" / str(gi), f"sweep-{stage}", cfg0.log
     dirs = [out / "runs" / r.name for r in runs]
     for d in dirs:
         d.mkdir(parents=True, exist_ok=True)
     its = [BatchIterator(run.dataset, run.builder, run.batch_size, seed=r.cfg.seed, num_workers=cfg0.data.num_workers)
            for r in runs]
-    if resume and (gdir / checkpoint.FILENAME).exists():
-        state, keys, step, it_states = checkpoint.load(gdir, stage=tag, config=_fingerprint(runs), check_keys=("runs",))
-        for it, s in zip(its, it_states["runs"]):
-            it.load_state_dict(s)
-    else:
-        keys = np.stack([np.asarray(jax.random.PRNGKey(r.cfg.seed)) for r in runs])
-        state, step = stack([tr.fresh(jax.random.PRNGKey(r.cfg.seed)) for r in runs]), 0
-    hypers = stack([tr.hypers_of(r.cfg) for r in runs])
-    shared = tr.shared
-    mesh = parallel.runs_mesh(devices, len(runs), run.batch_size)
-    if mesh is not None:
-        state, keys, hypers = (parallel.shard_runs(x, mesh) for x in (state, keys, hypers))
-        shared = parallel.put_tree(shared, parallel.param_shardings(shared, mesh))
-    else:
-        state = jax.device_put(state)
-    fn = stacked_step(tr.update, tr.setup)
-    lg = cfg0.log
     try:
-        bar = loop._progress(run.total, step, f"sweep {stage} group {gi}", progress)
+        state, keys, step = _start(tr, runs, its, gdir, tag, resume)
+        hypers, shared = stack([tr.hypers_of(r.cfg) for r in runs]), tr.shared
+        mesh = parallel.runs_mesh(devices, len(runs), run.batch_size)
+        if mesh is None:
+            place = place_batch = jax.device_put
+        else:
+            place = lambda tree: parallel.shard_runs(tree, mesh)
+            place_batch = lambda tree: parallel.shard_runs(tree, mesh, batch=True)
+            shared = parallel.put_tree(shared, parallel.param_shardings(shared, mesh))
+        state, keys, hypers = place(state), place(keys), place(hypers)
+        fn = stacked_step(tr.update, tr.setup)
+        bar = loop.progress_bar(run.total, step, f"sweep {stage} group {gi}", progress)
         t0, n0 = time.perf_counter(), step
         while step < run.total:
             hbs = [run.prepare(next(it)) for it in its]
             batch = {k: np.stack([hb[k] for hb in hbs]) for k in hbs[0] if k not in ("traj", "t")}
-            batch = parallel.shard_runs(batch, mesh, batch=True) if mesh is not None else jax.device_put(batch)
-            k = _step_keys(keys, step)
-            state, m = fn(state, batch, parallel.shard_runs(k, mesh) if mesh is not None else k, hypers, shared)
+            state, m = fn(state, place_batch(batch), place(_step_keys(keys, step)), hypers, shared)
             step += 1
             if step % lg.every == 0 or step == run.total:
                 m = jax.device_get(m)
-                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)
+                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)  # steps of the group (and of each run)
                 for i, d in enumerate(dirs):
-                    loop._append_jsonl(d / "metrics.jsonl", {"step": step, **{n: float(v[i]) for n, v in m.items()},
-                                                             "steps_per_s": rate})
+                    loop.append_jsonl(d / "metrics.jsonl", {"step": step, **{n: float(v[i]) for n, v in m.items()},
+                                                            "steps_per_s": rate})
                 bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}", it_s=f"{rate:.2f}")
             bar.update(1)
             if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
