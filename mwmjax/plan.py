@@ -1,4 +1,5 @@
-"""Rollouts of a world model and NWM's CEM planner, each one compiled graph.
+"""Rollouts of a world model, NWM's CEM planner and the ranking of given candidates, each one
+compiled graph.
 
 Rollout: predict the next latent from the context window, append it, drop the oldest frame,
 repeat (`lax.scan` over steps, batched over rows). Time mode jumps from the true context straight
@@ -11,6 +12,10 @@ frame to the goal image; "best" or "mean" over repeats), and the top-k refit mu 
 plan for a batch of episodes — iterations × samples × repeats × rollout steps × denoising steps —
 is one jitted function; `CEMConfig.chunk` bounds how many candidates run through the model at
 once (`lax.map` over chunks).
+
+Ranking (`rank`): given candidate action sequences (E episodes × N candidates × L steps, e.g. a
+policy's proposals) are rolled out and scored by the same function as the CEM's candidates
+(`score_rollouts`), giving per-candidate scores and the best.
 
 Keys: every episode has its own key (one key is split into E), every rollout row has its own key
 derived from its episode's, and every draw is `fold_in(row_key, step)`, so a candidate's prediction
@@ -50,7 +55,7 @@ REL_T_SCALE = 128.0  # NWM's fixed relative-time divisor
 CONTEXT_MODES = ("latent", "pixel")
 
 # Incremented each time the CEM core is traced (a compilation); tests read it.
-TRACE_COUNT = {"cem": 0, "rollout": 0}
+TRACE_COUNT = {"cem": 0, "rollout": 0, "rank": 0}
 
 
 # ============================================================================ model helpers
@@ -424,6 +429,54 @@ def _std(x, axis):
     return jnp.std(x, axis=axis, ddof=1)
 
 
+def candidate_keys(episode_keys, repeats: int, n: int):
+    """(E,) episode keys -> (E, R, N) rollout keys: split(fold_in(k_e, 1), R·N) in (repeat,
+    candidate) order. A CEM iteration draws its rollouts' keys this way from its iteration keys, so
+    `rank` with those keys reproduces the iteration's scores."""
+    rows = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), repeats * n))(episode_keys)
+    return rows.reshape((episode_keys.shape[0], repeats, n) + rows.shape[2:])
+
+
+def score_rollouts(wm: WorldModel, ctx, goal_state, deltas, n_steps, keys, scorer, sampler: SamplerConfig, *,
+                   context: str = "latent", chunk: int = 0, keep_latents: bool = False):
+    """Roll out and score N candidate action sequences per episode, R times each: the one rollout
+    and scoring path of the CEM and of `rank`.
+
+    ctx (E, ctx, h, w, c) · goal_state: `scorer.prepare(goals)`, leaves (E, ...) · deltas
+    (E, N, L, 3) normalised per-step actions · n_steps (E, N) active steps in 1..L · keys (E, R, N)
+    one key per rollout. -> (raw scores (E, R, N), terminal latents (E, R, N, h, w, c) or None).
+    Rows run `chunk` at a time (0: all at once) in (E, R, N) order.
+    """
+    e, n, lt = deltas.shape[:3]
+    r = keys.shape[1]
+    amin, amax = action_bounds(wm)
+    pos, yaw = plan_path(deltas.reshape(e * n, lt, 3), n_steps.reshape(e * n), amin, amax)
+
+    def rep(a):  # (E·N, ...) -> (E·R·N, ...), candidates repeated R times within their episode
+        a = a.reshape((e, 1, n) + a.shape[1:])
+        return jnp.broadcast_to(a, (e, r) + a.shape[2:]).reshape((e * r * n,) + a.shape[3:])
+
+    def evaluate(batch):
+        ep, d, p, y, k, m = batch
+        term = rollout(wm, ctx[ep], d, 1.0 / REL_T_SCALE, k, sampler, context=context, return_all=False, n_active=m)
+        img = decode_frames(wm, term) if scorer.needs_image else None
+        g = jax.tree_util.tree_map(lambda a: a[ep], goal_state)
+        score = jnp.asarray(scorer(term, img, p, y, g), jnp.float32)
+        return (score, term) if keep_latents else (score,)
+
+    ep = jnp.repeat(jnp.arange(e), r * n)
+    rows = keys.reshape((e * r * n,) + keys.shape[3:])
+    out = chunked_map(evaluate, (ep, rep(deltas.reshape(e * n, lt, 3)), rep(pos), rep(yaw), rows,
+                                 rep(n_steps.reshape(e * n))), chunk)
+    lat = out[1].reshape((e, r, n) + out[1].shape[1:]) if keep_latents else None
+    return out[0].reshape(e, r, n), lat
+
+
+def aggregate_repeats(raw, how: str):
+    """(E, R, N) raw scores -> (E, N): the best ("best") or the mean ("mean") over repeats."""
+    return jnp.max(raw, axis=1) if how == "best" else jnp.mean(raw, axis=1)
+
+
 def _cem_core(wm: WorldModel, ctx, goal, keys, mu0, std0, n_steps, scorer, cfg: CEMConfig, goal_kind: str):
     """keys: (E,) episode keys; every draw of episode e derives from keys[e] alone."""
     TRACE_COUNT["cem"] += 1
@@ -433,38 +486,17 @@ def _cem_core(wm: WorldModel, ctx, goal, keys, mu0, std0, n_steps, scorer, cfg: 
     if goal_kind == "latent":
         goal = decode_frames(wm, goal)
     goal_state = scorer.prepare(goal)
-    rel = 1.0 / REL_T_SCALE
-
-    def evaluate(batch):
-        ep, deltas, pos, yaw, keys, n = batch
-        term = rollout(wm, ctx[ep], deltas, rel, keys, cfg.sampler, context=cfg.context, return_all=False, n_active=n)
-        img = decode_frames(wm, term) if scorer.needs_image else None
-        g = jax.tree_util.tree_map(lambda a: a[ep], goal_state)
-        score = jnp.asarray(scorer(term, img, pos, yaw, g), jnp.float32)
-        return (score, term) if cfg.keep_latents else (score,)
-
-    def candidates(samples):
-        """(E, S, 3) -> deltas (E, S, L, 3), positions (E, S, L, 2), yaw (E, S)."""
-        flat = samples.reshape(e * S, 3)
-        nf = jnp.repeat(n_steps, S)
-        d = plan_deltas(flat, Lt, nf, amin, amax)
-        p, y = plan_path(d, nf, amin, amax)
-        return d.reshape(e, S, Lt, 3), p.reshape(e, S, Lt, 2), y.reshape(e, S)
+    n_cand = jnp.broadcast_to(n_steps[:, None], (e, S))
+    run = functools.partial(score_rollouts, wm, ctx, goal_state, scorer=scorer, sampler=cfg.sampler,
+                              context=cfg.context)
 
     def iteration(carry, i):
         mu, std = carry[:2]
         ki = jax.vmap(lambda k: jax.random.fold_in(k, i))(keys)  # (E,) this iteration's episode keys
         samples = mu[:, None] + std[:, None] * jax.vmap(lambda k: D.normal(jax.random.fold_in(k, 0), (S, 3)))(ki)
-        d, p, y = candidates(samples)
-        rep = lambda a: jnp.broadcast_to(a[:, None], (e, R) + a.shape[1:]).reshape((e * R * S,) + a.shape[2:])  # noqa: E731
-        ep = jnp.repeat(jnp.arange(e), R * S)
-        # R·S independent row keys per episode, in the (E, R, S) order of `ep` and `rep`
-        rows = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), R * S))(ki)
-        rows = rows.reshape((e * R * S,) + rows.shape[2:])
-        n = jnp.repeat(n_steps, R * S)
-        out = chunked_map(evaluate, (ep, rep(d), rep(p), rep(y), rows, n), cfg.chunk)
-        raw = out[0].reshape(e, R, S)
-        scores = jnp.max(raw, axis=1) if cfg.aggregate == "best" else jnp.mean(raw, axis=1)
+        d = plan_deltas(samples.reshape(e * S, 3), Lt, n_cand.reshape(e * S), amin, amax).reshape(e, S, Lt, 3)
+        raw, lat = run(d, n_cand, candidate_keys(ki, R, S), chunk=cfg.chunk, keep_latents=cfg.keep_latents)
+        scores = aggregate_repeats(raw, cfg.aggregate)
         top, idx = jax.lax.top_k(scores, K)
         if cfg.refit == "samples":
             elite = jnp.take_along_axis(samples, idx[..., None], axis=1)
@@ -473,7 +505,7 @@ def _cem_core(wm: WorldModel, ctx, goal, keys, mu0, std0, n_steps, scorer, cfg: 
             elite = jnp.take_along_axis(last, idx[..., None], axis=1)
         new = (jnp.mean(elite, axis=1), _std(elite, axis=1), samples, scores, idx)
         if cfg.keep_latents:
-            new = new + (out[1].reshape((e, R, S) + out[1].shape[1:]),)
+            new = new + (lat,)
         return new, (top[:, 0], jnp.mean(top, axis=1))
 
     # The last iteration's candidates ride in the carry, so only one iteration's worth is kept.
@@ -491,12 +523,10 @@ def _cem_core(wm: WorldModel, ctx, goal, keys, mu0, std0, n_steps, scorer, cfg: 
     chosen = mu if cfg.select == "mean" else best_sample
     deltas = plan_deltas(chosen, Lt, n_steps, amin, amax)
     positions, yaw = plan_path(deltas, n_steps, amin, amax)
-    if cfg.final_rollout:
+    if cfg.final_rollout:  # the plan once more, one rollout keyed fold_in(k_e, iterations)
         final = jax.vmap(lambda k: jax.random.fold_in(k, cfg.iterations))(keys)
-        term = rollout(wm, ctx, deltas, rel, final, cfg.sampler, context=cfg.context, return_all=False,
-                       n_active=n_steps)
-        img = decode_frames(wm, term) if scorer.needs_image else None
-        score = jnp.asarray(scorer(term, img, positions, yaw, goal_state), jnp.float32)
+        raw, term = run(deltas[:, None], n_steps[:, None], final[:, None, None], keep_latents=True)
+        score, term = raw[:, 0, 0], term[:, 0, 0]
     else:
         term = jnp.zeros_like(ctx[:, -1])
         score = jnp.full((e,), jnp.nan, jnp.float32)
@@ -622,6 +652,147 @@ class Planner:
         if got != self.goal_shape:
             raise MWMError(f"this planner was compiled for goals {self.goal_shape}, got {got}")
         return self._exe(wm, ctx_latents, goal, episode_keys(key, self.episodes), m, s, n, self.scorer)
+
+
+# ============================================================================ ranking
+@dataclasses.dataclass(frozen=True)
+class RankConfig:
+    """Ranking given candidate action sequences with the CEM's rollouts and scorers: each
+    candidate rolled out `repeats` times, its score the best or mean over them (`aggregate`);
+    sampler, chunk and context as in CEMConfig. Hashable (a static argument)."""
+
+    repeats: int = 1
+    aggregate: str = "best"
+    sampler: SamplerConfig = SamplerConfig("ddim", 5)
+    chunk: int = 0
+    context: str = "latent"
+    keep_latents: bool = False
+
+    def __post_init__(self):
+        if self.repeats < 1:
+            raise MWMError(f"rank repeats must be >= 1, got {self.repeats}")
+        if self.aggregate not in ("best", "mean"):
+            raise MWMError(f"rank aggregate must be 'best' or 'mean', got {self.aggregate!r}")
+        if self.context not in CONTEXT_MODES:
+            raise MWMError(f"rank context must be one of {CONTEXT_MODES}, got {self.context!r}")
+        if self.chunk < 0:
+            raise MWMError(f"rank chunk must be >= 0, got {self.chunk}")
+
+    @staticmethod
+    def from_cem(cfg: CEMConfig, **kw) -> RankConfig:
+        """The ranking that scores candidates as this CEM configuration does."""
+        base = dict(repeats=cfg.repeats, aggregate=cfg.aggregate, sampler=cfg.sampler, chunk=cfg.chunk, context=cfg.context)
+        return RankConfig(**{**base, **kw})
+
+
+class RankResult(NamedTuple):
+    """Per episode e (E rows) and candidate n (N)."""
+
+    scores: jax.Array  # (E, N) aggregated over repeats (higher is better)
+    raw: jax.Array  # (E, R, N) every rollout's score
+    best: jax.Array  # (E,) int index of the best candidate
+    best_score: jax.Array  # (E,)
+    positions: jax.Array  # (E, N, L, 2) the candidates' waypoints (spacing units, held after step n)
+    yaw: jax.Array  # (E, N) their final yaw
+    latents: jax.Array | None  # (E, R, N, h, w, c) terminal latents with keep_latents, else None
+
+
+def _rank_core(wm: WorldModel, ctx, goal, keys, deltas, n_steps, scorer, cfg: RankConfig, goal_kind: str):
+    """keys: (E, R, N) rollout keys."""
+    TRACE_COUNT["rank"] += 1
+    e, n, lt = deltas.shape[:3]
+    if goal_kind == "latent":
+        goal = decode_frames(wm, goal)
+    raw, lat = score_rollouts(wm, ctx, scorer.prepare(goal), deltas, n_steps, keys, scorer, cfg.sampler,
+                              context=cfg.context, chunk=cfg.chunk, keep_latents=cfg.keep_latents)
+    scores = aggregate_repeats(raw, cfg.aggregate)
+    amin, amax = action_bounds(wm)
+    pos, yaw = plan_path(deltas.reshape(e * n, lt, 3), n_steps.reshape(e * n), amin, amax)
+    return RankResult(scores, raw, jnp.argmax(scores, axis=1), jnp.max(scores, axis=1), pos.reshape(e, n, lt, 2),
+                      yaw.reshape(e, n), lat)
+
+
+_rank_jit = jax.jit(_rank_core, static_argnames=("cfg", "goal_kind"))
+
+
+def rank_keys(key, e: int, repeats: int, n: int):
+    """One key, (E,) episode keys (`candidate_keys` of each) or (E, R, N) rollout keys -> (E, R, N)."""
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if key.ndim == (3 if typed else 4):
+        if tuple(key.shape[:3]) != (e, repeats, n):
+            raise MWMError(f"rank: rollout keys of shape {tuple(key.shape[:3])} for (E, R, N) = {(e, repeats, n)}")
+        return key
+    return _candidate_keys_jit(episode_keys(key, e), repeats, n)
+
+
+_candidate_keys_jit = jax.jit(candidate_keys, static_argnums=(1, 2))
+
+
+def _prepare_rank(wm, ctx_latents, goal, candidates, n_steps, goal_kind):
+    if goal_kind not in ("image", "latent"):
+        raise MWMError(f"goal_kind must be 'image' or 'latent', got {goal_kind!r}")
+    ctx_latents = jnp.asarray(ctx_latents, jnp.float32)
+    candidates = jnp.asarray(candidates, jnp.float32)
+    if ctx_latents.ndim != 5:
+        raise MWMError(f"ctx_latents must be (E, ctx, h, w, c), got shape {ctx_latents.shape}")
+    e = ctx_latents.shape[0]
+    if candidates.ndim != 4 or candidates.shape[0] != e or candidates.shape[-1] != 3:
+        raise MWMError(f"candidates must be (E={e}, N, L, 3) normalised per-step actions, got shape {candidates.shape}")
+    lt = candidates.shape[2]
+    if n_steps is None:
+        n = jnp.full(candidates.shape[:2], lt, jnp.int32)
+    else:
+        n = jnp.asarray(n_steps, jnp.int32)
+        n = jnp.broadcast_to(n[:, None] if n.ndim == 1 else n, candidates.shape[:2])
+    goal = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), goal)
+    return ctx_latents, goal, candidates, n
+
+
+def rank(wm: WorldModel, ctx_latents, goal, candidates, key, cfg: RankConfig = RankConfig(), scorer=None, *,
+         goal_kind: str = "image", n_steps=None) -> RankResult:
+    """Score given candidate action sequences of E episodes and pick the best, one compiled graph
+    sharing the CEM's rollout and scorers (`score_rollouts`).
+
+    ctx_latents (E, ctx, h, w, c) · goal as for `cem_plan` · candidates (E, N, L, 3) normalised
+    per-step actions (the CEM's `deltas`; e.g. a policy's proposals) · key: one key, (E,) episode
+    keys or (E, R, N) rollout keys (`rank_keys`) · n_steps: None, (E,) or (E, N) active steps in
+    1..L (a shorter candidate is padded; its terminal is the prediction of its last step).
+    """
+    scorer = as_scorer(default_scorer() if scorer is None else scorer)
+    ctx_latents, goal, candidates, n = _prepare_rank(wm, ctx_latents, goal, candidates, n_steps, goal_kind)
+    keys = rank_keys(key, ctx_latents.shape[0], cfg.repeats, candidates.shape[1])
+    args = (wm, ctx_latents, goal, keys, candidates, n, scorer)
+    exe, _ = compiled(_rank_jit, args, cfg=cfg, goal_kind=goal_kind)
+    return exe(*args)
+
+
+class Ranker:
+    """`rank` compiled ahead of time for one shape: E episodes like `ctx_example`, goals like
+    `goal_example`, N candidates of L steps (arrays or jax.ShapeDtypeStruct). `compile_s` is the
+    compilation time of the shared executable."""
+
+    def __init__(self, wm: WorldModel, cfg: RankConfig, scorer, ctx_example, goal_example, num_candidates: int,
+                 len_traj: int, *, goal_kind: str = "image"):
+        self.cfg, self.scorer, self.goal_kind = cfg, as_scorer(scorer), goal_kind
+        self.ctx_shape = tuple(ctx_example.shape)
+        self.goal_shape = jax.tree_util.tree_map(lambda a: tuple(a.shape), goal_example)
+        e = self.ctx_shape[0]
+        self.cand_shape = (e, num_candidates, len_traj, 3)
+        f32 = lambda a: jax.ShapeDtypeStruct(tuple(a.shape), jnp.float32)  # noqa: E731
+        keys = rank_keys(jax.random.PRNGKey(0), e, cfg.repeats, num_candidates)
+        args = (wm, f32(ctx_example), jax.tree_util.tree_map(f32, goal_example), keys,
+                jax.ShapeDtypeStruct(self.cand_shape, jnp.float32), jax.ShapeDtypeStruct((e, num_candidates), jnp.int32),
+                self.scorer)
+        self._exe, self.compile_s = compiled(_rank_jit, args, cfg=cfg, goal_kind=goal_kind)
+
+    def __call__(self, wm: WorldModel, ctx_latents, goal, candidates, key, *, n_steps=None) -> RankResult:
+        ctx_latents, goal, candidates, n = _prepare_rank(wm, ctx_latents, goal, candidates, n_steps, self.goal_kind)
+        got = (tuple(ctx_latents.shape), jax.tree_util.tree_map(lambda a: tuple(a.shape), goal), tuple(candidates.shape))
+        if got != (self.ctx_shape, self.goal_shape, self.cand_shape):
+            raise MWMError(f"this ranker was compiled for context, goals, candidates {self.ctx_shape}, {self.goal_shape}, "
+                           f"{self.cand_shape}; got {got[0]}, {got[1]}, {got[2]}")
+        keys = rank_keys(key, self.ctx_shape[0], self.cfg.repeats, self.cand_shape[1])
+        return self._exe(wm, ctx_latents, goal, keys, candidates, n, self.scorer)
 
 
 # ============================================================================ executing a plan
