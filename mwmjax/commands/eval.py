@@ -1,7 +1,7 @@
-"""`mwm eval rollout|plan|nav`: the paper's evaluation programs (mwmjax.evaluate) from the shell.
+"""`mwm eval rollout|plan|rank|nav`: the evaluation programs (mwmjax.evaluate) from the shell.
 
 Options left out take the defaults of the dataclasses they set (`plan.CEMConfig` or
-`plan.ROBOT_CEM`, `evaluate.RolloutEvalConfig`, `evaluate.NavConfig`): each option's argparse
+`plan.ROBOT_CEM`, `evaluate.RolloutEvalConfig`, `evaluate.RankEvalConfig`, `evaluate.NavConfig`): each option's argparse
 default is None, so the numbers live in one place and building the parser imports no JAX.
 """
 
@@ -157,6 +157,23 @@ def register(sub):
     add_cem_args(pl, "benchmark")
     pl.set_defaults(func=run_plan)
 
+    rk = s.add_parser("rank", help="rank the true trajectory among seeded perturbations of it: how often it comes first")
+    add_model_args(rk)
+    rk.add_argument("--data", required=True)
+    rk.add_argument("--split", default="test")
+    rk.add_argument("--num-candidates", type=int, help="N: the truth and N - 1 perturbations (chance is 1/N)")
+    rk.add_argument("--perturb", type=_floats(3), help="std of each perturbation's offset: dx,dy (normalised),yaw (rad)")
+    rk.add_argument("--len-traj", type=int, help="steps per candidate; the goal is the frame that many steps ahead")
+    rk.add_argument("--batch-size", type=int, help="episodes per rank call")
+    rk.add_argument("--max-samples", type=int, help="default: every sample of the split")
+    rk.add_argument("--repeats", type=int, help="rollouts per candidate")
+    rk.add_argument("--aggregate", choices=("best", "mean"), help="score of a candidate over its repeats")
+    rk.add_argument("--sampler", help="ddim5, ddim25, ddpm250, ...")
+    rk.add_argument("--chunk", type=int, help="candidates per model call (0 = all)")
+    rk.add_argument("--context", choices=("latent", "pixel"))
+    rk.add_argument("--out", required=True)
+    rk.set_defaults(func=run_rank)
+
     n = s.add_parser("nav", help="image-goal navigation in the built-in world, open and closed loop")
     add_model_args(n)
     w = n.add_mutually_exclusive_group()
@@ -214,6 +231,26 @@ def run_plan(a) -> int:
     res["lpips_weights"] = src
     E.write_json(f"{a.out}/plan.json", res)
     return _done(res, a.out, "plan")
+
+
+def run_rank(a) -> int:
+    from mwmjax import evaluate as E
+    from mwmjax.model import SamplerConfig
+    from mwmjax.plan import LPIPSScorer, RankConfig
+
+    wm = load_model(a)
+    ds, spec = _open_data(a, wm)
+    params, cfg, src = load_lpips(a)
+    rkw = given(a, {"repeats": "repeats", "aggregate": "aggregate", "chunk": "chunk", "context": "context"})
+    if a.sampler:
+        rkw["sampler"] = SamplerConfig.parse(a.sampler)
+    rc = E.RankEvalConfig(seed=a.seed, rank=RankConfig(**rkw), **given(a, {
+        "num_candidates": "num_candidates", "perturb": "perturb", "len_traj": "len_traj", "batch_size": "batch_size",
+        "max_samples": "max_samples"}))
+    res = E.eval_rank(wm, ds, rc, scorer=LPIPSScorer(params, cfg), out_dir=a.out, spec=spec)
+    res["lpips_weights"] = src
+    E.write_json(f"{a.out}/rank.json", res)
+    return _done(res, a.out, "rank")
 
 
 def run_nav(a) -> int:

@@ -13,6 +13,8 @@
 - `eval_plan`: the paper's Table III protocol: CEM (120 samples, 1 iteration, 3 repeats scored by
   the best, 8 steps) towards the frame 8 ahead; ATE, RPE (translation), final position and yaw
   error as NWM computes them (positions in the dataset's spacing units).
+- `eval_rank`: `plan.rank` over each sample's true trajectory and N − 1 seeded perturbations of it;
+  how often the truth ranks first against chance 1/N, with paired 95 % intervals.
 - `eval_nav`: image-goal navigation in the built-in world with the chosen actions really
   executed by the simulated robot: open loop (plan once, execute all L steps) and closed loop
   (MPC with a shrinking horizon: execute `replan_every` steps, render what the robot sees,
@@ -39,6 +41,7 @@ from mwmjax.evaluate.figures import (
 )
 from mwmjax.evaluate.nav import NavConfig, eval_nav, execute, nav_episodes, nav_markdown
 from mwmjax.evaluate.planning import eval_plan, plan_markdown, plan_metrics
+from mwmjax.evaluate.ranking import RankEvalConfig, eval_rank, perturbed_candidates, rank_markdown, true_deltas
 from mwmjax.evaluate.rollout import (
     BASELINES,
     HORIZONS_S,
@@ -52,9 +55,10 @@ from mwmjax.evaluate.rollout import (
 from mwmjax.files import jsonable, write_json, write_text
 
 __all__ = [
-    "BASELINES", "BLUE", "GREEN", "GREY", "HORIZONS_S", "ORANGE", "RED", "NavConfig", "RolloutEvalConfig", "candidates_figure",
-    "eval_nav", "eval_plan", "eval_rollout", "eval_rollout_models", "execute", "jsonable", "lpips_fn", "markdown_table",
-    "mean_frame", "nav_episodes",
-    "nav_markdown", "paired", "plan_markdown", "plan_metrics", "rollout_markdown", "rollout_strip", "select_rows", "slug",
-    "topdown_map", "trajectory_plot", "write_json", "write_png", "write_text",
+    "BASELINES", "BLUE", "GREEN", "GREY", "HORIZONS_S", "NavConfig", "ORANGE", "RED", "RankEvalConfig",
+    "RolloutEvalConfig", "candidates_figure", "eval_nav", "eval_plan", "eval_rank", "eval_rollout",
+    "eval_rollout_models", "execute", "jsonable", "lpips_fn", "markdown_table", "mean_frame", "nav_episodes",
+    "nav_markdown", "paired", "perturbed_candidates", "plan_markdown", "plan_metrics", "rank_markdown",
+    "rollout_markdown", "rollout_strip", "select_rows", "slug", "topdown_map", "trajectory_plot", "true_deltas",
+    "write_json", "write_png", "write_text",
 ]
