@@ -5,6 +5,7 @@ Endpoints (JSON responses; localhost by default):
     GET  /health   -> {"status": "ok", "image_size": [H, W], "context_size": n, "queue_depth": q, ...}
     POST /plan     -> the CEM plan towards a goal image
     POST /rollout  -> predicted frames for a given action sequence
+    POST /rank     -> scores of given candidate action sequences and the best of them
 
 Request bodies are either JSON with base64-encoded images or multipart/form-data with image
 files. Images are JPEG (or PNG) at exactly the model's image size, RGB, unless the server runs
@@ -18,15 +19,24 @@ with `preprocess=True` (NWM's transform: centre-crop to 4:3 and resize any size)
        spacing units, "poses": (L, 3) metres and radians in the current robot frame,
        "yaw": final yaw, "score": −LPIPS of the plan's predicted terminal frame to the goal,
        "best_score", "terminal_frame": <b64 JPEG>, "timing_ms": {"queue", "plan", "total"}}
+/rank, JSON:   {"context": [...], "goal": <b64>, "candidates": [[[dx, dy, dyaw], ...], ...], "seed": 0}
+                (1..rank_candidates candidates of 1..L normalised per-step actions each; multipart:
+                files "context", "goal", text field "candidates" (JSON))
+   -> {"scores": (N,), "best": index, "best_score", "best_waypoints", "best_poses", "timing_ms"}
 /rollout, JSON: {"context": [...], "actions": [[dx, dy, dyaw], ...] (1..T normalised model
                 actions, one per predicted frame), "rel_t": 0.0078125 or a list, "seed": 0}
       multipart: files "context"; text field "actions" (JSON), optional "rel_t", "seed"
    -> {"frames": [<b64 JPEG>, ...], "timing_ms": {...}}
 
-The planner and the rollout are compiled once at start-up for one episode and T =
-`rollout_steps` (shorter action lists are padded and the extra frames dropped), then reused.
-Requests are validated in their handler thread and run one at a time on a single worker thread
-through a bounded queue, so /health always answers at once. A bad request gets a 4xx JSON
+Batching: the worker takes the first waiting request and gathers the /plan (or /rank) requests
+that arrive within `batch_window_ms` of it, up to the largest of `batch_sizes`, into one planner
+call over E episodes, padded to the next compiled size (by repeating a request; the copies'
+results are dropped). Each episode has its own key (the request's seed) and depends on nothing
+else, so a robot gets the plan it would have got alone (tested), with its own timing. The planner
+and ranker are compiled at start-up for every size in `batch_sizes` (the rollout for one request
+and T = `rollout_steps`; shorter action lists are padded and the extra frames dropped).
+Requests are validated in their handler thread and queued for the single worker thread (a
+bounded queue), so /health always answers at once. A bad request gets a 4xx JSON
 {"error": message}; an unexpected failure a 500; the server keeps serving either way.
 """
 
@@ -67,10 +77,25 @@ class ServeConfig:
     preprocess: bool = False  # accept any image size (NWM's crop + resize) instead of exactly the model's
     jpeg_quality: int = 90
     seed: int = 0
+    batch_window_ms: float = 10.0  # how long the worker waits for more requests to batch with the first
+    batch_sizes: tuple[int, ...] = (1, 2, 4, 8)  # episode counts the planner is compiled for; the largest is the max batch
+    rank_candidates: int = 8  # N the /rank endpoint is compiled for (fewer are padded); 0 turns /rank off
 
     def __post_init__(self):
         if self.rollout_steps < 1 or self.queue_size < 1 or self.max_body_bytes < 1:
             raise MWMError("ServeConfig: rollout_steps, queue_size and max_body_bytes must be >= 1")
+        if not self.batch_sizes or min(self.batch_sizes) < 1 or list(self.batch_sizes) != sorted(set(self.batch_sizes)):
+            raise MWMError(f"ServeConfig.batch_sizes must be increasing positive integers, got {self.batch_sizes}")
+        if self.batch_window_ms < 0 or self.rank_candidates < 0:
+            raise MWMError("ServeConfig: batch_window_ms and rank_candidates must be >= 0")
+
+    @property
+    def max_batch(self) -> int:
+        return self.batch_sizes[-1]
+
+    def padded_size(self, n: int) -> int:
+        """The smallest compiled batch size that holds n requests."""
+        return next(b for b in self.batch_sizes if b >= n)
 
 
 class RequestError(Exception):
@@ -204,6 +229,27 @@ class RequestParser:
                 "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed),
                 "mu": _vec3(_json_field(fields, "mu"), "mu"), "scale": _vec3(_json_field(fields, "scale"), "scale")}
 
+    def rank(self, fields: dict, len_traj: int) -> dict:
+        """-> context, goal, candidates (N, L, 3) zero-padded to L = len_traj, steps (N,), seed."""
+        n_max = self.cfg.rank_candidates
+        if n_max < 1:
+            raise RequestError(404, "/rank is turned off on this server (rank_candidates = 0)")
+        out = self.plan({k: v for k, v in fields.items() if k in ("context", "goal", "seed")})
+        cands = _json_field(fields, "candidates")
+        shape = f"1..{n_max} candidates, each a list of 1..{len_traj} finite [dx, dy, dyaw] normalised actions"
+        if not isinstance(cands, list) or not 1 <= len(cands) <= n_max:
+            raise RequestError(400, f"'candidates' must be {shape}")
+        padded, steps = np.zeros((len(cands), len_traj, 3), np.float32), np.zeros(len(cands), np.int32)
+        for i, c in enumerate(cands):
+            try:
+                a = np.asarray(c, np.float32)
+            except (TypeError, ValueError):
+                raise RequestError(400, f"candidate {i} is not a list of [dx, dy, dyaw] triples; send {shape}") from None
+            if a.ndim != 2 or a.shape[1] != 3 or not 1 <= len(a) <= len_traj or not np.all(np.isfinite(a)):
+                raise RequestError(400, f"candidate {i} has shape {a.shape}; send {shape}")
+            padded[i, :len(a)], steps[i] = a, len(a)
+        return {"context": out["context"], "goal": out["goal"], "seed": out["seed"], "candidates": padded, "steps": steps}
+
     def rollout(self, fields: dict) -> dict:
         acts = _json_field(fields, "actions")
         if acts is None:
@@ -227,8 +273,21 @@ class RequestParser:
 
 
 # ============================================================================ the service
+def _pad(rows: list, size: int) -> list:
+    """rows padded to `size` by repeating the first (the copies' results are dropped)."""
+    return rows + [rows[0]] * (size - len(rows))
+
+
+def _episode_key(seed: int):
+    """The episode key `cem_plan(..., PRNGKey(seed))` gives its single episode."""
+    return jax.random.split(jax.random.PRNGKey(seed), 1)[0]
+
+
 class PlanService:
-    """The compiled planner and rollout behind the HTTP front end (usable without HTTP)."""
+    """The compiled planner, ranker and rollout behind the HTTP front end (usable without HTTP).
+
+    `plan_batch` / `rank_batch` take a list of parsed requests (at most `cfg.max_batch`) and
+    answer each as if it had been sent alone; `plan` / `rank` / `rollout` serve one request."""
 
     def __init__(self, wm: WorldModel, cem: P.CEMConfig, scorer, cfg: ServeConfig = ServeConfig()):
         self.wm, self.cem, self.cfg = wm, dataclasses.replace(cem, keep_latents=False, final_rollout=True), cfg
@@ -236,13 +295,24 @@ class PlanService:
         self.ctx_n = wm.cfg.context_size
         self.parser = RequestParser(self.hw, self.ctx_n, cfg)
         self.spacing = wm.spec.metric_waypoint_spacing
+        self.rank_cfg = P.RankConfig.from_cem(self.cem)
+        self.compile_times: dict[str, dict[int, float]] = {"plan": {}, "rank": {}}
         t0 = time.perf_counter()
         img = jnp.zeros((1, self.ctx_n) + self.hw + (3,), jnp.float32)
         self._encode = jax.jit(lambda w, x: w.encode(x)).lower(wm, img).compile()
         ctx = self._encode(wm, img)
         self.latent_shape = tuple(ctx.shape[2:])
         goal = jnp.zeros((1,) + self.hw + (3,), jnp.float32)
-        self.planner = P.Planner(wm, self.cem, scorer, ctx, goal)
+        self.mu0, self.scale0 = (np.asarray(a[0]) for a in P.initial_distribution(wm, self.cem, 1))
+        self.planners, self.rankers = {}, {}
+        for b in cfg.batch_sizes:
+            ctx_b, goal_b = (jax.ShapeDtypeStruct((b,) + a.shape[1:], jnp.float32) for a in (ctx, goal))
+            self.planners[b] = P.Planner(wm, self.cem, scorer, ctx_b, goal_b)
+            self.compile_times["plan"][b] = self.planners[b].compile_s
+            if cfg.rank_candidates:
+                self.rankers[b] = P.Ranker(wm, self.rank_cfg, scorer, ctx_b, goal_b, cfg.rank_candidates, self.cem.len_traj)
+                self.compile_times["rank"][b] = self.rankers[b].compile_s
+        self.planner = self.planners[cfg.batch_sizes[0]]
         t = cfg.rollout_steps
         acts, rel = jnp.zeros((1, t, 3)), jnp.zeros((1, t))
         self._rollout, _ = P.compiled(P.rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
@@ -256,26 +326,72 @@ class PlanService:
     def parse_plan(self, fields: dict) -> dict:
         return self.parser.plan(fields)
 
+    def parse_rank(self, fields: dict) -> dict:
+        return self.parser.rank(fields, self.cem.len_traj)
+
     def parse_rollout(self, fields: dict) -> dict:
         return self.parser.rollout(fields)
 
     # ---- compute (the worker thread)
-    def plan(self, req: dict) -> dict:
+    def _episodes(self, reqs: list[dict]):
+        """Parsed requests -> (padded size, context latents (B, ...), goals (B, ...), episode keys (B,))."""
+        b = self.cfg.padded_size(len(reqs))
+        rows = _pad(reqs, b)
+        ctx = jnp.concatenate([self._encode(self.wm, jnp.asarray(r["context"][None])) for r in rows])
+        goal = jnp.asarray(np.stack([r["goal"] for r in rows]))
+        return b, rows, ctx, goal
+
+    def plan_batch(self, reqs: list[dict]) -> list[dict]:
         t0 = time.perf_counter()
-        wm = self.wm
-        ctx = self._encode(wm, jnp.asarray(req["context"][None]))
-        r = self.planner(wm, ctx, jnp.asarray(req["goal"][None]), jax.random.PRNGKey(req["seed"]), mu=req["mu"],
-                         scale=req["scale"])
-        frame = np.asarray(self._decode1(wm, r.terminal))[0]
-        poses = P.plan_poses(r.positions, r.deltas, self.spacing)
-        out = {"deltas": np.asarray(r.deltas[0]).tolist(), "waypoints": np.asarray(r.positions[0]).tolist(),
-               "poses": np.asarray(poses[0]).tolist(), "yaw": float(r.yaw[0]), "score": float(r.score[0]),
-               "best_score": float(r.best_score[0]), "mu": np.asarray(r.mu[0]).tolist(), "std": np.asarray(r.std[0]).tolist(),
-               "terminal_frame": encode_jpeg(frame, self.cfg.jpeg_quality),
-               "units": {"deltas": "normalised model actions", "waypoints": "dataset spacing units",
-                         "poses": "metres, radians, current robot frame (x forward, y left)"}}
-        out["timing_ms"] = {"plan": 1000 * (time.perf_counter() - t0)}
+        b, rows, ctx, goal = self._episodes(reqs)
+        mu = np.stack([self.mu0 if r["mu"] is None else r["mu"] for r in rows])
+        scale = np.stack([self.scale0 if r["scale"] is None else r["scale"] for r in rows])
+        keys = jnp.stack([_episode_key(r["seed"]) for r in rows])
+        res = self.planners[b](self.wm, ctx, goal, keys, mu=mu, scale=scale)
+        frames = [np.asarray(self._decode1(self.wm, res.terminal[i:i + 1]))[0] for i in range(len(reqs))]
+        r = jax.device_get(res._replace(latents=None, terminal=None))
+        poses = np.asarray(P.plan_poses(r.positions, r.deltas, self.spacing))
+        dt = 1000 * (time.perf_counter() - t0)
+        return [{"deltas": r.deltas[i].tolist(), "waypoints": r.positions[i].tolist(), "poses": poses[i].tolist(),
+                 "yaw": float(r.yaw[i]), "score": float(r.score[i]), "best_score": float(r.best_score[i]),
+                 "mu": r.mu[i].tolist(), "std": r.std[i].tolist(),
+                 "terminal_frame": encode_jpeg(frames[i], self.cfg.jpeg_quality),
+                 "units": {"deltas": "normalised model actions", "waypoints": "dataset spacing units",
+                           "poses": "metres, radians, current robot frame (x forward, y left)"},
+                 "batch": {"requests": len(reqs), "padded_to": b}, "timing_ms": {"plan": dt}} for i in range(len(reqs))]
+
+    def plan(self, req: dict) -> dict:
+        return self.plan_batch([req])[0]
+
+    def rank_batch(self, reqs: list[dict]) -> list[dict]:
+        t0 = time.perf_counter()
+        b, rows, ctx, goal = self._episodes(reqs)
+        n_max, rep = self.cfg.rank_candidates, self.rank_cfg.repeats
+        cands, steps, keys = [], [], []
+        for r in rows:
+            n = len(r["steps"])
+            cands.append(np.concatenate([r["candidates"], np.repeat(r["candidates"][:1], n_max - n, axis=0)]))
+            steps.append(np.concatenate([r["steps"], np.repeat(r["steps"][:1], n_max - n)]))
+            k = P.rank_keys(jax.random.PRNGKey(r["seed"]), 1, rep, n)[0]  # the keys rank() gives these n candidates
+            keys.append(jnp.concatenate([k, jnp.repeat(k[:, :1], n_max - n, axis=1)], axis=1))
+        res = self.rankers[b](self.wm, ctx, goal, jnp.asarray(np.stack(cands)), jnp.stack(keys), n_steps=np.stack(steps))
+        res = jax.device_get(res._replace(latents=None))
+        dt = 1000 * (time.perf_counter() - t0)
+        out = []
+        for i, r in enumerate(reqs):
+            n = len(r["steps"])
+            sc = res.scores[i, :n]
+            best = int(np.argmax(sc))
+            deltas = r["candidates"][best, :r["steps"][best]]
+            way = res.positions[i, best, :r["steps"][best]]
+            poses = np.asarray(P.plan_poses(way, deltas, self.spacing))
+            out.append({"scores": sc.tolist(), "best": best, "best_score": float(sc[best]), "best_waypoints": way.tolist(),
+                        "best_poses": poses.tolist(), "repeats": rep, "batch": {"requests": len(reqs), "padded_to": b},
+                        "timing_ms": {"rank": dt}})
         return out
+
+    def rank(self, req: dict) -> dict:
+        return self.rank_batch([req])[0]
 
     def rollout(self, req: dict) -> dict:
         t0 = time.perf_counter()
@@ -291,26 +407,37 @@ class PlanService:
         return {"frames": [encode_jpeg(f, self.cfg.jpeg_quality) for f in frames],
                 "timing_ms": {"rollout": 1000 * (time.perf_counter() - t0)}}
 
+    def rollout_batch(self, reqs: list[dict]) -> list[dict]:
+        return [self.rollout(r) for r in reqs]
+
     def health(self) -> dict:
         c = self.cem
         return {"image_size": list(self.hw), "context_size": self.ctx_n, "latent_shape": list(self.latent_shape),
                 "dataset": self.wm.dataset, "rollout_steps": self.cfg.rollout_steps, "compile_s": self.compile_s,
+                "compile_s_by_batch": {k: {str(b): v for b, v in d.items()} for k, d in self.compile_times.items()},
+                "batch_sizes": list(self.cfg.batch_sizes), "batch_window_ms": self.cfg.batch_window_ms,
+                "rank_candidates": self.cfg.rank_candidates,
                 "planner": {"num_samples": c.num_samples, "topk": c.topk, "iterations": c.iterations, "repeats": c.repeats,
                             "aggregate": c.aggregate, "len_traj": c.len_traj, "sampler": c.sampler.name},
                 "served": self.served, "preprocess": self.cfg.preprocess}
 
 
 class _Job:
-    __slots__ = ("fn", "arg", "done", "result", "error", "t_queued", "t_start")
+    __slots__ = ("kind", "arg", "done", "result", "error", "t_queued", "t_start")
 
-    def __init__(self, fn, arg):
-        self.fn, self.arg, self.done = fn, arg, threading.Event()
+    def __init__(self, kind: str, arg):
+        self.kind, self.arg, self.done = kind, arg, threading.Event()
         self.result = self.error = None
         self.t_queued, self.t_start = time.perf_counter(), None
 
 
+_STOP = object()  # the worker's shutdown sentinel
+BATCHED = ("plan", "rank")  # kinds gathered into one call; /rollout runs one request at a time
+
+
 class Server:
-    """The HTTP front end: a ThreadingHTTPServer and one worker thread running the jobs in order.
+    """The HTTP front end: a ThreadingHTTPServer and one worker thread running the jobs in order,
+    gathering /plan and /rank requests into batches (see the module doc).
 
     `start()` serves in a background thread (tests, embedding); `serve_forever()` in this one.
     `port` is the bound port (useful with port 0)."""
@@ -332,23 +459,50 @@ class Server:
     def url(self) -> str:
         return f"http://{self.cfg.host}:{self.port}"
 
-    def _work(self):
-        while True:
-            job = self.jobs.get()
-            if job is None:
-                return
-            job.t_start = time.perf_counter()
+    def _gather(self, first: _Job) -> tuple[list[_Job], object]:
+        """first and the jobs of its kind that arrive within the window (up to the max batch);
+        -> (batch, the next job of another kind or _STOP, else None)."""
+        batch = [first]
+        if first.kind not in BATCHED:
+            return batch, None
+        deadline = time.perf_counter() + self.cfg.batch_window_ms / 1000
+        while len(batch) < self.service.cfg.max_batch:  # the largest compiled size
+            left = deadline - time.perf_counter()
             try:
-                job.result = job.fn(job.arg)
-                self.service.served += 1
-            except Exception as e:  # reported to the client; the worker keeps going
-                log.exception("request failed")
-                job.error = e
-            finally:
-                job.done.set()
+                job = self.jobs.get(timeout=left) if left > 0 else self.jobs.get_nowait()
+            except queue.Empty:
+                break
+            if job is _STOP or job.kind != first.kind:
+                return batch, job
+            batch.append(job)
+        return batch, None
 
-    def submit(self, fn, arg) -> dict:
-        job = _Job(fn, arg)
+    def _work(self):
+        held = None
+        while True:
+            first, held = (held if held is not None else self.jobs.get()), None
+            if first is _STOP:
+                return
+            batch, held = self._gather(first)
+            t = time.perf_counter()
+            for job in batch:
+                job.t_start = t
+            try:
+                results = getattr(self.service, f"{first.kind}_batch")([job.arg for job in batch])
+                for job, res in zip(batch, results):
+                    job.result = res
+                self.service.served += len(batch)
+            except Exception as e:  # reported to every client of the batch; the worker keeps going
+                log.exception("request failed")
+                for job in batch:
+                    job.error = e
+            finally:
+                for job in batch:
+                    job.done.set()
+
+    def submit(self, kind: str, arg) -> dict:
+        """Queue one parsed request of `kind` ("plan", "rank", "rollout") and wait for its answer."""
+        job = _Job(kind, arg)
         try:
             self.jobs.put_nowait(job)
         except queue.Full:
@@ -379,7 +533,7 @@ class Server:
             self._http.shutdown()
             self._thread.join(timeout=10)
         self._http.server_close()
-        self.jobs.put(None)
+        self.jobs.put(_STOP)
         self._worker.join(timeout=10)
 
 
@@ -438,7 +592,7 @@ def _make_handler(server: Server):
         def do_GET(self):
             try:
                 if self.path.split("?")[0] != "/health":
-                    raise RequestError(404, f"no such endpoint {self.path!r}: GET /health, POST /plan, POST /rollout")
+                    raise RequestError(404, f"no such endpoint {self.path!r}: GET /health, POST /plan, /rank, /rollout")
                 self._send(200, {"status": "ok", "queue_depth": server.jobs.qsize(), **svc.health()})
             except RequestError as e:
                 self._error(e.status, str(e))
@@ -449,13 +603,11 @@ def _make_handler(server: Server):
         def do_POST(self):
             try:
                 path = self.path.split("?")[0]
-                if path not in ("/plan", "/rollout"):
-                    raise RequestError(404, f"no such endpoint {path!r}: POST /plan or /rollout")
+                kind = path[1:]
+                if kind not in ("plan", "rank", "rollout"):
+                    raise RequestError(404, f"no such endpoint {path!r}: POST /plan, /rank or /rollout")
                 fields = parse_body(self.headers.get("Content-Type", ""), self._body())
-                if path == "/plan":
-                    out = server.submit(svc.plan, svc.parse_plan(fields))
-                else:
-                    out = server.submit(svc.rollout, svc.parse_rollout(fields))
+                out = server.submit(kind, getattr(svc, f"parse_{kind}")(fields))
                 self._send(200, out)
             except RequestError as e:
                 self._error(e.status, str(e))
@@ -465,7 +617,7 @@ def _make_handler(server: Server):
 
         def _not_allowed(self):
             self.close_connection = True
-            self._error(405, f"method {self.command} not allowed: GET /health, POST /plan, POST /rollout")
+            self._error(405, f"method {self.command} not allowed: GET /health, POST /plan, /rank, /rollout")
 
         do_PUT = do_DELETE = do_PATCH = _not_allowed
 

@@ -6,6 +6,7 @@ queue, and the server still serving afterwards; served plans and rollouts equal 
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import threading
 import urllib.error
@@ -38,7 +39,8 @@ def b64(data: bytes) -> str:
 
 @pytest.fixture(scope="module")
 def server():
-    svc = PlanService(tiny_model(), CEM, P.PixelScorer(), ServeConfig(port=0, max_body_bytes=200_000, rollout_steps=3, queue_size=1))
+    svc = PlanService(tiny_model(), CEM, P.PixelScorer(), ServeConfig(port=0, max_body_bytes=200_000, rollout_steps=3, queue_size=1,
+                                                                      batch_sizes=(1, 4), rank_candidates=4))
     srv = Server(svc).start()
     yield srv
     srv.shutdown()
@@ -164,14 +166,14 @@ def test_wrong_paths_and_methods(server):
 def test_busy_worker_does_not_block_health_and_a_full_queue_answers_503(server):
     svc = server.service
     entered, release = threading.Event(), threading.Event()
-    real = svc.plan
+    real = svc.plan_batch
 
-    def gated(req):
+    def gated(reqs):
         entered.set()
         assert release.wait(30)
-        return real(req)
+        return real(reqs)
 
-    svc.plan = gated
+    svc.plan_batch = gated
     results = []
     try:
         first = threading.Thread(target=lambda: results.append(call(server, "/plan", plan_body())))
@@ -191,7 +193,7 @@ def test_busy_worker_does_not_block_health_and_a_full_queue_answers_503(server):
         assert call(server, "/health", timeout=5)[1]["queue_depth"] == 1
     finally:
         release.set()
-        svc.plan = real
+        svc.plan_batch = real
     first.join(60)
     second.join(60)
     assert sorted(c for c, _ in results) == [200, 200]
@@ -324,7 +326,8 @@ def test_preprocess_server_crops_and_resizes_like_nwm(server):
     """With preprocess=True any size is accepted and centre-cropped to 4:3, then resized: the plan
     equals cem_plan on the frames so transformed (not merely resized: the crop is tested)."""
     wm = server.service.wm
-    svc = PlanService(wm, CEM, P.PixelScorer(), ServeConfig(port=0, preprocess=True, rollout_steps=3))
+    svc = PlanService(wm, CEM, P.PixelScorer(), ServeConfig(port=0, preprocess=True, rollout_steps=3, batch_sizes=(1,),
+                                                            rank_candidates=0))
     srv = Server(svc).start()
     try:
         rng = np.random.default_rng(3)
@@ -339,3 +342,59 @@ def test_preprocess_server_crops_and_resizes_like_nwm(server):
         srv.shutdown()
     code, r = call(server, "/plan", {"context": [b64(f) for f in frames[:4]], "goal": b64(frames[4])})
     assert code == 400 and "--preprocess" in r["error"]  # the default server wants the exact size
+
+
+# ============================================================================ batching and /rank
+def test_batched_plans_equal_the_plans_made_one_at_a_time(server):
+    """Three robots asking within the window get one planner call (padded to the compiled 4) and
+    each the plan it gets alone with its seed, goal and mu; their timings are their own."""
+    svc = server.service
+    wide = Server(svc, dataclasses.replace(svc.cfg, batch_window_ms=3000.0, queue_size=8)).start()
+    bodies = [plan_body(seed=s, goal=b64(jpeg(20 + s)), **({"mu": [-0.2, 0.1, 0.0]} if s == 2 else {})) for s in (1, 2, 3)]
+    results: dict = {}
+    try:
+        threads = [threading.Thread(target=lambda i=i, b=b: results.__setitem__(i, call(wide, "/plan", b)))
+                   for i, b in enumerate(bodies)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    finally:
+        wide.shutdown()
+    for i, b in enumerate(bodies):
+        code, r = results[i]
+        assert code == 200, r
+        assert r["batch"] == {"requests": 3, "padded_to": 4}
+        alone = svc.plan(svc.parse_plan(b))
+        assert alone["batch"] == {"requests": 1, "padded_to": 1}
+        for k in ("deltas", "waypoints", "mu", "std", "poses"):
+            np.testing.assert_allclose(r[k], alone[k], rtol=1e-5, atol=1e-6, err_msg=k)
+        np.testing.assert_allclose(r["score"], alone["score"], rtol=1e-5, atol=1e-6)
+        assert {"queue", "plan", "total"} <= set(r["timing_ms"])
+    ctx = [c for c in bodies[0]["context"]]
+    want = direct_plan(server.service.wm, [base64.b64decode(c) for c in ctx], jpeg(21), 1)
+    assert_same_plan(results[0][1], want)
+    assert not np.allclose(results[0][1]["deltas"], results[2][1]["deltas"])  # each robot its own plan
+
+
+def test_served_rank_equals_a_direct_rank_call(server):
+    """/rank with candidates of 3 and 2 steps equals plan.rank on the decoded images with the
+    request's seed (the shorter padded, n_steps its length); the best is the argmax."""
+    wm = server.service.wm
+    frames, goal = ramp_frames(), jpeg(9)
+    cands = [[[0.3, 0.1, 0.0], [0.2, -0.1, 0.2], [0.1, 0.0, 0.0]], [[-0.2, 0.3, 0.1], [0.0, 0.2, 0.0]],
+             [[0.5, 0.0, 0.0], [0.5, 0.0, 0.0], [0.5, 0.0, 0.1]]]
+    code, r = call(server, "/rank", {"context": [b64(f) for f in frames], "goal": b64(goal), "candidates": cands, "seed": 6})
+    assert code == 200, r
+    padded = np.zeros((1, 3, 3, 3), np.float32)
+    for i, c in enumerate(cands):
+        padded[0, i, :len(c)] = c
+    ctx = wm.encode(jnp.asarray(np.stack([rgb_unit(c) for c in frames])[None]))
+    want = P.rank(wm, ctx, jnp.asarray(rgb_unit(goal)[None]), padded, jax.random.PRNGKey(6), P.RankConfig.from_cem(CEM),
+                  P.PixelScorer(), n_steps=jnp.array([[3, 2, 3]]))
+    np.testing.assert_allclose(r["scores"], np.asarray(want.scores[0]), rtol=1e-5, atol=1e-6)
+    assert r["best"] == int(want.best[0]) and np.ptp(r["scores"]) > 0
+    np.testing.assert_allclose(r["best_waypoints"], np.asarray(want.positions[0, r["best"], :len(cands[r["best"]])]),
+                               rtol=1e-5, atol=1e-6)
+    code, bad = call(server, "/rank", {"context": [b64(f) for f in frames], "goal": b64(goal), "candidates": cands * 2})
+    assert code == 400 and "candidates" in bad["error"]

@@ -230,3 +230,43 @@ def test_multipart_rollout_fields_are_json():
     np.testing.assert_array_equal(r["actions"], np.float32([[0.1, 0, 0]]))
     np.testing.assert_array_equal(r["rel_t"], np.float32([0.25]))
     assert r["seed"] == 5
+
+
+# ---------------------------------------------------------------------------- /rank and batching settings
+def rank_fields(cands):
+    return {"context": [b64(png(i)) for i in range(4)], "goal": b64(png(9)), "candidates": cands, "seed": 4}
+
+
+def test_rank_request_pads_each_candidate_to_the_horizon():
+    p = RequestParser(HW, 4, ServeConfig(rank_candidates=3))
+    r = p.rank(rank_fields([[[0.1, 0, 0], [0.2, 0, 0.1]], [[0.3, 0.1, 0]]]), 3)
+    assert r["candidates"].shape == (2, 3, 3) and r["steps"].tolist() == [2, 1] and r["seed"] == 4
+    np.testing.assert_array_equal(r["candidates"][0], np.float32([[0.1, 0, 0], [0.2, 0, 0.1], [0, 0, 0]]))
+    np.testing.assert_array_equal(r["candidates"][1, 1:], 0)
+    np.testing.assert_array_equal(r["goal"], unit_rgb(png(9)))
+    # multipart: the candidates are a JSON text field
+    r2 = p.rank({**rank_fields(None), "candidates": json.dumps([[[0.3, 0.1, 0]]]).encode()}, 3)
+    np.testing.assert_array_equal(r2["candidates"][0, 0], np.float32([0.3, 0.1, 0]))
+
+
+@pytest.mark.parametrize("cands, words", [
+    (None, "'candidates' must be 1..3 candidates"), ([], "'candidates' must be 1..3"),
+    ([[[0, 0, 0]]] * 4, "1..3 candidates"), ([[[0, 0]]], "candidate 0 has shape (1, 2)"),
+    ([[[0, 0, 0]], [[0, 0, 0]] * 4], "candidate 1 has shape (4, 3)"), ([[[0, "x", 0]]], "candidate 0 is not a list"),
+    ([[[0, float("nan"), 0]]], "finite"), ([[]], "candidate 0 has shape (0,)")])
+def test_rank_request_errors(cands, words):
+    code, msg = status(RequestParser(HW, 4, ServeConfig(rank_candidates=3)).rank, rank_fields(cands), 3)
+    assert code == 400 and words in msg, msg
+
+
+def test_rank_turned_off_and_batching_settings():
+    code, msg = status(RequestParser(HW, 4, ServeConfig(rank_candidates=0)).rank, rank_fields([[[0, 0, 0]]]), 3)
+    assert code == 404 and "turned off" in msg
+    c = ServeConfig(batch_sizes=(1, 3, 8))
+    assert c.max_batch == 8 and [c.padded_size(n) for n in (1, 2, 3, 4, 8)] == [1, 3, 3, 8, 8]
+    assert ServeConfig().batch_window_ms == 10.0 and ServeConfig().batch_sizes == (1, 2, 4, 8)
+    for bad in ((), (0, 2), (4, 2), (2, 2)):
+        with pytest.raises(Exception, match="batch_sizes"):
+            ServeConfig(batch_sizes=bad)
+    with pytest.raises(Exception, match="batch_window_ms"):
+        ServeConfig(batch_window_ms=-1)

@@ -3,17 +3,22 @@ take `serve.ServeConfig`'s defaults and the paper's on-robot CEM setting (`plan.
 
 from __future__ import annotations
 
-from mwmjax.commands.eval import add_cem_args, add_model_args, cem_config, given, load_lpips, load_model
+from mwmjax.commands.eval import _list, add_cem_args, add_model_args, cem_config, given, load_lpips, load_model
 
 
 def register(sub):
-    p = sub.add_parser("serve", help="serve POST /plan, POST /rollout and GET /health over HTTP")
+    p = sub.add_parser("serve", help="serve POST /plan, /rank, /rollout and GET /health over HTTP")
     add_model_args(p)
     p.add_argument("--host", help="bind address (default localhost only)")
     p.add_argument("--port", type=int, help="0 picks a free port")
     p.add_argument("--rollout-steps", type=int, help="longest action list /rollout accepts (compiled for it)")
     p.add_argument("--max-body-mb", type=float, help="largest request body")
     p.add_argument("--queue-size", type=int, help="requests waiting beyond which /plan and /rollout answer 503")
+    p.add_argument("--batch-window-ms", type=float,
+                   help="how long to wait for more /plan or /rank requests to batch with the first (0: no wait)")
+    p.add_argument("--batch-sizes", type=_list(int),
+                   help="episode counts the planner is compiled for at start-up, e.g. 1,2,4,8 (the largest is the max batch)")
+    p.add_argument("--rank-candidates", type=int, help="candidates per /rank request it is compiled for (0: no /rank)")
     p.add_argument("--preprocess", action="store_true",
                    help="accept images of any size (NWM's centre-crop to 4:3 and resize) instead of exactly the model's")
     add_cem_args(p, "robot")
@@ -26,14 +31,20 @@ def run(a) -> int:
 
     wm = load_model(a)
     params, cfg, _ = load_lpips(a)
-    kw = given(a, {"host": "host", "port": "port", "rollout_steps": "rollout_steps", "queue_size": "queue_size"})
+    kw = given(a, {"host": "host", "port": "port", "rollout_steps": "rollout_steps", "queue_size": "queue_size",
+                   "batch_window_ms": "batch_window_ms", "batch_sizes": "batch_sizes", "rank_candidates": "rank_candidates"})
     if a.max_body_mb is not None:
         kw["max_body_bytes"] = int(a.max_body_mb * 2**20)
     sc = ServeConfig(preprocess=a.preprocess, seed=a.seed, **kw)
-    print("mwm serve: compiling the planner and the rollout ...", flush=True)
+    print(f"mwm serve: compiling the planner for batches of {', '.join(map(str, sc.batch_sizes))}, the ranker and the "
+          "rollout ...", flush=True)
     svc = PlanService(wm, cem_config(a), LPIPSScorer(params, cfg), sc)
     srv = Server(svc)
-    print(f"mwm serve: ready in {svc.compile_s:.1f} s on {srv.url} (GET /health, POST /plan, POST /rollout)", flush=True)
+    for kind, by in svc.compile_times.items():
+        if by:
+            print(f"mwm serve: compiled {kind}: " + ", ".join(f"batch {b} {s:.1f} s" for b, s in by.items()), flush=True)
+    print(f"mwm serve: ready in {svc.compile_s:.1f} s on {srv.url} (GET /health, POST /plan, /rank, /rollout; batching "
+          f"window {sc.batch_window_ms:g} ms)", flush=True)
     try:
         srv.serve_forever()
     except KeyboardInterrupt:
