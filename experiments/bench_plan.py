@@ -1,16 +1,26 @@
-"""CEM planning benchmark: one plan of the paper's Table III setting (120 samples × 3 repeats,
-1 iteration, 8 steps, −LPIPS score) with DDIM 5 and DDIM 25, compile time separately.
+"""CEM planning benchmarks (Markdown tables).
 
-    python experiments/bench_plan.py                 # small CPU config (random weights)
-    python experiments/bench_plan.py --xl --chunk 120   # CDiT-XL/2 shapes with the SD-VAE decoder
-                                                        # (random weights; needs an accelerator)
+    python experiments/bench_plan.py                  # Table III setting on a small random CDiT,
+                                                      # DDIM 5 and DDIM 25, compile time separately
+    python experiments/bench_plan.py --breakdown      # where a plan's time goes (default: the demo
+                                                      # model, 16 samples x 8 steps, DDIM 5, -LPIPS)
+    python experiments/bench_plan.py --breakdown --model M.safetensors --num-samples 120 --repeats 3
+    python experiments/bench_plan.py --nwm            # NWM's setting: CDiT-S/2 + SD-VAE at 224, DDIM 5,
+                                                      # seconds per candidate-step against NWM's loop
+    python experiments/bench_plan.py --xl --chunk 120 # CDiT-XL/2 + SD-VAE shapes (an accelerator)
 
-Weights are random: only the shapes matter for time. Prints a Markdown table.
+The breakdown times, interleaved round by round in one process (so a shared machine slows them
+alike): the whole plan; the CDiT calls it makes, alone (a scan of the same number of forwards at
+the same batch sizes); the same plan graph with the CDiT replaced by a free function (everything
+else: sampling, DDIM arithmetic, the context window, decoding, scoring, the CEM update); decoding
+and scoring alone; the host side of a call (argument checks, keys, dispatch); and the retraces
+during the timed calls. Weights are random except for --breakdown's model file.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import jax
@@ -20,8 +30,13 @@ import numpy as np
 from mwmjax import cdit
 from mwmjax import lpips as L
 from mwmjax import plan as P
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import SamplerConfig, WorldModel, load_model
 from mwmjax.tokenizer import TokenizerConfig, pixel_tokenizer
+
+DEMO_MODEL = "mwmjax/assets/demo/stage1.safetensors"
+# NWM's planner loop (its planning_eval.py: CDiT-S/2 + SD-VAE at 224, DDIM 5) measured earlier on
+# this project's 2-core machine, seconds per candidate-step (issue 14).
+NWM_S_PER_CANDIDATE_STEP = (8.5, 10.4)
 
 
 def _random_tree(shapes, seed: int, std: float = 0.02):
@@ -36,11 +51,11 @@ def small_model() -> WorldModel:
     return WorldModel(params, cfg, {}, pixel_tokenizer(space_to_depth=2, pool=2), "scand")
 
 
-def xl_model(dtype: str) -> WorldModel:
-    """CDiT-XL/2 on 28×28×4 latents with the SD-VAE (224×224 images), random weights."""
+def vae_model(preset: str, dtype: str = "float32") -> WorldModel:
+    """A CDiT preset on 28×28×4 latents with the SD-VAE (224×224 images), random weights."""
     from mwmjax import vae
 
-    cfg = cdit.CDiTConfig.preset("CDiT-XL/2", dtype=dtype)
+    cfg = cdit.CDiTConfig.preset(preset, dtype=dtype)
     params = _random_tree(jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg)), 0)
     vcfg = vae.VAEConfig()
     vparams = _random_tree(jax.eval_shape(lambda: vae.init_vae(jax.random.PRNGKey(0), vcfg)), 1)
@@ -52,41 +67,189 @@ def random_lpips():
     return _random_tree(shapes, 2, 0.05)
 
 
+def lpips_scorer(random: bool) -> P.LPIPSScorer:
+    if random:
+        return P.LPIPSScorer(random_lpips())
+    try:
+        return P.default_scorer()
+    except Exception:  # no cached weights: the same network with random weights times the same
+        return P.LPIPSScorer(random_lpips())
+
+
+def inputs(wm: WorldModel, episodes: int):
+    h, w = P.model_image_hw(wm)
+    rng = np.random.default_rng(0)
+    c = wm.cfg
+    ctx = jnp.asarray(rng.normal(size=(episodes, c.context_size, c.input_size, c.input_size, c.in_channels)), jnp.float32)
+    return ctx, jnp.asarray(rng.uniform(-1, 1, (episodes, h, w, 3)), jnp.float32)
+
+
+def _ready(x):
+    return jax.block_until_ready(x)
+
+
+def interleaved(fns: dict, rounds: int) -> dict:
+    """{name: fn(i)} -> {name: [seconds per round]}, each fn run once per round in turn (after one
+    untimed warm-up call each)."""
+    for f in fns.values():
+        _ready(f(0))
+    out = {k: [] for k in fns}
+    for i in range(rounds):
+        for k, f in fns.items():
+            t0 = time.perf_counter()
+            _ready(f(i + 1))
+            out[k].append(time.perf_counter() - t0)
+    return out
+
+
+# ============================================================================ Table III setting
 def bench(wm: WorldModel, sampler: str, chunk: int, repeats_timing: int, episodes: int) -> dict:
     cfg = P.CEMConfig(num_samples=120, topk=5, iterations=1, repeats=3, aggregate="best", len_traj=8,
                       sampler=SamplerConfig.parse(sampler), chunk=chunk)
-    h, w = P.model_image_hw(wm)
-    rng = np.random.default_rng(0)
-    ctx = jnp.asarray(rng.normal(size=(episodes, wm.cfg.context_size, wm.cfg.input_size, wm.cfg.input_size,
-                                       wm.cfg.in_channels)), jnp.float32)
-    goal = jnp.asarray(rng.uniform(-1, 1, (episodes, h, w, 3)), jnp.float32)
+    ctx, goal = inputs(wm, episodes)
     planner = P.Planner(wm, cfg, P.LPIPSScorer(random_lpips()), ctx, goal)
-    jax.block_until_ready(planner(wm, ctx, goal, jax.random.PRNGKey(0)).deltas)  # first run (allocations)
-    times = []
-    for i in range(repeats_timing):
-        t0 = time.perf_counter()
-        jax.block_until_ready(planner(wm, ctx, goal, jax.random.PRNGKey(i + 1)).deltas)
-        times.append(time.perf_counter() - t0)
+    t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas}, repeats_timing)["plan"]
     forwards = cfg.candidates * cfg.len_traj * cfg.sampler.steps + cfg.len_traj * cfg.sampler.steps  # + final rollout
-    return {"compile_s": planner.compile_s, "s_per_plan": float(np.median(times)), "forwards": forwards * episodes}
+    return {"compile_s": planner.compile_s, "s_per_plan": float(np.median(t)), "forwards": forwards * episodes}
+
+
+# ============================================================================ breakdown
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class FreeDenoiser(WorldModel):
+    """The world model with its CDiT replaced by an almost free function of the same shapes: a
+    plan with it costs everything but the CDiT."""
+
+    def denoiser(self, x_cond, y, rel_t):
+        return lambda x, t: jnp.concatenate([0.5 * x + 0.1 * x_cond[:, -1], jnp.zeros_like(x)], axis=-1)
+
+
+def cdit_calls(wm: WorldModel, batch: int, calls: int):
+    """fn(i) running `calls` sequential CDiT forwards at `batch` rows (a scan, as in the rollout)."""
+    c = wm.cfg
+    x = jnp.zeros((batch, c.input_size, c.input_size, c.in_channels), jnp.float32)
+    xc = jnp.zeros((batch, c.context_size) + x.shape[1:], jnp.float32)
+    y, r = jnp.zeros((batch, 3), jnp.float32), jnp.full((batch,), 1 / 128, jnp.float32)
+
+    @jax.jit
+    def run(params, x):
+        def body(x, t):
+            out = cdit.apply(params, c, x, jnp.full((batch,), t), y, xc, r)
+            return x + 1e-3 * out[..., : x.shape[-1]], None
+
+        return jax.lax.scan(body, x, jnp.arange(calls) % 1000)[0]
+
+    return lambda i: run(wm.params, x + i)
+
+
+def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: int) -> list[tuple[str, float, str]]:
+    ctx, goal = inputs(wm, episodes)
+    e = episodes
+    planner = P.Planner(wm, cfg, scorer, ctx, goal)
+    free_wm = FreeDenoiser(wm.params, wm.cfg, wm.tok_params, wm.tok_cfg, wm.spec)
+    free = P.Planner(free_wm, cfg, scorer, ctx, goal)
+    rows = e * cfg.candidates
+    k = cfg.sampler.steps * cfg.len_traj * cfg.iterations
+    kf = cfg.sampler.steps * cfg.len_traj if cfg.final_rollout else 0
+    h, w = P.model_image_hw(wm)
+    frames = jnp.zeros((rows, wm.cfg.input_size, wm.cfg.input_size, wm.cfg.in_channels), jnp.float32)
+
+    @jax.jit
+    def score(s, z, g):  # goals prepared once per episode, as in the plan
+        per_row = jax.tree_util.tree_map(lambda a: jnp.repeat(a, rows // e, axis=0), s.prepare(g))
+        return s(z, P.decode_frames(wm, z), None, None, per_row)
+
+    args = P._prepare_call(wm, planner.cfg, ctx, goal, planner.scorer, "image", None, None, None)
+    keys = P.episode_keys(jax.random.PRNGKey(0), e)
+    exe_args = (wm, args[0], args[1], keys, args[2], args[3], args[4], planner.scorer)
+    fns = {"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
+           "cdit": cdit_calls(wm, rows, k),
+           "free": lambda i: free(free_wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
+           "score": lambda i: score(planner.scorer, frames + i, goal),
+           "exe": lambda i: planner._exe(*exe_args).deltas}
+    if kf:
+        fns["cdit_final"] = cdit_calls(wm, e, kf)
+    if isinstance(scorer, P.LPIPSScorer) and scorer.params is P.default_scorer().params:
+        fns["cem_plan"] = lambda i: P.cem_plan(wm, ctx, goal, jax.random.PRNGKey(i), cfg).deltas  # scorer=None
+    traces = dict(P.TRACE_COUNT)
+    t = {n: float(np.median(v)) for n, v in interleaved(fns, rounds).items()}
+    retraces = sum(P.TRACE_COUNT[n] - traces[n] for n in traces)
+    model = t["cdit"] + t.get("cdit_final", 0.0)
+    out = [("whole plan (Planner call)", t["plan"], f"compile {planner.compile_s:.1f} s, not included"),
+           (f"CDiT alone: {k} calls × {rows} rows (candidates)", t["cdit"], "scan of the same forwards")]
+    if kf:
+        out.append((f"CDiT alone: {kf} calls × {e} rows (final rollout)", t["cdit_final"], "the plan rolled out once more"))
+    out += [("plan graph with a free denoiser", t["free"], "sampling, DDIM maths, context window, decode, score, CEM"),
+            (f"decode + score alone ({rows} frames)", t["score"], "inside the plan graph once per iteration"),
+            ("host side of a call", max(t["plan"] - t["exe"], 0.0), "Planner call − its executable on ready arguments"),
+            *([("cem_plan(…, scorer=None) call", t["cem_plan"], "the cached default −LPIPS, the same executable")]
+              if "cem_plan" in t else []),
+            ("retraces during the timed calls", float(retraces), "compilations (must be 0)"),
+            ("plan ÷ CDiT alone", t["plan"] / model, "target ≤ 1.5")]
+    return out
+
+
+# ============================================================================ NWM's setting
+def nwm_setting(samples: int, len_traj: int, rounds: int, chunk: int) -> dict:
+    """CEM with CDiT-S/2 + SD-VAE at 224, DDIM 5, one repeat, one iteration, no final rollout
+    (NWM's planner loop scores candidates only): seconds per candidate-step."""
+    wm = vae_model("CDiT-S/2")
+    cfg = P.CEMConfig(num_samples=samples, topk=2, iterations=1, repeats=1, len_traj=len_traj, sampler=SamplerConfig("ddim", 5),
+                      chunk=chunk, final_rollout=False)
+    ctx, goal = inputs(wm, 1)
+    planner = P.Planner(wm, cfg, P.LPIPSScorer(random_lpips()), ctx, goal)
+    t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas}, rounds)["plan"]
+    s = float(np.median(t))
+    return {"compile_s": planner.compile_s, "s_per_plan": s, "s_per_candidate_step": s / (samples * len_traj)}
 
 
 def main():
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samplers", nargs="+", default=["ddim5", "ddim25"])
     ap.add_argument("--xl", action="store_true", help="CDiT-XL/2 + SD-VAE shapes (an accelerator is advisable)")
     ap.add_argument("--dtype", default="float32", help="CDiT compute dtype for --xl (bfloat16 on GPUs)")
     ap.add_argument("--chunk", type=int, default=0, help="candidates per model call (XL: e.g. 120)")
     ap.add_argument("--episodes", type=int, default=1)
-    ap.add_argument("--timing-repeats", type=int, default=2)
+    ap.add_argument("--timing-repeats", type=int, default=3, help="timed rounds (medians are reported)")
+    ap.add_argument("--breakdown", action="store_true", help="where the time of one plan goes")
+    ap.add_argument("--model", default=DEMO_MODEL, help="--breakdown: a world model file")
+    ap.add_argument("--num-samples", type=int, default=16, help="--breakdown / --nwm: CEM samples")
+    ap.add_argument("--repeats", type=int, default=1, help="--breakdown: rollouts per candidate")
+    ap.add_argument("--len-traj", type=int, default=8, help="--breakdown / --nwm: plan steps")
+    ap.add_argument("--sampler", default="ddim5", help="--breakdown: the sampler")
+    ap.add_argument("--random-lpips", action="store_true", help="--breakdown: random LPIPS weights (same time)")
+    ap.add_argument("--nwm", action="store_true", help="NWM's setting (CDiT-S/2 + SD-VAE 224, DDIM 5) per candidate-step")
     a = ap.parse_args()
+    dev = jax.devices()[0]
+    print(f"backend: {jax.default_backend()} ({dev.device_kind}), {len(jax.devices())} device(s); jax {jax.__version__}; "
+          f"medians of {a.timing_repeats} interleaved rounds\n")
+    if a.breakdown:
+        wm, _ = load_model(a.model)
+        cfg = P.CEMConfig(num_samples=a.num_samples, topk=min(4, a.num_samples), iterations=1, repeats=a.repeats,
+                          aggregate="best", len_traj=a.len_traj, sampler=SamplerConfig.parse(a.sampler), chunk=a.chunk,
+                          mu=(0.3, 0.0, 0.0), scale=(0.2, 0.2, 0.2))
+        print(f"plan breakdown: {a.model}, {a.episodes} episode(s) × {a.num_samples} samples × {a.repeats} repeat(s) × "
+              f"{a.len_traj} steps, {cfg.sampler.name}, −LPIPS, final rollout\n")
+        print("| part | seconds | note |\n|---|---:|---|")
+        for name, v, note in breakdown(wm, cfg, lpips_scorer(a.random_lpips), a.episodes, a.timing_repeats):
+            print(f"| {name} | {v:.3f} | {note} |", flush=True)
+        return
+    if a.nwm:
+        r = nwm_setting(a.num_samples, a.len_traj, a.timing_repeats, a.chunk)
+        lo, hi = NWM_S_PER_CANDIDATE_STEP
+        print("| setting | candidates × steps | compile s | s per plan | s per candidate-step | NWM's loop | ×NWM |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
+        x = r["s_per_candidate_step"]
+        print(f"| CDiT-S/2 + SD-VAE 224, DDIM 5, −LPIPS | {a.num_samples} × {a.len_traj} | {r['compile_s']:.1f} | "
+              f"{r['s_per_plan']:.2f} | {x:.3f} | {lo}–{hi} s | ×{lo / x:.1f}–{hi / x:.1f} |")
+        print(f"\nNWM's figure is the issue's ({lo}–{hi} s per candidate-step, NWM's planner loop on this machine, "
+              "measured earlier, not in this run); target ×10.")
+        return
     if a.xl and jax.default_backend() == "cpu":
         print("warning: --xl on the CPU takes very long (a DDIM 5 plan is ~20k XL forward passes)")
-    wm = xl_model(a.dtype) if a.xl else small_model()
+    wm = vae_model("CDiT-XL/2", a.dtype) if a.xl else small_model()
     name = f"CDiT-XL/2 + SD-VAE, {a.dtype}" if a.xl else "small (CDiT h64 d2, 32×32 pixels)"
-    dev = jax.devices()[0]
-    print(f"backend: {jax.default_backend()} ({dev.device_kind}), {len(jax.devices())} device(s); "
-          f"jax {jax.__version__}; episodes per plan {a.episodes}; chunk {a.chunk or 'all'}\n")
+    print(f"episodes per plan {a.episodes}; chunk {a.chunk or 'all'}\n")
     print("| model | sampler | CDiT rows per plan | compile (s) | time per plan (s) | rows / s |")
     print("|---|---|---|---|---|---|")
     for s in a.samplers:

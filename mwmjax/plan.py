@@ -291,10 +291,22 @@ def as_scorer(scorer):
 
 
 def default_scorer(lpips_params=None, lpips_cfg: L.LPIPSConfig | None = None) -> LPIPSScorer:
-    """−LPIPS (AlexNet) with the given weights, else the pretrained ones from the user cache."""
+    """−LPIPS (AlexNet) with the given weights, else the pretrained ones from the user cache
+    (read once per file version: `cem_plan(..., scorer=None)` in a loop does not reload them)."""
     if lpips_params is None:
-        lpips_params, lpips_cfg = L.load_lpips(lpips_cfg.net if lpips_cfg else "alex")
+        from mwmjax.cache import lpips_weights_path
+
+        net = L.canonical_net(lpips_cfg.net if lpips_cfg else "alex")
+        path = lpips_weights_path(net)
+        if not path.exists():
+            L.load_lpips(net)  # raises the error that says how to fetch them
+        lpips_params, lpips_cfg = _cached_lpips(net, str(path), path.stat().st_mtime_ns)
     return LPIPSScorer(lpips_params, lpips_cfg or L.LPIPSConfig())
+
+
+@functools.lru_cache(maxsize=4)
+def _cached_lpips(net: str, path: str, mtime_ns: int):
+    return L.load_lpips(net, path)
 
 
 # ============================================================================ CEM
