@@ -159,14 +159,15 @@ def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: i
         per_row = jax.tree_util.tree_map(lambda a: jnp.repeat(a, rows // e, axis=0), s.prepare(g))
         return s(z, P.decode_frames(wm, z), None, None, per_row)
 
-    args = P._prepare_call(wm, planner.cfg, ctx, goal, planner.scorer, "image", None, None, None)
-    keys = P.episode_keys(jax.random.PRNGKey(0), e)
-    exe_args = (wm, args[0], args[1], keys, args[2], args[3], args[4], planner.scorer)
+    def host(i):  # what a Planner call does besides running its executable
+        args = P._prepare_call(wm, planner.cfg, ctx, goal, planner.scorer, "image", None, None, None)
+        return args[0], P.episode_keys(jax.random.PRNGKey(i), e)
+
     fns = {"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
            "cdit": cdit_calls(wm, rows, k),
            "free": lambda i: free(free_wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
            "score": lambda i: score(planner.scorer, frames + i, goal),
-           "exe": lambda i: planner._exe(*exe_args).deltas}
+           "host": host}
     if kf:
         fns["cdit_final"] = cdit_calls(wm, e, kf)
     if isinstance(scorer, P.LPIPSScorer) and scorer.params is P.default_scorer().params:
@@ -181,7 +182,7 @@ def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: i
         out.append((f"CDiT alone: {kf} calls × {e} rows (final rollout)", t["cdit_final"], "the plan rolled out once more"))
     out += [("plan graph with a free denoiser", t["free"], "sampling, DDIM maths, context window, decode, score, CEM"),
             (f"decode + score alone ({rows} frames)", t["score"], "inside the plan graph once per iteration"),
-            ("host side of a call", max(t["plan"] - t["exe"], 0.0), "Planner call − its executable on ready arguments"),
+            ("host side of a call", t["host"], "argument checks, initial μ/σ, episode keys (no execution)"),
             *([("cem_plan(…, scorer=None) call", t["cem_plan"], "the cached default −LPIPS, the same executable")]
               if "cem_plan" in t else []),
             ("retraces during the timed calls", float(retraces), "compilations (must be 0)"),

@@ -312,7 +312,6 @@ class PlanService:
             if cfg.rank_candidates:
                 self.rankers[b] = P.Ranker(wm, self.rank_cfg, scorer, ctx_b, goal_b, cfg.rank_candidates, self.cem.len_traj)
                 self.compile_times["rank"][b] = self.rankers[b].compile_s
-        self.planner = self.planners[cfg.batch_sizes[0]]
         t = cfg.rollout_steps
         acts, rel = jnp.zeros((1, t, 3)), jnp.zeros((1, t))
         self._rollout, _ = P.compiled(P.rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
@@ -334,7 +333,7 @@ class PlanService:
 
     # ---- compute (the worker thread)
     def _episodes(self, reqs: list[dict]):
-        """Parsed requests -> (padded size, context latents (B, ...), goals (B, ...), episode keys (B,))."""
+        """Parsed requests -> (compiled size B, the requests padded to B, context latents (B, ...), goals (B, ...))."""
         b = self.cfg.padded_size(len(reqs))
         rows = _pad(reqs, b)
         ctx = jnp.concatenate([self._encode(self.wm, jnp.asarray(r["context"][None])) for r in rows])

@@ -1,14 +1,19 @@
 """experiments/bench_serve.py --quick: the serving benchmark runs end to end (a smoke run on a
-tiny model), the robots sent together are answered in one batch, and the table is printed."""
+tiny model), the robots sent together are answered in one batch, and the table is printed.
+Slow (about 35 CPU-seconds, two planner compilations); the batching itself is tested in the
+default suite by test_serve.py."""
 
 from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "bench_serve.py"
 
 
+@pytest.mark.slow
 def test_bench_serve_quick(capsys):
     spec = importlib.util.spec_from_file_location("bench_serve", SCRIPT)
     mod = importlib.util.module_from_spec(spec)

@@ -1,5 +1,6 @@
-"""`mwm serve`: the planning / rollout HTTP service (mwmjax.serve) for a robot. Options left out
-take `serve.ServeConfig`'s defaults and the paper's on-robot CEM setting (`plan.ROBOT_CEM`)."""
+"""`mwm serve`: the planning / ranking / rollout HTTP service (mwmjax.serve) for a robot, batching
+the requests that arrive together. Options left out take `serve.ServeConfig`'s defaults and the
+paper's on-robot CEM setting (`plan.ROBOT_CEM`)."""
 
 from __future__ import annotations
 
