@@ -186,11 +186,11 @@ def test_reference_subset_and_dropout_per_call(tiny, monkeypatch):
     seen = []
     inject = lora.inject
 
-    def spy(params, lora_params, cfg, dropout_key=None):
+    def spy(params, lora_params, cfg, dropout_key=None, scale=None):
         seen.append(None if dropout_key is None else np.asarray(jax.random.key_data(dropout_key)
                                                                 if jnp.issubdtype(dropout_key.dtype, jax.dtypes.prng_key)
                                                                 else dropout_key).tobytes())
-        return inject(params, lora_params, cfg, dropout_key)
+        return inject(params, lora_params, cfg, dropout_key, scale)
 
     monkeypatch.setattr(acc.lora, "inject", spy)
     with jax.disable_jit():
