@@ -77,6 +77,22 @@ def test_verdict_boundaries():
     assert verdict(ci(0.1, 2.0), lower_is_better=False) == "holds"
     assert verdict(ci(-2.0, -0.1), lower_is_better=False) == "does not hold"
     assert verdict(ci(-2.0, 0.1), lower_is_better=False) == "inconclusive"
+    assert verdict(ci(0.0, 2.0), lower_is_better=False) == "inconclusive"  # touching 0 decides nothing
+    assert verdict(ci(-2.0, 0.0), lower_is_better=False) == "inconclusive"
+
+
+def test_documented_defaults_and_any_sample_shape():
+    """The bootstrap's defaults are the documented 10,000 resamples from seed 0 (a report can be
+    reproduced from its numbers), and per-sample values given as (n, 1) or (k, m) arrays count as
+    their n = k·m flattened samples on both sides."""
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(0.2, 1.0, 30), rng.normal(0.0, 1.0, 30)
+    assert paired_ci(a, b, method="bootstrap") == paired_ci(a, b, method="bootstrap", resamples=10_000, seed=0)
+    assert paired_ci(a, b, method="bootstrap") != paired_ci(a, b, method="bootstrap", seed=1)
+    assert paired_ci(a, b, method="bootstrap") != paired_ci(a, b, method="bootstrap", resamples=10_001)
+    flat = paired_ci(a, b)
+    assert paired_ci(a[:, None], b) == flat and paired_ci(a, b[:, None]) == flat
+    assert paired_ci(a.reshape(5, 6), b.reshape(6, 5)) == flat
 
 
 def test_bad_input_is_refused_by_name():
@@ -84,7 +100,7 @@ def test_bad_input_is_refused_by_name():
         paired_ci([1, 2, 3], [1, 2])
     with pytest.raises(MWMError, match="at least 2"):
         paired_ci([1], [2])
-    with pytest.raises(MWMError, match="NaN"):
+    with pytest.raises(MWMError, match="^paired_ci: the samples contain NaN"):
         paired_ci([1, float("nan")], [1, 2])
     with pytest.raises(MWMError, match="method"):
         paired_ci([1, 2], [1, 2], method="z")
