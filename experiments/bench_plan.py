@@ -193,15 +193,23 @@ def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: i
 # ============================================================================ NWM's setting
 def nwm_setting(samples: int, len_traj: int, rounds: int, chunk: int) -> dict:
     """CEM with CDiT-S/2 + SD-VAE at 224, DDIM 5, one repeat, one iteration, no final rollout
-    (NWM's planner loop scores candidates only): seconds per candidate-step."""
+    (NWM's planner loop scores candidates only): seconds per candidate-step, with the plan's CDiT
+    forwards alone and its decode + −LPIPS alone timed in the same rounds."""
     wm = vae_model("CDiT-S/2")
     cfg = P.CEMConfig(num_samples=samples, topk=2, iterations=1, repeats=1, len_traj=len_traj, sampler=SamplerConfig("ddim", 5),
                       chunk=chunk, final_rollout=False)
     ctx, goal = inputs(wm, 1)
-    planner = P.Planner(wm, cfg, P.LPIPSScorer(random_lpips()), ctx, goal)
-    t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas}, rounds)["plan"]
-    s = float(np.median(t))
-    return {"compile_s": planner.compile_s, "s_per_plan": s, "s_per_candidate_step": s / (samples * len_traj)}
+    scorer = P.LPIPSScorer(random_lpips())
+    planner = P.Planner(wm, cfg, scorer, ctx, goal)
+    z = jnp.zeros((samples,) + ctx.shape[2:], jnp.float32)
+    score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
+    t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
+                     "cdit": cdit_calls(wm, samples, cfg.sampler.steps * len_traj),
+                     "score": lambda i: score(scorer, z + i, jnp.broadcast_to(goal, (samples,) + goal.shape[1:]))}, rounds)
+    m = {k: float(np.median(v)) for k, v in t.items()}
+    steps = samples * len_traj
+    return {"compile_s": planner.compile_s, "s_per_plan": m["plan"], "s_per_candidate_step": m["plan"] / steps,
+            "cdit_per_candidate_step": m["cdit"] / steps, "score_per_candidate_step": m["score"] / steps}
 
 
 def main():
@@ -238,11 +246,13 @@ def main():
     if a.nwm:
         r = nwm_setting(a.num_samples, a.len_traj, a.timing_repeats, a.chunk)
         lo, hi = NWM_S_PER_CANDIDATE_STEP
-        print("| setting | candidates × steps | compile s | s per plan | s per candidate-step | NWM's loop | ×NWM |")
+        print("| setting | candidates × steps | compile s | s per plan | s per candidate-step (CDiT alone, decode + "
+              "score alone) | NWM's loop | ×NWM |")
         print("|---|---:|---:|---:|---:|---:|---:|")
         x = r["s_per_candidate_step"]
         print(f"| CDiT-S/2 + SD-VAE 224, DDIM 5, −LPIPS | {a.num_samples} × {a.len_traj} | {r['compile_s']:.1f} | "
-              f"{r['s_per_plan']:.2f} | {x:.3f} | {lo}–{hi} s | ×{lo / x:.1f}–{hi / x:.1f} |")
+              f"{r['s_per_plan']:.2f} | {x:.3f} ({r['cdit_per_candidate_step']:.3f}, {r['score_per_candidate_step']:.3f}) | "
+              f"{lo}–{hi} s | ×{lo / x:.1f}–{hi / x:.1f} |")
         print(f"\nNWM's figure is the issue's ({lo}–{hi} s per candidate-step, NWM's planner loop on this machine, "
               "measured earlier, not in this run); target ×10.")
         return
