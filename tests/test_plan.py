@@ -469,3 +469,30 @@ def test_cem_permuting_episodes_permutes_the_plans(wm, ctx, converged):
                                    rtol=1e-5, atol=1e-6, err_msg=name)
     with pytest.raises(MWMError, match="episode keys"):
         P.cem_plan(wm, ctx, TARGET, jax.random.split(jax.random.PRNGKey(0), 3), CONVERGE, P.PoseScorer())
+
+
+def test_default_scorer_reads_the_cached_weights_once_per_file_version(tmp_path, monkeypatch):
+    """cem_plan(..., scorer=None) builds the default scorer on every call: the weights file is read
+    once, again only when it changes, and a missing file still gets the fetch hint."""
+    import os
+
+    from mwmjax import lpips as L
+    from mwmjax.cache import lpips_weights_path
+
+    monkeypatch.setenv("MWM_HOME", str(tmp_path))
+    with pytest.raises(MWMError, match="weights fetch lpips"):
+        P.default_scorer()
+    reads = []
+
+    def spy(net, path=None):
+        reads.append(path)
+        return {"w": len(reads)}, LPIPSConfig()
+
+    monkeypatch.setattr(L, "load_lpips", spy)
+    f = lpips_weights_path("alex")
+    f.parent.mkdir(parents=True)
+    f.write_bytes(b"v1")
+    a, b = P.default_scorer(), P.default_scorer()
+    assert reads == [str(f)] and a.params is b.params
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))
+    assert P.default_scorer().params == {"w": 2} and len(reads) == 2
