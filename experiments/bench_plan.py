@@ -246,15 +246,15 @@ def main():
     if a.nwm:
         r = nwm_setting(a.num_samples, a.len_traj, a.timing_repeats, a.chunk)
         lo, hi = NWM_S_PER_CANDIDATE_STEP
-        print("| setting | candidates × steps | compile s | s per plan | s per candidate-step (CDiT alone, decode + "
-              "score alone) | NWM's loop | ×NWM |")
+        print("| setting | candidates × steps | compile s | s per plan | s per candidate-step | of which CDiT alone | "
+              "decode + score alone |")
         print("|---|---:|---:|---:|---:|---:|---:|")
-        x = r["s_per_candidate_step"]
         print(f"| CDiT-S/2 + SD-VAE 224, DDIM 5, −LPIPS | {a.num_samples} × {a.len_traj} | {r['compile_s']:.1f} | "
-              f"{r['s_per_plan']:.2f} | {x:.3f} ({r['cdit_per_candidate_step']:.3f}, {r['score_per_candidate_step']:.3f}) | "
-              f"{lo}–{hi} s | ×{lo / x:.1f}–{hi / x:.1f} |")
-        print(f"\nNWM's figure is the issue's ({lo}–{hi} s per candidate-step, NWM's planner loop on this machine, "
-              "measured earlier, not in this run); target ×10.")
+              f"{r['s_per_plan']:.2f} | {r['s_per_candidate_step']:.3f} | {r['cdit_per_candidate_step']:.3f} | "
+              f"{r['score_per_candidate_step']:.3f} |")
+        print(f"\nNWM's planner loop: {lo}–{hi} s per candidate-step (issue 14: measured earlier on this project's 2-core "
+              f"machine, not in this run; ×10 needs ≤ {lo / 10:.2f}–{hi / 10:.2f} s). A ratio means something only if both "
+              "were timed at the same load.")
         return
     if a.xl and jax.default_backend() == "cpu":
         print("warning: --xl on the CPU takes very long (a DDIM 5 plan is ~20k XL forward passes)")
