@@ -54,6 +54,7 @@ class DemoSettings:
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
+    ablation_seeds: int = 2  # seeds per ablation variant (error bars over seeds)
     nav_rows: tuple[str, ...] = ("Stage I · DDIM 5", "MWM · DDIM 5")  # rows navigated (the success claim's)
     rollout_context: str = "pixel"  # NWM's rollout: each prediction decoded, clipped and re-encoded
     rollout_actions: str = "relative"  # Stage I's action meaning at every rollout step (as ACC trains)
@@ -118,14 +119,18 @@ def baseline_rows(rollout: dict) -> dict:
     return {COPY: _rollout_row(rollout["runs"]["copy last frame"]), MEAN: _rollout_row(rollout["runs"]["mean frame"])}
 
 
+def _rollout_config(st: DemoSettings, sampler: str) -> E.RolloutEvalConfig:
+    """The demo's rollout evaluation: 1-fps rollouts scored at HORIZONS on st.rollout_samples."""
+    return E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
+                               num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
+                               seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
+
+
 def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
                  log=print, nav: bool = True, navigate: bool = True) -> dict:
     """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan, and with
     navigate also navigation SR/NE/collisions, for one model and sampler."""
-    rcfg = E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
-                               num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
-                               seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
-    ro = E.eval_rollout(wm, test_ds, rcfg, lpips=lp, out_dir=out, log=log)
+    ro = E.eval_rollout(wm, test_ds, _rollout_config(st, sampler), lpips=lp, out_dir=out, log=log)
     run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
     row = _rollout_row(run)
     row.update(ms_per_rollout=run["ms_per_rollout"], rollout=ro)
@@ -261,10 +266,14 @@ def report_markdown(res: dict) -> str:
         text.append(f"- **{c['verdict']}**: {c['claim']} — {detail}")
     if res.get("ablations"):
         text.append("\n## Ablations (rollout LPIPS, DDIM 5, same held-out trajectories)\n")
-        text.append("| variant | " + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |")
-        text.append("|---|" + "---|" * len(hs))
+        text.append("Each variant is post-trained with several seeds (one `mwm sweep`); a cell is the mean over "
+                    "seeds [95 % t-interval over seeds]. Variants equal to the base ACC config share its runs.\n")
+        text.append("| variant | seeds | " + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |")
+        text.append("|---|---|" + "---|" * len(hs))
         for name, a in res["ablations"].items():
-            text.append(f"| {name} | " + " | ".join(_fmt(a.get(h)) for h in hs) + " |")
+            cell = lambda h, a=a: _fmt(a["lpips"].get(h)) + (  # noqa: E731
+                f" [{_fmt(a['ci95'][h][0])}, {_fmt(a['ci95'][h][1])}]" if a["ci95"] and h in a["ci95"] else "")
+            text.append(f"| {name} | {a['seeds']} | " + " | ".join(cell(h) for h in hs) + " |")
     text.append("\n## Figures\n")
     for f in res["figures"]:
         text.append(f"![{f}]({f})")
@@ -272,36 +281,67 @@ def report_markdown(res: dict) -> str:
     return "\n".join(text) + "\n"
 
 
+# name -> the ACC settings it changes (the demo's ACC config otherwise; "scratch": a fresh CDiT)
+ABLATIONS = {"ACC loss L2 (latent)": {"acc.loss": "l2"}, "ACC loss L1 (latent)": {"acc.loss": "l1"},
+             "ACC loss LPIPS": {"acc.loss": "lpips"}, "context x̂0 (MWM code)": {"acc.context_state": "x0"},
+             "context IC state (ICSD)": {"acc.context_state": "ic"},
+             "truncation subset {100..900} (MWM code)": {"acc.subset": "reference"},
+             "truncation subset DDIM-5 steps": {"acc.subset": "inference"}, "ACC only (no Stage I)": "scratch"}
+
+
 def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
     """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, the truncation
     subset (MWM's {100, …, 900} vs the sampler's DDIM-5 steps), and Stage I only / ACC only /
-    both — each post-trained for `ablation_steps` here and scored on rollout LPIPS."""
+    both: each post-trained for `ablation_steps` with `ablation_seeds` seeds as one `mwm sweep`
+    (variants whose configs coincide with the base are trained once), and all the models scored
+    together on the same rollouts (`eval_rollout_models`).
+
+    Returns {name: {"lpips": {horizon: mean over seeds}, "ci95": {horizon: t-interval over seeds}
+    (None with one seed), "seeds": n, "runs": [sweep run names]}}."""
     from mwmjax import cdit
     from mwmjax.model import save_model
-    from mwmjax.train import loop
+    from mwmjax.train import sweep
 
-    variants = {"ACC loss L2 (latent)": ("acc.loss=l2",), "ACC loss L1 (latent)": ("acc.loss=l1",),
-                "ACC loss LPIPS": ("acc.loss=lpips",), "context x̂0 (MWM code)": ("acc.context_state=x0",),
-                "context IC state (ICSD)": ("acc.context_state=ic",),
-                "truncation subset {100..900} (MWM code)": ("acc.subset=reference",),
-                "truncation subset DDIM-5 steps": ("acc.subset=inference",), "ACC only (no Stage I)": ()}
-    res = {"Stage I only": None}
     out.mkdir(parents=True, exist_ok=True)
-    for name, changes in variants.items():
-        cfg = override(with_value(acc_cfg, "acc.steps", st.ablation_steps), *changes)
-        scratch = name == "ACC only (no Stage I)"
-        init = base.replace(params=cdit.init(jax.random.PRNGKey(st.seed), base.cfg)) if scratch else base
-        path = out / f"base_{'scratch' if scratch else 'stage1'}.safetensors"
-        if not path.exists():
-            save_model(path, init)
-        cfg = with_value(cfg, "init.world_model", str(path))
-        log(f"demo ablation: {name}")
-        r = loop.run_acc(cfg, out / E.slug(name), progress=progress)
-        wm = load_model(r["model"])[0]
-        res[name] = evaluate_row(wm, "ddim5", test_ds, None, lp, st, cfg.cem, out / E.slug(name), log=log, nav=False)["lpips"]
-    res["Stage I only"] = evaluate_row(base, "ddim5", test_ds, None, lp, st, acc_cfg.cem, out / "stage1_only", log=log,
-                                       nav=False)["lpips"]
+    bases = {}
+    for kind, wm in (("stage1", base), ("scratch", base.replace(params=cdit.init(jax.random.PRNGKey(st.seed), base.cfg)))):
+        bases[kind] = out / f"base_{kind}.safetensors"
+        if not bases[kind].exists():
+            save_model(bases[kind], wm)
+    cfg = with_value(with_value(acc_cfg, "acc.steps", st.ablation_steps), "init.world_model", str(bases["stage1"]))
+    points, point_of = [], {}  # the distinct settings, and each variant's index among them
+    for name, changes in ABLATIONS.items():
+        changes = {"init.world_model": str(bases["scratch"])} if changes == "scratch" else changes
+        full = config.to_dict(override(cfg, *(f"{k}={v}" for k, v in changes.items())))
+        same = [i for i, (_, f) in enumerate(points) if f == full]
+        point_of[name] = same[0] if same else len(points)
+        if not same:
+            points.append((changes, full))
+    log(f"demo ablations: {len(ABLATIONS)} variants, {len(points)} distinct x {st.ablation_seeds} seeds as one sweep")
+    sw_dir = out / "sweep"
+    sw = sweep.run_sweep("acc", cfg, [c for c, _ in points], st.ablation_seeds, sw_dir,
+                         resume=(sw_dir / "groups").exists(), progress=progress)
+    runs = sw["runs"]  # point-major, seeds within
+    wms = [base] + [load_model(r["model"])[0] for r in runs]
+    results = E.eval_rollout_models(wms, test_ds, _rollout_config(st, "ddim5"), lpips=lp,
+                                    names=["Stage I only"] + [r["name"] for r in runs], out_dir=out / "eval", log=log)
+    lpips_of = [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
+    res = {"Stage I only": {"lpips": lpips_of[0], "ci95": None, "seeds": 1, "runs": []}}
+    k = st.ablation_seeds
+    for name in ABLATIONS:
+        i = point_of[name]
+        per_seed = lpips_of[1 + i * k: 1 + (i + 1) * k]
+        res[name] = {"lpips": {h: float(np.mean([s[h] for s in per_seed])) for h in per_seed[0]},
+                     "ci95": {h: _seed_interval([s[h] for s in per_seed]) for h in per_seed[0]} if k > 1 else None,
+                     "seeds": k, "runs": [r["name"] for r in runs[i * k:(i + 1) * k]]}
     return res
+
+
+def _seed_interval(values) -> list[float]:
+    """Mean ± t·sd/√n over seeds (95 %)."""
+    v = np.asarray(values, np.float64)
+    half = stats.t_quantile(0.95, len(v) - 1) * float(v.std(ddof=1)) / math.sqrt(len(v))
+    return [float(v.mean() - half), float(v.mean() + half)]
 
 
 def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = False, ablations: bool = False,

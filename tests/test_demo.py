@@ -47,6 +47,16 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
                         "context x̂0 (MWM code)", "context IC state (ICSD)", "truncation subset {100..900} (MWM code)",
                         "truncation subset DDIM-5 steps", "ACC only (no Stage I)"}
     assert check_finite(abl) == [] and "## Ablations" in report
+    k = QUICK.ablation_seeds
+    for name, a in abl.items():
+        if name != "Stage I only":
+            assert a["seeds"] == k and len(a["runs"]) == k
+            assert all(a["ci95"][h][0] <= a["lpips"][h] <= a["ci95"][h][1] for h in hs)
+    # the variants that restate the base ACC config are one set of runs, trained once in one sweep
+    base_runs = abl["ACC loss LPIPS"]["runs"]
+    assert abl["context IC state (ICSD)"]["runs"] == base_runs == abl["truncation subset {100..900} (MWM code)"]["runs"]
+    sw = json.loads((out / "ablations" / "sweep" / "sweep.json").read_text())
+    assert len(sw["runs"]) == 6 * k and sw["compiles"] == len(sw["groups"]) == 6
 
 
 def test_check_finite_finds_nan():

@@ -262,3 +262,20 @@ def test_eval_rollout_models_equals_separate_evaluations():
     assert not np.allclose(lp0, lp1)
     with pytest.raises(MWMError, match="architecture"):
         stack_models([wms[0], tiny_model(0, input_size=4)])
+
+
+def test_markdown_of_a_settings_list_with_different_keys():
+    """A list of named settings need not set the same keys (the demo's ablations): the table has a
+    column per key any setting names, "(base)" where a setting leaves the base value."""
+    from mwmjax.train.sweep import sweep_markdown
+
+    m = lambda v: {"loss": {"mean": v, "ci95": None, "values": [v]}}  # noqa: E731
+    table = [{"overrides": {}, "n": 1, "seeds": [0], "metrics": m(0.5)},
+             {"overrides": {"acc.loss": "l2"}, "n": 1, "seeds": [0], "metrics": m(0.25)},
+             {"overrides": {"acc.context_state": "x0"}, "n": 1, "seeds": [0], "metrics": m(0.125)}]
+    md = sweep_markdown({"stage": "acc", "runs": [{}] * 3, "groups": [{}] * 3, "compiles": 3, "table": table})
+    lines = [ln for ln in md.splitlines() if ln.startswith("|")]
+    assert lines[0].replace(" ", "") == "|acc.loss|acc.context_state|seeds|loss|"
+    assert [c.strip() for c in lines[2].strip("|").split("|")] == ["(base)", "(base)", "1", "0.5"]
+    assert [c.strip() for c in lines[3].strip("|").split("|")] == ["l2", "(base)", "1", "0.25"]
+    assert [c.strip() for c in lines[4].strip("|").split("|")] == ["(base)", "x0", "1", "0.125"]

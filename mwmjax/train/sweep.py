@@ -278,14 +278,14 @@ def sweep_markdown(summary: dict) -> str:
 
     table = summary["table"]
     metrics = list(table[0]["metrics"]) if table else []
-    keys = list(table[0]["overrides"]) if table else []
+    keys = list(dict.fromkeys(k for t in table for k in t["overrides"]))  # a list of settings may vary its keys
 
     def cell(e):
         if e["ci95"] is None:
             return f"{e['mean']:.5g}"
         return f"{e['mean']:.5g} ± {(e['ci95'][1] - e['ci95'][0]) / 2:.2g}"
 
-    rows = [[_label(t["overrides"][k]) for k in keys] + [t["n"]] + [cell(t["metrics"][m]) for m in metrics]
+    rows = [[_label(t["overrides"][k]) if k in t["overrides"] else "(base)" for k in keys] + [t["n"]] + [cell(t["metrics"][m]) for m in metrics]
             for t in table]
     return (f"# Sweep — {summary['stage']}, {len(summary['runs'])} runs, {len(summary['groups'])} groups, "
             f"{summary['compiles']} step compilations\n\nFinal metrics per setting: mean ± half-width of the 95 % "
