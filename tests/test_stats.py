@@ -95,6 +95,15 @@ def test_documented_defaults_and_any_sample_shape():
     assert paired_ci(a.reshape(5, 6), b.reshape(6, 5)) == flat
 
 
+def test_t_quantile_below_one_and_the_percentile_bootstrap():
+    """Quantiles below 1 (the median of |T|: 0.6770 at 100 dof, tables), and the bootstrap is the
+    percentile interval of the means of `resamples` draws with replacement from all n samples."""
+    assert t_quantile(0.5, 100) == pytest.approx(0.6770, abs=1e-4)
+    d = np.array([5.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+    means = d[np.random.default_rng(0).integers(0, 6, size=(10_000, 6))].mean(axis=1)
+    assert paired_ci(d, np.zeros(6), method="bootstrap")["ci95"] == pytest.approx(list(np.quantile(means, [0.025, 0.975])))
+
+
 def test_bad_input_is_refused_by_name():
     with pytest.raises(MWMError, match="equally long"):
         paired_ci([1, 2, 3], [1, 2])
@@ -104,5 +113,9 @@ def test_bad_input_is_refused_by_name():
         paired_ci([1, float("nan")], [1, 2])
     with pytest.raises(MWMError, match="method"):
         paired_ci([1, 2], [1, 2], method="z")
-    with pytest.raises(MWMError, match="level"):
-        t_quantile(1.5, 3)
+    for level in (0.0, 1.0, 1.5):
+        with pytest.raises(MWMError, match="level"):
+            t_quantile(level, 3)
+    for dof in (0, 2.5):
+        with pytest.raises(MWMError, match="dof"):
+            t_quantile(0.95, dof)

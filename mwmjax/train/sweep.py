@@ -285,8 +285,8 @@ def sweep_markdown(summary: dict) -> str:
             return f"{e['mean']:.5g}"
         return f"{e['mean']:.5g} ± {(e['ci95'][1] - e['ci95'][0]) / 2:.2g}"
 
-    rows = [[_label(t["overrides"][k]) if k in t["overrides"] else "(base)" for k in keys] + [t["n"]] + [cell(t["metrics"][m]) for m in metrics]
-            for t in table]
+    setting = lambda t: [_label(t["overrides"][k]) if k in t["overrides"] else "(base)" for k in keys]  # noqa: E731
+    rows = [setting(t) + [t["n"]] + [cell(t["metrics"][m]) for m in metrics] for t in table]
     return (f"# Sweep — {summary['stage']}, {len(summary['runs'])} runs, {len(summary['groups'])} groups, "
             f"{summary['compiles']} step compilations\n\nFinal metrics per setting: mean ± half-width of the 95 % "
             "t-interval over seeds.\n\n" + markdown_table(keys + ["seeds"] + metrics, rows))
