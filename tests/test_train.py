@@ -2,6 +2,7 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -46,6 +47,32 @@ def test_resume_is_bit_for_bit(tmp_path):
         assert np.asarray(x).tobytes() == np.asarray(y).tobytes(), p
     wm, extra = load_model(straight / "model.safetensors")
     assert extra["stage"] == "stage1" and wm.cfg.hidden_size == 64
+
+
+def test_sigterm_checkpoints_the_step_and_resume_continues_bit_for_bit(tmp_path, monkeypatch):
+    """A preempted job (SIGTERM) finishes its step, writes a checkpoint off the ckpt_every grid and
+    stops with an error naming --resume; resuming ends where the uninterrupted run ends."""
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    loop.run_stage1(TINY, straight, max_steps=6, progress=False)
+    write = loop.append_jsonl
+
+    def preempt(path, row):
+        write(path, row)
+        if row.get("step") == 3:
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(loop, "append_jsonl", preempt)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(MWMError, match=r"stopped by SIGTERM after step 3 of 6.*--resume"):
+        loop.run_stage1(TINY, split, max_steps=6, progress=False)
+    monkeypatch.setattr(loop, "append_jsonl", write)
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is gone with the run
+    assert _state(split)[1]["step"] == 3  # ckpt_every is 10: this checkpoint is the stop's
+    loop.run_stage1(TINY, split, max_steps=6, resume=True, progress=False)
+    assert _losses(split) == _losses(straight)
+    a, b = _state(straight)[0], _state(split)[0]
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
 
 
 def test_bad_checkpoints_are_refused(tmp_path):

@@ -16,8 +16,11 @@ plan with: Stage I's EMA weights; Stage II's backbone with the adapters merged) 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import signal
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -182,12 +185,42 @@ def _start(cfg: RunConfig, run_dir: Path, stage: str, resume: bool, fresh: Calla
     return Start(fresh(key), key)
 
 
+@contextlib.contextmanager
+def stop_requests():
+    """SIGTERM / SIGINT as a request to stop (a preempted TPU VM or batch job, Ctrl-C): the handler
+    only records the signal's name in the yielded list, so the loop can finish its step and write a
+    checkpoint first; a second signal acts at once (the previous handler). Installed only in the
+    main thread (the only one Python delivers signals to); restored on exit."""
+    got: list[str] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield got
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+
+    def handler(signum, frame):
+        if got:  # asked twice: stop now
+            prev = previous[signum]
+            if callable(prev):
+                return prev(signum, frame)
+            raise KeyboardInterrupt
+        got.append(signal.Signals(signum).name)
+
+    for s in previous:
+        signal.signal(s, handler)
+    try:
+        yield got
+    finally:
+        for s, prev in previous.items():
+            signal.signal(s, prev)
+
+
 def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, progress: bool, eval_fn):
     """The loop both stages share: batches -> compiled step -> metrics, sample grids, evaluation
     hook and checkpoints. Returns (state, step, last metrics)."""
     lg, last, state, step = cfg.log, {}, start.state, start.step
     saved = config.to_dict(cfg)
-    with BatchIterator(run.dataset, run.builder, run.batch_size, seed=cfg.seed, num_workers=cfg.data.num_workers) as it:
+    with stop_requests() as stop, BatchIterator(run.dataset, run.builder, run.batch_size, seed=cfg.seed,
+                                                 num_workers=cfg.data.num_workers) as it:
         if start.iterator is not None:
             it.load_state_dict(start.iterator)
         bar = progress_bar(run.total, step, run.stage, progress)
@@ -206,9 +239,13 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
                 write_grid(run_dir / "samples" / f"step_{step:06d}.png", run.grid(state, hb, step))
             if eval_fn is not None and lg.eval_every and step % lg.eval_every == 0:
                 append_jsonl(run_dir / "metrics.jsonl", {"step": step, "eval": eval_fn(run.world_model(state), step)})
-            if step % lg.ckpt_every == 0 or step == run.total:
+            if step % lg.ckpt_every == 0 or step == run.total or stop:
                 checkpoint.save(run_dir, stage=run.stage, step=step, state=state, key=start.key,
                                 iterator_state=it.state_dict(), config=saved)
+            if stop and step < run.total:
+                bar.close()
+                raise MWMError(f"{run.stage} stopped by {stop[0]} after step {step} of {run.total}; the checkpoint in "
+                               f"{run_dir} holds it: continue with --resume (the same run, bit for bit)")
         bar.close()
     return state, step, last
 
