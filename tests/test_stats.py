@@ -99,9 +99,9 @@ def test_t_quantile_below_one_and_the_percentile_bootstrap():
     """Quantiles below 1 (the median of |T|: 0.6770 at 100 dof, tables), and the bootstrap is the
     percentile interval of the means of `resamples` draws with replacement from all n samples."""
     assert t_quantile(0.5, 100) == pytest.approx(0.6770, abs=1e-4)
-    d = np.array([5.0, 0.0, 0.0, 0.0, 0.0, 1.0])
-    means = d[np.random.default_rng(0).integers(0, 6, size=(10_000, 6))].mean(axis=1)
-    assert paired_ci(d, np.zeros(6), method="bootstrap")["ci95"] == pytest.approx(list(np.quantile(means, [0.025, 0.975])))
+    d = np.array([5.0, 0.3, -0.2, 0.1, 0.7, -1.1, 0.4, 0.05])  # one outlier: a draw without it looks different
+    means = d[np.random.default_rng(0).integers(0, 8, size=(10_000, 8))].mean(axis=1)
+    assert paired_ci(d, np.zeros(8), method="bootstrap")["ci95"] == pytest.approx(list(np.quantile(means, [0.025, 0.975])))
 
 
 def test_bad_input_is_refused_by_name():
