@@ -186,31 +186,40 @@ def unpatchify(x: jax.Array, p: int, c: int) -> jax.Array:
 
 
 def _self_attention(p: dict, x: jax.Array, num_heads: int) -> jax.Array:
+    """x: (B, N, h) -> (B, N, h); q, k, v split from one (h, 3h) matmul, heads by reshape."""
     b, n, h = x.shape
     qkv = nn.linear(p["qkv"], x).reshape(b, n, 3, num_heads, h // num_heads)
-    q, k, v = (qkv[:, :, i].transpose(0, 2, 1, 3) for i in range(3))
-    return nn.linear(p["proj"], nn.merge_heads(nn.dot_product_attention(q, k, v)))
+    o = nn.dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2])
+    return nn.linear(p["proj"], o.reshape(b, n, h))
 
 
 def _cross_attention(p: dict, query: jax.Array, kv: jax.Array, num_heads: int) -> jax.Array:
-    """torch MultiheadAttention(add_bias_kv=True): one learned key/value token appended after projection."""
-    b, _, h = query.shape
+    """torch MultiheadAttention(add_bias_kv=True): one learned key/value token appended after projection.
+
+    query: (B, N, h), kv: (B, M, h) -> (B, N, h). Keys and values come from one (h, 2h) matmul
+    over the context tokens (the last 2h columns of in_proj), as torch does when key is value.
+    """
+    b, n, h = query.shape
+    m, d = kv.shape[1], h // num_heads
     w, bias = p["in_proj"]["kernel"].astype(query.dtype), p["in_proj"]["bias"].astype(query.dtype)
-    q = query @ w[:, :h] + bias[:h]
-    k = kv @ w[:, h : 2 * h] + bias[h : 2 * h]
-    v = kv @ w[:, 2 * h :] + bias[2 * h :]
-    k = jnp.concatenate([k, jnp.broadcast_to(p["bias_k"].astype(k.dtype), (b, 1, h))], axis=1)
-    v = jnp.concatenate([v, jnp.broadcast_to(p["bias_v"].astype(v.dtype), (b, 1, h))], axis=1)
-    q, k, v = (nn.split_heads(a, num_heads) for a in (q, k, v))
-    return nn.linear(p["out_proj"], nn.merge_heads(nn.dot_product_attention(q, k, v)))
+    q = (query @ w[:, :h] + bias[:h]).reshape(b, n, num_heads, d)
+    kvp = kv @ w[:, h:] + bias[h:]
+    extra = jnp.concatenate([p["bias_k"], p["bias_v"]]).astype(kvp.dtype)
+    kvp = jnp.concatenate([kvp, jnp.broadcast_to(extra, (b, 1, 2 * h))], axis=1).reshape(b, m + 1, 2, num_heads, d)
+    o = nn.dot_product_attention(q, kvp[:, :, 0], kvp[:, :, 1])
+    return nn.linear(p["out_proj"], o.reshape(b, n, h))
 
 
-def block_apply(p: dict, cfg: CDiTConfig, x: jax.Array, c: jax.Array, x_cond: jax.Array) -> jax.Array:
-    """One CDiT block. x: (B, N, h), c: (B, h), x_cond: (B, ctx·N, h) -> (B, N, h)."""
+def block_apply(p: dict, cfg: CDiTConfig, x: jax.Array, c: jax.Array, x_cond_ln: jax.Array) -> jax.Array:
+    """One CDiT block. x: (B, N, h), c: (B, h), x_cond_ln: (B, ctx·N, h) -> (B, N, h).
+
+    `x_cond_ln` is LN(x_cond): the norm has no affine, so it is the same in every block and
+    `apply` computes it once; each block only modulates it.
+    """
     mods = jnp.split(nn.linear(p["adaLN_modulation"], nn.silu(c)), 11, axis=-1)
     (shift_msa, scale_msa, gate_msa, shift_cx, scale_cx, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = mods
     x = x + gate_msa[:, None] * _self_attention(p["attn"], nn.modulate(nn.layer_norm(x), shift_msa, scale_msa), cfg.num_heads)
-    xc = nn.modulate(nn.layer_norm(x_cond), shift_cx, scale_cx)
+    xc = nn.modulate(x_cond_ln, shift_cx, scale_cx)
     q = nn.modulate(nn.layer_norm(x), shift_ca, scale_ca)
     x = x + gate_ca[:, None] * _cross_attention(p["cttn"], q, xc, cfg.num_heads)
     h_in = nn.modulate(nn.layer_norm(x), shift_mlp, scale_mlp)
@@ -247,8 +256,10 @@ def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t) -> jax.Array:
         )
     )
 
+    cond_ln = nn.layer_norm(cond)
+
     def body(h, bp):
-        return block_apply(bp, cfg, h, c, cond), None
+        return block_apply(bp, cfg, h, c, cond_ln), None
 
     tok, _ = jax.lax.scan(body, tok, params["blocks"])
     fl = params["final_layer"]

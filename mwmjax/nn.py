@@ -132,24 +132,19 @@ def modulate(x, shift, scale):
     return x * (1 + scale[:, None, :]) + shift[:, None, :]
 
 
-def split_heads(x: jax.Array, num_heads: int) -> jax.Array:
-    """(B, N, h) -> (B, heads, N, h/heads)."""
-    b, n, h = x.shape
-    return x.reshape(b, n, num_heads, h // num_heads).transpose(0, 2, 1, 3)
-
-
-def merge_heads(x: jax.Array) -> jax.Array:
-    """(B, heads, N, d) -> (B, N, heads*d)."""
-    b, nh, n, d = x.shape
-    return x.transpose(0, 2, 1, 3).reshape(b, n, nh * d)
-
-
 def dot_product_attention(q, k, v) -> jax.Array:
-    """softmax(q·kᵀ/√d)·v with (B, heads, N, d) inputs; softmax in float32."""
-    d = q.shape[-1]
-    logits = jnp.einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(d)), k)
-    w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-    return jnp.einsum("bhqk,bhkd->bhqd", w, v)
+    """softmax(q·kᵀ/√d)·v; q: (B, T, heads, d), k/v: (B, S, heads, d) -> (B, T, heads, d).
+
+    Heads stay on the third axis, so splitting and merging them are reshapes, not transposes.
+    `jax.nn.dot_product_attention` with the softmax in float32; on a GPU with bf16/f16 inputs it
+    asks for cuDNN's fused attention and falls back to XLA's where cuDNN does not apply.
+    """
+    if jax.default_backend() == "gpu" and q.dtype in (jnp.bfloat16, jnp.float16):
+        try:
+            return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+        except (ValueError, NotImplementedError, RuntimeError):  # shapes or cuDNN version it cannot take
+            pass
+    return jax.nn.dot_product_attention(q, k, v)
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:

@@ -177,9 +177,9 @@ def _resnet(p: dict, x: jax.Array, groups: int) -> jax.Array:
 def _attention(p: dict, x: jax.Array, groups: int) -> jax.Array:
     """diffusers' VAE mid-block Attention: one head of width C over the H·W tokens, residual."""
     b, h, w, c = x.shape
-    t = nn.group_norm(p["group_norm"], x, groups, GN_EPS).reshape(b, 1, h * w, c)
+    t = nn.group_norm(p["group_norm"], x, groups, GN_EPS).reshape(b, h * w, 1, c)
     q, k, v = (nn.linear(p[n], t) for n in ("to_q", "to_k", "to_v"))
-    o = nn.dot_product_attention(q, k, v)[:, 0]
+    o = nn.dot_product_attention(q, k, v)[:, :, 0]
     return x + nn.linear(p["to_out"], o).reshape(b, h, w, c)
 
 
