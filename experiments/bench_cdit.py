@@ -32,7 +32,11 @@ def matmul_gflops(n: int = 2048, dtype=jnp.float32) -> float:
 
 
 def bench(name: str, batch: int, dtype: str):
-    cfg = cdit.CDiTConfig.preset(name, dtype=dtype)
+    return bench_cfg(cdit.CDiTConfig.preset(name, dtype=dtype), batch)
+
+
+def bench_cfg(cfg: cdit.CDiTConfig, batch: int):
+    """(compile s, samples/s, achieved GFLOP/s) of one jitted forward at `batch`."""
     params = cdit.init(jax.random.PRNGKey(0), cfg)
     k = jax.random.split(jax.random.PRNGKey(1), 3)
     s = cfg.input_size

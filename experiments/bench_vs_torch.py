@@ -17,6 +17,7 @@ achieved GFLOP/s against a large `jnp.dot` measured in the same run (interleaved
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -58,7 +59,8 @@ def check_parity(fixtures: Path = FIXTURES) -> float:
     with torch.inference_mode():
         out_t = model(*(torch.from_numpy(io[k]) for k in INPUTS)).numpy()
     params, cfg = load_nwm(fixtures / "cdit_nwm.pth.tar", num_heads=FIXTURE_CFG["num_heads"])
-    out_j = np.asarray(cdit.apply(params, cfg, *(_nhwc(io[k]) if k.startswith("x") else io[k] for k in INPUTS)))
+    out_j = np.asarray(jax.jit(cdit.apply, static_argnums=1)(
+        params, cfg, *(_nhwc(io[k]) if k.startswith("x") else io[k] for k in INPUTS)))
     for name, out in (("torch CDiT", out_t), ("mwmjax CDiT", np.moveaxis(out_j, -1, 1))):
         if not np.allclose(out, io["out"], rtol=1e-4, atol=1e-5):
             err = float(np.abs(out - io["out"]).max())
@@ -153,21 +155,26 @@ def main(argv=None):
     ap.add_argument("--batches", nargs="+", type=int, default=[1, 8])
     ap.add_argument("--full", action="store_true", help="add batch 120")
     ap.add_argument("--rounds", type=int, default=7, help="timed calls per framework, interleaved")
-    ap.add_argument("--quick", action="store_true", help="tiny shapes (input 8, h 96, depth 2), 3 rounds")
+    ap.add_argument("--quick", action="store_true", help="tiny shapes (input 8, h 96, depth 2, batch 2), 2 rounds")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="pin the process to this many cores and give torch as many threads (0: all, as is)")
     ap.add_argument("--fixtures", type=Path, default=FIXTURES)
     a = ap.parse_args(argv)
     torch = _torch()
+    if a.threads:  # before JAX starts its CPU client, which sizes its thread pool from the affinity mask
+        os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[: a.threads])
+        torch.set_num_threads(a.threads)
     err = check_parity(a.fixtures)
     print(f"parity: torch CDiT reproduces NWM's cdit_io.npz (max abs error {err:.2g}); so does ours")
     if a.quick:
-        runs = [("tiny", cdit.CDiTConfig(**FIXTURE_CFG), b) for b in (1, 2)]
-        rounds, dot = 3, make_dot(256)
+        runs = [("tiny", cdit.CDiTConfig(**FIXTURE_CFG), 2)]
+        rounds, dot = 2, make_dot(256)
     else:
         batches = a.batches + ([120] if a.full and 120 not in a.batches else [])
         runs = [(m, cdit.CDiTConfig.preset(m), b) for m in a.models for b in batches]
         rounds, dot = a.rounds, make_dot(DOT_N)
     print(f"jax {jax.__version__} ({jax.default_backend()}), torch {torch.__version__} "
-          f"({torch.get_num_threads()} threads); float32, ctx {runs[0][1].context_size}, "
+          f"({torch.get_num_threads()} threads) on {len(os.sched_getaffinity(0))} cores; float32, ctx {runs[0][1].context_size}, "
           f"{runs[0][1].input_size}²×{runs[0][1].in_channels} latents; {rounds} interleaved rounds\n")
     print("| model | batch | torch ms/sample min · med | ours ms/sample min · med | × (min) | × (med) "
           "| ours GFLOP/s | % of jnp.dot | compile s | max rel diff |")

@@ -1,6 +1,7 @@
-"""Where the user's pretrained weights live: `$MWM_HOME` (default `~/.cache/mwmjax`).
+"""Where the user's files live: `$MWM_HOME` (default `~/.cache/mwmjax`).
 
-`mwmjax.weights` fetches files into it; the models (`mwmjax.lpips`) only read from it.
+`mwmjax.weights` fetches pretrained weights into it; the models (`mwmjax.lpips`) only read from
+it. The `mwm` command keeps JAX's persistent compilation cache in its `jax/` folder.
 """
 
 from __future__ import annotations
@@ -15,6 +16,11 @@ LPIPS_CKPT = {"alex": "alexnet.ckpt", "vgg": "vgg16.ckpt"}
 
 def mwm_home() -> Path:
     return Path(os.environ.get("MWM_HOME") or Path.home() / ".cache" / "mwmjax").expanduser()
+
+
+def compile_cache_dir() -> Path:
+    """JAX's persistent compilation cache of the `mwm` command (see `mwmjax.compilation`)."""
+    return mwm_home() / "jax"
 
 
 def lpips_weights_path(net: str) -> Path:

@@ -204,9 +204,11 @@ def _cross_attention(p: dict, query: jax.Array, kv: jax.Array, num_heads: int) -
     w, bias = p["in_proj"]["kernel"].astype(query.dtype), p["in_proj"]["bias"].astype(query.dtype)
     q = (query @ w[:, :h] + bias[:h]).reshape(b, n, num_heads, d)
     kvp = kv @ w[:, h:] + bias[h:]
-    extra = jnp.concatenate([p["bias_k"], p["bias_v"]]).astype(kvp.dtype)
-    kvp = jnp.concatenate([kvp, jnp.broadcast_to(extra, (b, 1, 2 * h))], axis=1).reshape(b, m + 1, 2, num_heads, d)
-    o = nn.dot_product_attention(q, kvp[:, :, 0], kvp[:, :, 1])
+    k, v = (
+        jnp.concatenate([a, jnp.broadcast_to(extra.astype(a.dtype), (b, 1, h))], axis=1).reshape(b, m + 1, num_heads, d)
+        for a, extra in ((kvp[..., :h], p["bias_k"]), (kvp[..., h:], p["bias_v"]))
+    )
+    o = nn.dot_product_attention(q, k, v)
     return nn.linear(p["out_proj"], o.reshape(b, n, h))
 
 

@@ -28,10 +28,22 @@ def build_parser() -> argparse.ArgumentParser:
         description="Mobile World Models in pure JAX: train, post-train, evaluate and plan with navigation world models.",
     )
     parser.add_argument("--version", action="version", version=f"mwmjax {__version__}")
+    parser.add_argument("--no-compile-cache", action="store_true",
+                        help="do not keep compiled programs in $MWM_HOME/jax (also: MWM_COMPILE_CACHE=0)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return parser
+
+
+def setup_compile_cache(disabled: bool = False):
+    """Turn on JAX's persistent compilation cache in $MWM_HOME/jax unless `--no-compile-cache`
+    or MWM_COMPILE_CACHE=0; returns the directory in use, or None."""
+    from mwmjax import cache, compilation
+
+    if disabled or compilation.cache_disabled_by_env():
+        return None
+    return compilation.enable_cache(cache.compile_cache_dir())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
+        setup_compile_cache(args.no_compile_cache)
         rc = args.func(args)
     except MWMError as e:
         print(f"mwm: error: {e}", file=sys.stderr)

@@ -133,18 +133,25 @@ def modulate(x, shift, scale):
 
 
 def dot_product_attention(q, k, v) -> jax.Array:
-    """softmax(q·kᵀ/√d)·v; q: (B, T, heads, d), k/v: (B, S, heads, d) -> (B, T, heads, d).
+    """softmax(q·kᵀ/√d)·v; q: (B, T, heads, d), k/v: (B, S, heads, d) -> (B, T, heads, d), softmax in float32.
 
-    Heads stay on the third axis, so splitting and merging them are reshapes, not transposes.
-    `jax.nn.dot_product_attention` with the softmax in float32; on a GPU with bf16/f16 inputs it
-    asks for cuDNN's fused attention and falls back to XLA's where cuDNN does not apply.
+    Heads stay on the third axis, so callers split and merge them with reshapes. On a GPU this is
+    `jax.nn.dot_product_attention` (cuDNN's fused attention for bf16/f16 where it applies). On the
+    CPU the contractions are written over (B, heads, T, d): in that order XLA fuses q·kᵀ, the
+    softmax and ·v into one kernel, while the einsums of `jax.nn.dot_product_attention` make it
+    transpose the (T, S) probabilities first (a copy as large as the logits).
     """
-    if jax.default_backend() == "gpu" and q.dtype in (jnp.bfloat16, jnp.float16):
-        try:
-            return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
-        except (ValueError, NotImplementedError, RuntimeError):  # shapes or cuDNN version it cannot take
-            pass
-    return jax.nn.dot_product_attention(q, k, v)
+    if jax.default_backend() == "gpu":
+        if q.dtype in (jnp.bfloat16, jnp.float16):
+            try:
+                return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+            except (ValueError, NotImplementedError, RuntimeError):  # shapes or a cuDNN it cannot use
+                pass
+        return jax.nn.dot_product_attention(q, k, v)
+    q, k, v = (a.transpose(0, 2, 1, 3) for a in (q, k, v))
+    logits = jnp.einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(q.shape[-1])), k)
+    w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
+    return jnp.einsum("bhqk,bhkd->bhqd", w, v).transpose(0, 2, 1, 3)
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:

@@ -37,5 +37,6 @@ def run(args) -> int:
     init_distributed()
     fn = {"stage1": loop.run_stage1, "acc": loop.run_acc, "vae": loop.run_vae}[args.stage]
     out = fn(cfg, args.out, resume=args.resume, max_steps=args.steps, progress=not args.no_progress)
-    print(json.dumps({"step": out["step"], "model": out["model"], **{k: round(v, 6) for k, v in out["last"].items()}}))
+    print(json.dumps({"step": out["step"], "model": out["model"], "compile_s": round(out["compile_s"], 2),
+                      **{k: round(v, 6) for k, v in out["last"].items()}}))
     return 0

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -22,8 +23,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
 from mwmjax import cdit, config, lora
+from mwmjax.compilation import CompileTimer
 from mwmjax.data import AccSamples, BatchIterator, FrameSamples, Stage1Samples
 from mwmjax.data.latents import RENAME, cached_latents, encode_dataset, latent_batch
 from mwmjax.data.transforms import encode_image, to_uint8
@@ -36,8 +39,6 @@ from mwmjax.train.config import RunConfig, dataset, load_config, tokenizer
 
 
 def _progress(total: int, initial: int, desc: str, enabled: bool):
-    from tqdm import tqdm
-
     return tqdm(total=total, initial=initial, desc=desc, disable=not enabled, dynamic_ncols=True, leave=True)
 
 
@@ -163,8 +164,9 @@ def _start(cfg: RunConfig, run_dir: Path, stage: str, resume: bool, fresh: Calla
 
 def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, progress: bool, eval_fn):
     """The loop both stages share: batches -> compiled step -> metrics, sample grids, evaluation
-    hook and checkpoints. Returns (state, step, last metrics)."""
+    hook and checkpoints. Returns (state, step, last metrics, seconds spent compiling the step)."""
     lg, last, state, step = cfg.log, {}, start.state, start.step
+    compile_s = None
     saved = config.to_dict(cfg)
     with BatchIterator(run.dataset, run.builder, run.batch_size, seed=cfg.seed, num_workers=cfg.data.num_workers) as it:
         if start.iterator is not None:
@@ -173,7 +175,15 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
         t0, n0 = time.perf_counter(), step
         while step < run.total:
             hb = run.prepare(next(it))
-            state, m = run.step(state, _to_device(hb, mesh), jax.random.fold_in(start.key, step))
+            args = (state, _to_device(hb, mesh), jax.random.fold_in(start.key, step))
+            if compile_s is None:  # the first call compiles the step (or loads it from the compile cache)
+                with CompileTimer() as ct:
+                    state, m = jax.block_until_ready(run.step(*args))
+                compile_s = ct.seconds
+                _append_jsonl(run_dir / "metrics.jsonl", {"step": step + 1, "compile_s": compile_s})
+                tqdm.write(f"{run.stage}: step compiled in {compile_s:.1f} s", file=sys.stderr)
+            else:
+                state, m = run.step(*args)
             step += 1
             if step % lg.every == 0 or step == run.total:
                 last = {k: float(v) for k, v in m.items()}
@@ -189,7 +199,7 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
                 checkpoint.save(run_dir, stage=run.stage, step=step, state=state, key=start.key,
                                 iterator_state=it.state_dict(), config=saved)
         bar.close()
-    return state, step, last
+    return state, step, last, compile_s or 0.0
 
 
 def _mesh(devices: int):
@@ -224,10 +234,11 @@ def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = No
     run = StageRun("stage1", ds, builder, t.batch_size, t.steps if max_steps is None else min(t.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch, key, tok_params),
                    grid=_model_grid(wm_of, "goals", cfg.log.sample_steps), world_model=wm_of, prepare=prepare)
-    state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
+    state, step, last, compile_s = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     wm = WorldModel(jax.device_get(state["ema"]), model_cfg, tok_params, tok_cfg, spec)
     save_model(run_dir / "model.safetensors", wm, extra={"stage": "stage1", "step": step, "config": config.to_dict(cfg)})
-    return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
+    return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state,
+            "compile_s": compile_s}
 
 
 def _lpips_for(cfg: RunConfig):
@@ -283,12 +294,13 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
                    step=lambda st, batch, key: step_fn(st, batch, key, frozen),
                    grid=_model_grid(wm_of, "targets", a.train_steps), world_model=wm_of,
                    prepare=lambda hb: _rename_deltas(to_latents(hb)))
-    state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
+    state, step, last, compile_s = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
     adapters = jax.device_get(state["lora"])
     lora.save_peft(run_dir / "adapter", adapters, a.lora, base.params)
     merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, a)))
     save_model(run_dir / "model.safetensors", merged, extra={"stage": "acc", "step": step, "config": config.to_dict(cfg)})
-    return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state}
+    return {"step": step, "last": last, "model": str(run_dir / "model.safetensors"), "state": state,
+            "compile_s": compile_s}
 
 
 def _frames(ds, n: int, seed: int) -> np.ndarray:
@@ -333,7 +345,7 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
 
     run = StageRun("vae", ds, FrameSamples(v.crop), v.batch_size, v.steps if max_steps is None else min(v.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch["images"], key, lpips_params), grid=grid)
-    state, step, last = _drive(run, start, cfg, run_dir, None, progress=progress, eval_fn=None)
+    state, step, last, compile_s = _drive(run, start, cfg, run_dir, None, progress=progress, eval_fn=None)
     params = jax.device_get(state["params"])
     shift, scale = TV.fit_latent_stats(params, arch, _frames(ds, v.fit_frames, cfg.seed))
     arch = dataclasses.replace(arch, shift_factor=shift, scaling_factor=scale)
@@ -341,4 +353,4 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     test, _ = dataset(cfg, "test")
     ev = TV.reconstruction_metrics(params, arch, _frames(test, v.eval_frames, cfg.seed + 1), lpips_params, lpips_cfg)
     write_json(run_dir / "vae_eval.json", {"step": step, "split": "test", **ev})
-    return {"step": step, "last": last, "model": str(folder), "state": state, "eval": ev}
+    return {"step": step, "last": last, "model": str(folder), "state": state, "eval": ev, "compile_s": compile_s}

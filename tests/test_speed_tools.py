@@ -1,0 +1,59 @@
+"""Smoke runs of the speed tools beside the package: bench_vs_torch (needs the optional PyTorch,
+`pip install -e ".[bench]"`) and the prepared GPU check, both on tiny shapes."""
+
+import numpy as np
+import pytest
+
+
+def test_bench_vs_torch_quick(capsys):
+    pytest.importorskip("torch")
+    from experiments import bench_vs_torch
+
+    rows = bench_vs_torch.main(["--quick"])
+    out = capsys.readouterr().out
+    assert "reproduces NWM's cdit_io.npz" in out and "| tiny | 2 |" in out
+    (_, batch, r), = rows
+    assert batch == 2 and r["rel_diff"] < 1e-5  # the same weights give the same output in both frameworks
+    assert all(r[k] > 0 for k in ("ours_min", "torch_min", "gflops", "dot_gflops"))
+
+
+def test_bench_vs_torch_refuses_a_model_that_does_not_match(tmp_path):
+    """A checkpoint whose output is not the fixture's is not timed."""
+    torch = pytest.importorskip("torch")
+    import shutil
+
+    from experiments import bench_vs_torch
+
+    ck = torch.load(bench_vs_torch.FIXTURES / "cdit_nwm.pth.tar", map_location="cpu", weights_only=False)
+    ck["ema"]["blocks.1.mlp.fc2.bias"] += 0.01
+    torch.save(ck, tmp_path / "cdit_nwm.pth.tar")
+    shutil.copy(bench_vs_torch.FIXTURES / "cdit_io.npz", tmp_path)
+    with pytest.raises(SystemExit, match="does not reproduce NWM's cdit_io.npz"):
+        bench_vs_torch.check_parity(tmp_path)
+
+
+def _check_gpu_rows(rows, out, want):
+    assert out.count("\n| ") == len(rows) + 1  # the header and one line per row
+    f32, bf16 = rows[:2]
+    assert f32[1] == "float32" and bf16[1] == "bfloat16"
+    err32, err16 = (float(r[2].split()[3].rstrip(",")) for r in (f32, bf16))
+    assert err32 < 1e-4 < err16 < 0.2  # bf16 differs from NWM's float32 output, float32 does not
+    checks = [r[0] for r in rows[2:]]
+    assert len(checks) == len(want) and all(w in c for w, c in zip(want, checks)), checks
+    assert np.isfinite(float(rows[-1][2].split()[0]))
+
+
+def test_gpu_check_quick_parity_forward_plan(capsys):
+    from experiments import gpu_check
+
+    rows = gpu_check.main(["--quick", "--only", "parity", "forward", "plan"])
+    _check_gpu_rows(rows, capsys.readouterr().out, ["forward", "CEM plan"])
+
+
+@pytest.mark.slow
+def test_gpu_check_quick(capsys):
+    """Every check, the training steps included (two more compilations, about a minute)."""
+    from experiments import gpu_check
+
+    rows = gpu_check.main(["--quick"])
+    _check_gpu_rows(rows, capsys.readouterr().out, ["forward", "Stage I", "ACC", "CEM plan"])
