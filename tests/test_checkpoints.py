@@ -240,7 +240,8 @@ def test_malicious_pickle_is_never_executed(tmp_path, legacy):
         "exec": _Evil(exec, f"open({str(marker)!r}, 'w').close()"),
         "getattr": _Evil(getattr, "text", "upper"),
     }, legacy=legacy)
-    out = load_torch(p)
+    with pytest.warns(UserWarning, match="outside the allow-list"):
+        out = load_torch(p)
     assert not marker.exists()
     assert out["system"].target in ("posix.system", "nt.system") and out["system"].args == (f"touch {marker}",)
     assert {out[k].target for k in ("eval", "exec", "getattr")} == {"builtins.eval", "builtins.exec", "builtins.getattr"}
@@ -254,7 +255,8 @@ def test_malicious_protocol4_data_pkl(tmp_path):
     pkl = pickle.dumps({"a": _Evil(os.system, f"touch {marker}"), "ns": argparse.Namespace(x=1)}, protocol=4)
     with atomic_write(p) as tmp:
         torch_save._write_zip(tmp, "evil4", pkl, [], "little")
-    out = load_torch(p)
+    with pytest.warns(UserWarning, match=r"allow-list \((posix|nt)\.system\)"):
+        out = load_torch(p)
     assert not marker.exists()
     assert isinstance(out["ns"], Placeholder) and out["ns"].state == {"x": 1}
 
@@ -531,11 +533,11 @@ def test_numpy_pickle_refuses_code(tmp_path, fixtures):
     assert not marker.exists()
     with pytest.raises(MWMError, match="refusing"):
         load_numpy_pickle(fixtures / "lpips_alex_lin_v0.1.pth")  # a legacy torch file
-    with pytest.raises(MWMError, match="not a readable numpy pickle"):
+    with pytest.raises(MWMError, match="damaged file .corrupt numpy pickle"):
         load_numpy_pickle(fixtures / "alexnet_features_random.pth")  # a zip torch file
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"\x80\x02}q\x00(X")
-    with pytest.raises(MWMError, match=f"{junk}.*not a readable numpy pickle"):
+    with pytest.raises(MWMError, match=f"{junk}: damaged file .truncated file: its numpy pickle ends early"):
         load_numpy_pickle(junk)
     with pytest.raises(MWMError, match="no such file"):
         load_numpy_pickle(tmp_path / "none.ckpt")
