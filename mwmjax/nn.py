@@ -132,24 +132,26 @@ def modulate(x, shift, scale):
     return x * (1 + scale[:, None, :]) + shift[:, None, :]
 
 
-def split_heads(x: jax.Array, num_heads: int) -> jax.Array:
-    """(B, N, h) -> (B, heads, N, h/heads)."""
-    b, n, h = x.shape
-    return x.reshape(b, n, num_heads, h // num_heads).transpose(0, 2, 1, 3)
-
-
-def merge_heads(x: jax.Array) -> jax.Array:
-    """(B, heads, N, d) -> (B, N, heads*d)."""
-    b, nh, n, d = x.shape
-    return x.transpose(0, 2, 1, 3).reshape(b, n, nh * d)
-
-
 def dot_product_attention(q, k, v) -> jax.Array:
-    """softmax(q·kᵀ/√d)·v with (B, heads, N, d) inputs; softmax in float32."""
-    d = q.shape[-1]
-    logits = jnp.einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(d)), k)
+    """softmax(q·kᵀ/√d)·v; q: (B, T, heads, d), k/v: (B, S, heads, d) -> (B, T, heads, d), softmax in float32.
+
+    Heads stay on the third axis, so callers split and merge them with reshapes. On a GPU this is
+    `jax.nn.dot_product_attention` (cuDNN's fused attention for bf16/f16 where it applies). On the
+    CPU the contractions are written over (B, heads, T, d): in that order XLA fuses q·kᵀ, the
+    softmax and ·v into one kernel, while the einsums of `jax.nn.dot_product_attention` make it
+    transpose the (T, S) probabilities first (a copy as large as the logits).
+    """
+    if jax.default_backend() == "gpu":
+        if q.dtype in (jnp.bfloat16, jnp.float16):
+            try:
+                return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+            except (ValueError, NotImplementedError, RuntimeError):  # shapes or a cuDNN it cannot use
+                pass
+        return jax.nn.dot_product_attention(q, k, v)
+    q, k, v = (a.transpose(0, 2, 1, 3) for a in (q, k, v))
+    logits = jnp.einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(q.shape[-1])), k)
     w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-    return jnp.einsum("bhqk,bhkd->bhqd", w, v)
+    return jnp.einsum("bhqk,bhkd->bhqd", w, v).transpose(0, 2, 1, 3)
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:

@@ -20,6 +20,7 @@ import contextlib
 import dataclasses
 import json
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -31,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import cdit, config, lora
+from mwmjax.compilation import CompileTimer
 from mwmjax.data import AccSamples, BatchIterator, FrameSamples, Stage1Samples
 from mwmjax.data.latents import RENAME, cached_latents, encode_dataset, latent_batch
 from mwmjax.data.transforms import encode_image, to_uint8
@@ -216,8 +218,9 @@ def stop_requests():
 
 def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, progress: bool, eval_fn):
     """The loop both stages share: batches -> compiled step -> metrics, sample grids, evaluation
-    hook and checkpoints. Returns (state, step, last metrics)."""
+    hook and checkpoints. Returns (state, step, last metrics, seconds spent compiling the step)."""
     lg, last, state, step = cfg.log, {}, start.state, start.step
+    compile_s = None
     saved = config.to_dict(cfg)
     with stop_requests() as stop, BatchIterator(run.dataset, run.builder, run.batch_size, seed=cfg.seed,
                                                  num_workers=cfg.data.num_workers) as it:
@@ -227,7 +230,15 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
         t0, n0 = time.perf_counter(), step
         while step < run.total:
             hb = run.prepare(next(it))
-            state, m = run.step(state, _to_device(hb, mesh), jax.random.fold_in(start.key, step))
+            args = (state, _to_device(hb, mesh), jax.random.fold_in(start.key, step))
+            if compile_s is None:  # the first call compiles the step (or loads it from the compile cache)
+                with CompileTimer() as ct:
+                    state, m = jax.block_until_ready(run.step(*args))
+                compile_s = ct.seconds
+                append_jsonl(run_dir / "metrics.jsonl", {"step": step + 1, "compile_s": compile_s})
+                bar.write(f"{run.stage}: step compiled in {compile_s:.1f} s", file=sys.stderr)
+            else:
+                state, m = run.step(*args)
             step += 1
             if step % lg.every == 0 or step == run.total:
                 last = {k: float(v) for k, v in m.items()}
@@ -247,7 +258,7 @@ def _drive(run: StageRun, start: Start, cfg: RunConfig, run_dir: Path, mesh, *, 
                 raise MWMError(f"{run.stage} stopped by {stop[0]} after step {step} of {run.total}; the checkpoint in "
                                f"{run_dir} holds it: continue with --resume (the same run, bit for bit)")
         bar.close()
-    return state, step, last
+    return state, step, last, compile_s or 0.0
 
 
 def _mesh(devices: int):
@@ -300,8 +311,9 @@ def run_stage1(cfg, run_dir, *, resume: bool = False, max_steps: int | None = No
             start.state, mesh, fsdp=cfg.train.fsdp)))
     step_fn, hypers = stage1.make_train_step(tr.setup), tr.hypers_of(cfg)
     run = dataclasses.replace(_total(tr.run, max_steps), step=lambda st, batch, key: step_fn(st, batch, key, tr.shared, hypers))
-    state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
-    return {"step": step, "last": last, "model": tr.finish(cfg, state, run_dir, step), "state": state}
+    state, step, last, compile_s = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
+    return {"step": step, "last": last, "model": tr.finish(cfg, state, run_dir, step), "state": state,
+            "compile_s": compile_s}
 
 
 def _lpips_for(cfg: RunConfig):
@@ -373,8 +385,9 @@ def run_acc(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
         frozen = parallel.put_tree(frozen, parallel.param_shardings(frozen, mesh))
     step_fn, hypers = acc.make_acc_step(tr.setup), tr.hypers_of(cfg)
     run = dataclasses.replace(_total(tr.run, max_steps), step=lambda st, batch, key: step_fn(st, batch, key, frozen, hypers))
-    state, step, last = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
-    return {"step": step, "last": last, "model": tr.finish(cfg, state, run_dir, step), "state": state}
+    state, step, last, compile_s = _drive(run, start, cfg, run_dir, mesh, progress=progress, eval_fn=eval_fn)
+    return {"step": step, "last": last, "model": tr.finish(cfg, state, run_dir, step), "state": state,
+            "compile_s": compile_s}
 
 
 def _frames(ds, n: int, seed: int) -> np.ndarray:
@@ -419,7 +432,7 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
 
     run = StageRun("vae", ds, FrameSamples(v.crop), v.batch_size, v.steps if max_steps is None else min(v.steps, max_steps),
                    step=lambda st, batch, key: step_fn(st, batch["images"], key, lpips_params), grid=grid)
-    state, step, last = _drive(run, start, cfg, run_dir, None, progress=progress, eval_fn=None)
+    state, step, last, compile_s = _drive(run, start, cfg, run_dir, None, progress=progress, eval_fn=None)
     params = jax.device_get(state["params"])
     shift, scale = TV.fit_latent_stats(params, arch, _frames(ds, v.fit_frames, cfg.seed))
     arch = dataclasses.replace(arch, shift_factor=shift, scaling_factor=scale)
@@ -427,4 +440,4 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     test, _ = dataset(cfg, "test")
     ev = TV.reconstruction_metrics(params, arch, _frames(test, v.eval_frames, cfg.seed + 1), lpips_params, lpips_cfg)
     write_json(run_dir / "vae_eval.json", {"step": step, "split": "test", **ev})
-    return {"step": step, "last": last, "model": str(folder), "state": state, "eval": ev}
+    return {"step": step, "last": last, "model": str(folder), "state": state, "eval": ev, "compile_s": compile_s}
