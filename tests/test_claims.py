@@ -193,3 +193,35 @@ def test_the_claims_as_worded():
         "planning success follows (open loop): MWM succeeds more often than Stage I DDIM 5",
         "planning success follows (closed loop): MWM succeeds more often than Stage I DDIM 5",
     ]
+
+
+def test_decide_defaults_and_the_margin_itself():
+    """"no worse" without a margin means margin 0; an interval that ends exactly at the margin
+    decides nothing (constant differences: the interval is the point 0.5)."""
+    a, b = [1.0] * N, [0.5] * N
+    assert demo.decide(a, b, kind="no worse")["verdict"] == "does not hold"
+    assert demo.decide(a, b, kind="no worse", margin=0.75)["verdict"] == "holds"
+    assert demo.decide(a, b, kind="no worse", margin=0.5)["verdict"] == "inconclusive"
+
+
+def test_two_digit_horizons_are_named_whole():
+    hs = ("1s", "4s", "16s")
+    lp = {name: {h: _vals(0.5) for h in hs} for name in (B5, B25, M5, COPY)}
+    got = [c["claim"] for c in demo.claims(_rows(lp))]
+    assert got[8:] == [
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 16 steps (LPIPS)",
+        "post-training improves 16-step rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 16 steps (LPIPS, margin 0.01)",
+    ]
+
+
+def test_speed_and_success_claims_need_both_rows():
+    """A row that was not planned or navigated gives no speed or success claim (not a KeyError)."""
+    nav = _nav()
+    for drop in (B25, M5):
+        partial = {k: ({kk: vv for kk, vv in v.items() if kk != "ms_per_plan"} if k == drop else v) for k, v in nav.items()}
+        assert not [c for c in demo.claims(_rows({B25: {"1s": _vals(0.5)}}, nav=partial)) if "faster" in c["claim"]]
+    for drop in (B5, M5):
+        partial = {k: ({kk: vv for kk, vv in v.items() if kk not in ("open", "closed")} if k == drop else v)
+                   for k, v in nav.items()}
+        assert not [c for c in demo.claims(_rows({B25: {"1s": _vals(0.5)}}, nav=partial)) if "success" in c["claim"]]
