@@ -22,7 +22,7 @@ import numpy as np
 from mwmjax import config
 from mwmjax.checkpoints.nwm import linear_module_names
 from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
-from mwmjax.errors import MWMError, damaged
+from mwmjax.errors import MWMError, damaged, read_json_object
 from mwmjax.files import atomic_write
 
 PEFT_PREFIX = "base_model.model."
@@ -148,14 +148,7 @@ def save_peft(directory, lora: dict, cfg: LoRAConfig, params: dict) -> None:
 
 def _read_adapter_config(cfg_path: Path) -> LoRAConfig:
     """peft's adapter_config.json -> LoRAConfig; a damaged or foreign file is an MWMError."""
-    try:
-        pc = json.loads(cfg_path.read_bytes())
-    except OSError as e:
-        raise MWMError(f"{cfg_path}: cannot read ({e.strerror or e})") from None
-    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise damaged(cfg_path, f"not valid JSON: {str(e):.120}") from None
-    if not isinstance(pc, dict):
-        raise damaged(cfg_path, f"a peft adapter config is a JSON object, this is a {type(pc).__name__}")
+    pc = read_json_object(cfg_path, "a peft adapter config")
     if pc.get("peft_type", "LORA") != "LORA" or pc.get("use_dora") or pc.get("use_rslora"):
         raise MWMError(f"{cfg_path}: only plain LoRA adapters are supported (no DoRA / rsLoRA)")
     targets = pc.get("target_modules")

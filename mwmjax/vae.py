@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import config, nn
-from mwmjax.errors import MWMError, damaged
+from mwmjax.errors import MWMError, read_json_object
 
 # Stable Diffusion 1.x's latent scale (sd-vae-ft-ema / sd-vae-ft-mse); the default of
 # VAEConfig.scaling_factor and the only literal of it in the package.
@@ -401,14 +400,7 @@ def load_vae(dir_or_file: str | Path, strict: bool = True) -> tuple[dict, VAECon
     """Load a diffusers AutoencoderKL (e.g. stabilityai/sd-vae-ft-ema) -> (params, cfg), float32.
     strict: refuse a `.bin` whose pickle names a global outside `load_torch`'s allow-list."""
     config, weights = find_vae_files(dir_or_file)
-    try:
-        d = json.loads(config.read_bytes())
-    except OSError as e:
-        raise MWMError(f"VAE config {config}: cannot read ({e.strerror or e})") from None
-    except (ValueError, RecursionError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
-        raise damaged(config, f"not valid JSON: {str(e):.120}") from None
-    if not isinstance(d, dict):
-        raise damaged(config, f"an AutoencoderKL config.json is a JSON object, this is a {type(d).__name__}")
+    d = read_json_object(config, "an AutoencoderKL config.json", label="VAE config ")
     try:
         cfg = VAEConfig.from_dict(d)
     except (ValueError, TypeError) as e:
