@@ -1,4 +1,7 @@
+import atexit
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -8,8 +11,35 @@ FIXTURES = Path(__file__).parent / "fixtures"
 # `mwm` keeps compiled programs in $MWM_HOME/jax; tests that run the CLI (in process or as a
 # subprocess) must not write there. tests/test_compilation.py turns it on where it checks it.
 os.environ["MWM_COMPILE_CACHE"] = "0"
+# Instead, one persistent compile cache per test session, in a fresh temporary folder (set before
+# JAX is imported; subprocesses inherit it): many tests compile the same small programs (the same
+# training step in a fresh closure, run after run), and every compilation after the first loads
+# the executable. The folder starts empty and is removed at exit, so no session loads programs
+# an earlier checkout compiled. A user's own JAX_COMPILATION_CACHE_DIR is kept.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="mwmjax-test-jax-cache-")
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
 
 
 @pytest.fixture(scope="session")
 def fixtures() -> Path:
     return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def wm():
+    """The tiny random world model of tests/models.py (one per session: tests must not change it)."""
+    from models import tiny_model
+
+    return tiny_model()
+
+
+@pytest.fixture(scope="session")
+def ctx():
+    """(E=2, ctx=4, 8, 8, 12) context latents for `wm`."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    return jnp.asarray(np.random.default_rng(7).normal(size=(2, 4, 8, 8, 12)), jnp.float32)

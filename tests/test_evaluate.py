@@ -21,18 +21,13 @@ from mwmjax.lpips import LPIPSConfig
 from mwmjax.model import SamplerConfig, save_model
 from mwmjax.sim.world import WorldConfig, make_world
 
-from models import random_lpips, tiny_model
+from models import random_lpips
 
 SIM = load_dataset_spec("sim")
 S2 = SamplerConfig("ddim", 2)
 WCFG = WorldConfig(size=12)
 
 
-
-
-@pytest.fixture(scope="module")
-def wm():
-    return tiny_model()
 
 
 @pytest.fixture(scope="module")

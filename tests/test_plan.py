@@ -23,21 +23,11 @@ from mwmjax.lpips import LPIPSConfig, lpips
 from mwmjax.model import SamplerConfig
 from mwmjax.sim.robot import world_displacement
 
-from models import random_lpips, tiny_model
+from models import random_lpips
 
 S1 = SamplerConfig("ddim", 2)  # NWM respacing "2": steps 999 and 0 ("1" would be step 0 only)
 
 
-
-
-@pytest.fixture(scope="module")
-def wm():
-    return tiny_model()
-
-
-@pytest.fixture(scope="module")
-def ctx():
-    return jnp.asarray(np.random.default_rng(7).normal(size=(2, 4, 8, 8, 12)), jnp.float32)
 
 
 # ============================================================================ samplers and rollouts

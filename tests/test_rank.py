@@ -16,21 +16,9 @@ from mwmjax import plan as P
 from mwmjax.errors import MWMError
 from mwmjax.model import SamplerConfig
 
-from models import tiny_model
-
 S1 = SamplerConfig("ddim", 2)
 CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=2, len_traj=3, sampler=S1, mu=(0.2, 0.0, 0.0),
                   scale=(0.3, 0.3, 0.3))
-
-
-@pytest.fixture(scope="module")
-def wm():
-    return tiny_model()
-
-
-@pytest.fixture(scope="module")
-def ctx():
-    return jnp.asarray(np.random.default_rng(7).normal(size=(2, 4, 8, 8, 12)), jnp.float32)
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ over a few steps) and never bitwise; a resumed sweep runs the identical program 
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -133,11 +134,26 @@ def test_stage1_sweep_runs_are_the_solo_runs(tmp_path):
         sweep.run_sweep("stage1", cfg, {"train.lr": ["3e-4"]}, 1, tmp_path / "sw", max_steps=1, progress=False)
 
 
-def test_sweep_resume_is_exact(tmp_path):
+def test_sweep_resume_is_exact(tmp_path, monkeypatch):
+    """A sweep preempted by SIGTERM after step 3 (off the ckpt_every=2 grid) checkpoints that step,
+    stops with an error naming --resume, and resumes to the uninterrupted sweep's state bit for bit."""
     cfg = override(load_config(TINY), "log.ckpt_every=2")
     grid = {"train.ema_decay": [0.9, 0.99]}
     sweep.run_sweep("stage1", cfg, grid, 1, tmp_path / "straight", max_steps=4, progress=False)
-    sweep.run_sweep("stage1", cfg, grid, 1, tmp_path / "split", max_steps=2, progress=False)
+    write = loop.append_jsonl
+
+    def preempt(path, row):
+        write(path, row)
+        if row.get("step") == 3 and "ema_decay=0.99" in str(path):  # the group's last run of the step
+            signal.raise_signal(signal.SIGTERM)
+
+    monkeypatch.setattr(loop, "append_jsonl", preempt)
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(MWMError, match=r"stopped by SIGTERM after step 3 of 4.*--resume"):
+        sweep.run_sweep("stage1", cfg, grid, 1, tmp_path / "split", max_steps=4, progress=False)
+    monkeypatch.setattr(loop, "append_jsonl", write)
+    assert signal.getsignal(signal.SIGTERM) is before
+    assert load_tree(tmp_path / "split" / "groups" / "0" / "checkpoint.safetensors")[1]["step"] == 3
     second = sweep.run_sweep("stage1", cfg, grid, 1, tmp_path / "split", max_steps=4, resume=True, progress=False)
     assert second["compiles"] <= 1
     untimed = lambda rows: [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]  # noqa: E731

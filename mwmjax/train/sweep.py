@@ -197,39 +197,44 @@ def _train_group(stage: str, runs: list[SweepRun], out: Path, gi: int, *, resume
     its = [BatchIterator(run.dataset, run.builder, run.batch_size, seed=r.cfg.seed, num_workers=cfg0.data.num_workers)
            for r in runs]
     try:
-        state, keys, step = _start(tr, runs, its, gdir, tag, resume)
-        hypers, shared = stack([tr.hypers_of(r.cfg) for r in runs]), tr.shared
-        mesh = parallel.runs_mesh(devices, len(runs), run.batch_size)
-        if mesh is None:
-            place = place_batch = jax.device_put
-        else:
-            place = lambda tree: parallel.shard_runs(tree, mesh)
-            place_batch = lambda tree: parallel.shard_runs(tree, mesh, batch=True)
-            shared = parallel.put_tree(shared, parallel.param_shardings(shared, mesh))
-        state, keys, hypers = place(state), place(keys), place(hypers)
-        fn = stacked_step(tr.update, tr.setup)
-        bar = loop.progress_bar(run.total, step, f"sweep {stage} group {gi}", progress)
-        t0, n0 = time.perf_counter(), step
-        while step < run.total:
-            hbs = [run.prepare(next(it)) for it in its]
-            batch = {k: np.stack([hb[k] for hb in hbs]) for k in hbs[0] if k not in ("traj", "t")}
-            state, m = fn(state, place_batch(batch), place(_step_keys(keys, step)), hypers, shared)
-            step += 1
-            if step % lg.every == 0 or step == run.total:
-                m = jax.device_get(m)
-                rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)  # steps of the group (and of each run)
-                for i, d in enumerate(dirs):
-                    loop.append_jsonl(d / "metrics.jsonl", {"step": step, **{n: float(v[i]) for n, v in m.items()},
-                                                            "steps_per_s": rate})
-                bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}", it_s=f"{rate:.2f}")
-            bar.update(1)
-            if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
-                for i, d in enumerate(dirs):
-                    loop.write_grid(d / "samples" / f"step_{step:06d}.png", run.grid(unstack(state, i), hbs[i], step))
-            if step % lg.ckpt_every == 0 or step == run.total:
-                checkpoint.save(gdir, stage=tag, step=step, state=state, key=keys,
-                                iterator_state={"runs": [it.state_dict() for it in its]}, config=_fingerprint(runs))
-        bar.close()
+        with loop.stop_requests() as stop:
+            state, keys, step = _start(tr, runs, its, gdir, tag, resume)
+            hypers, shared = stack([tr.hypers_of(r.cfg) for r in runs]), tr.shared
+            mesh = parallel.runs_mesh(devices, len(runs), run.batch_size)
+            if mesh is None:
+                place = place_batch = jax.device_put
+            else:
+                place = lambda tree: parallel.shard_runs(tree, mesh)
+                place_batch = lambda tree: parallel.shard_runs(tree, mesh, batch=True)
+                shared = parallel.put_tree(shared, parallel.param_shardings(shared, mesh))
+            state, keys, hypers = place(state), place(keys), place(hypers)
+            fn = stacked_step(tr.update, tr.setup)
+            bar = loop.progress_bar(run.total, step, f"sweep {stage} group {gi}", progress)
+            t0, n0 = time.perf_counter(), step
+            while step < run.total:
+                hbs = [run.prepare(next(it)) for it in its]
+                batch = {k: np.stack([hb[k] for hb in hbs]) for k in hbs[0] if k not in ("traj", "t")}
+                state, m = fn(state, place_batch(batch), place(_step_keys(keys, step)), hypers, shared)
+                step += 1
+                if step % lg.every == 0 or step == run.total:
+                    m = jax.device_get(m)
+                    rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)  # steps of the group (and of each run)
+                    for i, d in enumerate(dirs):
+                        loop.append_jsonl(d / "metrics.jsonl", {"step": step, **{n: float(v[i]) for n, v in m.items()},
+                                                                "steps_per_s": rate})
+                    bar.set_postfix(loss=f"{float(np.mean(m['loss'])):.4f}", it_s=f"{rate:.2f}")
+                bar.update(1)
+                if lg.sample_every and (step % lg.sample_every == 0 or step == run.total):
+                    for i, d in enumerate(dirs):
+                        loop.write_grid(d / "samples" / f"step_{step:06d}.png", run.grid(unstack(state, i), hbs[i], step))
+                if step % lg.ckpt_every == 0 or step == run.total or stop:
+                    checkpoint.save(gdir, stage=tag, step=step, state=state, key=keys,
+                                    iterator_state={"runs": [it.state_dict() for it in its]}, config=_fingerprint(runs))
+                if stop and step < run.total:
+                    bar.close()
+                    raise MWMError(f"sweep group {gi} stopped by {stop[0]} after step {step} of {run.total}; its "
+                                   f"checkpoint in {gdir} holds it: continue with `mwm sweep ... --resume` (bit for bit)")
+            bar.close()
     finally:
         for it in its:
             it.close()
