@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -28,6 +29,9 @@ import numpy as np
 
 from mwmjax import cdit
 from mwmjax.checkpoints.nwm import from_params, load_nwm
+
+# `python experiments/bench_vs_torch.py` puts experiments/ on sys.path, not the repository root
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures"
 FIXTURE_CFG = dict(input_size=8, hidden_size=96, depth=2, num_heads=4)  # tests/fixtures/MANIFEST.json

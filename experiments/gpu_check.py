@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -19,12 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import bench_cdit, bench_plan, bench_train
-from mwmjax import cdit
-from mwmjax import plan as P
-from mwmjax.checkpoints.nwm import load_nwm
-from mwmjax.model import SamplerConfig, WorldModel
-from mwmjax.tokenizer import pixel_tokenizer
+# `python experiments/gpu_check.py` puts experiments/ on sys.path, not the repository root
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments import bench_cdit, bench_plan, bench_train  # noqa: E402
+from mwmjax import cdit  # noqa: E402
+from mwmjax import plan as P  # noqa: E402
+from mwmjax.checkpoints.nwm import load_nwm  # noqa: E402
+from mwmjax.model import SamplerConfig, WorldModel  # noqa: E402
+from mwmjax.tokenizer import pixel_tokenizer  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures"
 CHECKS = ("parity", "forward", "train", "plan")

@@ -1,6 +1,8 @@
 """Smoke runs of the speed tools beside the package: bench_vs_torch (needs the optional PyTorch,
 `pip install -e ".[bench]"`) and the prepared GPU check, both on tiny shapes."""
 
+import importlib.util
+
 import numpy as np
 import pytest
 
@@ -57,3 +59,23 @@ def test_gpu_check_quick(capsys):
 
     rows = gpu_check.main(["--quick"])
     _check_gpu_rows(rows, capsys.readouterr().out, ["forward", "Stage I", "ACC", "CEM plan"])
+
+
+def test_scripts_run_as_documented_from_any_folder(tmp_path):
+    """`python experiments/NAME.py` puts experiments/ (not the repository root) on sys.path: the
+    scripts that import their siblings must still find them, also inside functions."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    runs = [[str(root / "experiments" / "gpu_check.py"), "--help"]]
+    if importlib.util.find_spec("torch"):
+        runs.append([str(root / "experiments" / "bench_vs_torch.py"), "--quick"])
+    for args in runs:
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # as a user runs it
+        r = subprocess.run([sys.executable, *args], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, (args, r.stderr[-2000:])
+    if len(runs) == 2:
+        assert "reproduces NWM's cdit_io.npz" in r.stdout
