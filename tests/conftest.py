@@ -43,13 +43,3 @@ def ctx():
     import numpy as np
 
     return jnp.asarray(np.random.default_rng(7).normal(size=(2, 4, 8, 8, 12)), jnp.float32)
-
-
-# The longest tests start first, so that on `-n 2` one worker runs them while the other works
-# through the rest (started last, the demo's end-to-end run alone set the suite's length).
-LONG_FIRST = ("test_demo.py::test_demo_quick_end_to_end", "test_sweep.py::test_sweep_sharded_over_runs_and_data",
-              "test_train.py::test_data_parallel_step_equals_single_device")
-
-
-def pytest_collection_modifyitems(items):
-    items.sort(key=lambda item: not item.nodeid.endswith(LONG_FIRST))  # stable: the rest keep their order
