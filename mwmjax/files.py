@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import stat
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,6 +24,9 @@ import numpy as np
 
 from mwmjax.errors import MWMError
 
+_UMASK = os.umask(0)  # read once (os.umask only reads by setting), then restored
+os.umask(_UMASK)
+
 
 @contextlib.contextmanager
 def atomic_write(path) -> Iterator[Path]:
@@ -30,7 +34,9 @@ def atomic_write(path) -> Iterator[Path]:
     on any exception it is removed and `path` (old contents included) is left as it was.
 
     The temporary name keeps `path`'s last suffix, so writers that add an extension when it is
-    missing (np.savez, cv2.imwrite) write to it unchanged.
+    missing (np.savez, cv2.imwrite) write to it unchanged. The file gets the mode of the one it
+    replaces, or a new file's (0666 less the umask), whatever mode the writer created it with
+    (safetensors' writer creates 0600 files).
     """
     path = Path(path)
     if not path.parent.is_dir():
@@ -44,6 +50,7 @@ def atomic_write(path) -> Iterator[Path]:
             raise MWMError(f"cannot write {path}: the writer produced no file at {tmp.name}")
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
+        os.chmod(tmp, stat.S_IMODE(path.stat().st_mode) if path.is_file() else 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

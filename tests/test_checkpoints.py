@@ -6,6 +6,7 @@ import json
 import os
 import pickle
 import pickletools
+import stat
 import struct
 import subprocess
 import sys
@@ -401,6 +402,19 @@ def test_atomic_write_errors(tmp_path):
         with atomic_write(tmp_path / "f.bin"):
             pass
     assert os.listdir(tmp_path) == []
+
+
+def test_atomic_write_gives_the_mode_of_a_plain_write(tmp_path):
+    # safetensors' writer creates 0600 files; written atomically they get what open() would give
+    # (0666 less the umask), or keep the mode of the file they replace
+    plain = tmp_path / "plain.bin"
+    plain.write_bytes(b"x")
+    new = tmp_path / "new.safetensors"
+    save_safetensors(new, {"a": np.zeros(2, np.float32)})
+    assert stat.S_IMODE(new.stat().st_mode) == stat.S_IMODE(plain.stat().st_mode)
+    os.chmod(new, 0o640)
+    save_safetensors(new, {"a": np.ones(2, np.float32)})
+    assert stat.S_IMODE(new.stat().st_mode) == 0o640
 
 
 # ---------------------------------------------------------------------------- safetensors
