@@ -183,3 +183,22 @@ def test_pre_encoded_latents_train_exactly_as_images(tmp_path):
     loop.run_acc(acc_cfg, tmp_path / "acc_plain", progress=False)
     loop.run_acc(override(acc_cfg, f"data.latents={tmp_path / 'acc_latents.npz'}"), tmp_path / "acc_cached", progress=False)
     np.testing.assert_allclose(_losses(tmp_path / "acc_cached"), _losses(tmp_path / "acc_plain"), rtol=1e-4)
+
+
+def test_eval_script_reads_a_runs_ema_while_it_trains(tmp_path):
+    # experiments/eval_vs_copy.py evaluates a Stage I run folder: the EMA weights of its
+    # checkpoint, the same model the run writes as model.safetensors when it stops
+    from experiments.eval_vs_copy import world_model
+
+    run = tmp_path / "run"
+    loop.run_stage1(TINY, run, max_steps=2, progress=False)
+    from_run, what = world_model(run)
+    saved, _ = load_model(run / "model.safetensors")
+    assert "EMA at step 2" in what and from_run.cfg == saved.cfg and from_run.spec == saved.spec
+    for a, b in zip(jax.tree_util.tree_leaves(from_run.params), jax.tree_util.tree_leaves(saved.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    from mwmjax.train import checkpoint
+
+    checkpoint.save(tmp_path / "acc", stage="acc", step=0, state={}, key=jax.random.PRNGKey(0), iterator_state={}, config={})
+    with pytest.raises(MWMError, match="Stage I run folder"):
+        world_model(tmp_path / "acc")

@@ -30,7 +30,7 @@ from pathlib import Path
 from mwmjax import config
 from mwmjax.cdit import CDiTConfig
 from mwmjax.data import ArrayDataset, NWMFolderDataset, load_dataset_spec
-from mwmjax.data.nwm_format import ON_BAD
+from mwmjax.data.nwm_format import ON_BAD, DatasetSpec
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSWeights
 from mwmjax.plan import CEMConfig
@@ -162,6 +162,11 @@ def tokenizer(cfg: RunConfig):
     return resolve_tokenizer(cfg.tokenizer)
 
 
+def dataset_spec(cfg: RunConfig) -> DatasetSpec:
+    """The DatasetSpec a run's data follows: data.dataset for a folder, the built-in world's for "sim"."""
+    return load_dataset_spec(cfg.data.dataset if cfg.data.source == "nwm" else "sim")
+
+
 def dataset(cfg: RunConfig, split: str | None = None):
     """-> (TrajectoryDataset, DatasetSpec) for data.source "nwm" (a folder) or "sim" (built-in world)."""
     d = cfg.data
@@ -169,7 +174,7 @@ def dataset(cfg: RunConfig, split: str | None = None):
     if d.source == "nwm":
         if not d.root:
             raise MWMError("data.source 'nwm' needs data.root: an NWM-format dataset folder (see `mwm data ingest`)")
-        spec = load_dataset_spec(d.dataset)
+        spec = dataset_spec(cfg)
         return NWMFolderDataset(d.root, split, spec, image_size=d.image_size, on_bad=d.on_bad), spec
     from mwmjax.sim.synth import synth_arrays
 
@@ -178,4 +183,4 @@ def dataset(cfg: RunConfig, split: str | None = None):
     seed = s.seed + (0 if split == "train" else 10_000)
     n = s.num_traj if split == "train" else max(4, s.num_traj // 4)
     frames, poses = synth_arrays(seed, n, s.traj_len, d.image_size, world_seed=s.world)
-    return ArrayDataset(frames, poses, on_bad=d.on_bad), load_dataset_spec("sim")
+    return ArrayDataset(frames, poses, on_bad=d.on_bad), dataset_spec(cfg)
