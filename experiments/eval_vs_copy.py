@@ -54,6 +54,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--context", default="pixel", choices=("latent", "pixel"))
     ap.add_argument("--actions", default="relative", choices=("nwm", "relative"))
     ap.add_argument("--horizons", default="1,2,4,8,16", help="seconds")
+    ap.add_argument("--num-future", type=int, default=64, help="frames rolled out (64 = 16 s at 4 Hz)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
 
@@ -63,7 +64,7 @@ def main(argv=None) -> dict:
     print(f"evaluating {what}")
     lp = cfg.lpips.load()
     ev = E.RolloutEvalConfig(samplers=tuple(a.samplers.split(",")), modes=("rollout",), rollout_fps=(1,),
-                             horizons_s=tuple(float(h) for h in a.horizons.split(",")), num_future=64,
+                             horizons_s=tuple(float(h) for h in a.horizons.split(",")), num_future=a.num_future,
                              batch_size=a.batch_size, max_samples=a.samples, seed=a.seed, strips=3,
                              context=a.context, actions=a.actions)
     res = E.eval_rollout(wm, test_ds, ev, lpips=lp, out_dir=Path(a.out))

@@ -117,13 +117,25 @@ class WorldModel:
         return D.sample(self.denoiser(x_cond, y, rel_t), s, x_T, kind=sampler.kind, eta=sampler.eta, noise=noise)
 
 
-def save_model(path, wm: WorldModel, extra: dict | None = None) -> None:
-    """One safetensors file: {"params", "tok_params"} + JSON configs (atomic write)."""
+STORAGE_DTYPES = ("float32", "float16", "bfloat16")
+
+
+def save_model(path, wm: WorldModel, extra: dict | None = None, storage: str = "float32") -> None:
+    """One safetensors file: {"params", "tok_params"} + JSON configs (atomic write). storage:
+    the dtype the floating-point parameters are stored in ("float16" halves a shipped file;
+    `load_model` always returns float32, so a model saved so computes with the rounded weights)."""
     from mwmjax import checkpoints
+
+    if storage not in STORAGE_DTYPES:
+        raise MWMError(f"save_model storage must be one of {STORAGE_DTYPES}, got {storage!r}")
+
+    def stored(tree):
+        cast = lambda a: a.astype(storage) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
+        return jax.tree_util.tree_map(lambda a: cast(jnp.asarray(a)), tree)
 
     meta = {"format": FORMAT, "cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
             "dataset_spec": config.to_dict(wm.spec), "extra": extra or {}}
-    tree = {"params": wm.params, "tok_params": wm.tok_params if wm.tok_params is not None else {}}
+    tree = stored({"params": wm.params, "tok_params": wm.tok_params if wm.tok_params is not None else {}})
     checkpoints.save_tree(path, tree, metadata=meta)
 
 
@@ -149,7 +161,8 @@ def load_model(path, verify: bool = True) -> tuple[WorldModel, dict]:
             getattr(a, "shape", None) != w.shape for a, w in zip(jax.tree_util.tree_leaves(tree["params"]),
                                                                  jax.tree_util.tree_leaves(want))):
         raise damaged(path, f"its parameters do not have the shapes of the CDiT it records ({cfg})")
-    to_jnp = lambda t: jax.tree_util.tree_map(jnp.asarray, t)  # noqa: E731
+    f32 = lambda a: jnp.asarray(a, jnp.float32) if jnp.issubdtype(a.dtype, jnp.floating) else jnp.asarray(a)  # noqa: E731
+    to_jnp = lambda t: jax.tree_util.tree_map(f32, t)  # noqa: E731  (float16/bfloat16 storage computes in float32)
     tok_params = to_jnp(tree.get("tok_params", {})) or None
     spec = config.from_dict(DatasetSpec, meta["dataset_spec"]) if "dataset_spec" in meta else meta.get("dataset", "sim")
     if not isinstance(spec, (DatasetSpec, str)):

@@ -14,6 +14,8 @@ import uuid
 import zipfile
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 import pytest
@@ -555,3 +557,21 @@ def test_numpy_pickle_refuses_code(tmp_path, fixtures):
         load_numpy_pickle(junk)
     with pytest.raises(MWMError, match="no such file"):
         load_numpy_pickle(tmp_path / "none.ckpt")
+
+
+# ---------------------------------------------------------------------------- world model files
+@pytest.mark.parametrize("storage", ["float16", "bfloat16"])
+def test_a_model_stored_in_half_precision_loads_as_its_rounded_float32_weights(tmp_path, wm, storage):
+    from mwmjax.model import load_model, save_model
+
+    full, half = tmp_path / "full.safetensors", tmp_path / "half.safetensors"
+    save_model(full, wm)
+    save_model(half, wm, storage=storage)
+    assert half.stat().st_size < 0.6 * full.stat().st_size
+    back, _ = load_model(half)
+    for a, b in zip(jax.tree_util.tree_leaves((back.params, back.tok_params)), jax.tree_util.tree_leaves((wm.params, wm.tok_params))):
+        assert a.dtype == np.float32
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(jnp.asarray(b).astype(storage).astype(np.float32)))
+    assert back.cfg == wm.cfg and back.spec == wm.spec
+    with pytest.raises(MWMError, match="storage"):
+        save_model(tmp_path / "x.safetensors", wm, storage="int8")
