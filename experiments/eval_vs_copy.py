@@ -50,6 +50,9 @@ def main(argv=None) -> dict:
     ap.add_argument("out")
     ap.add_argument("--samplers", default="ddim25,ddim5")
     ap.add_argument("--samples", type=int, default=64, help="held-out rollouts (demo: 64)")
+    ap.add_argument("--test-traj", type=int, default=None,
+                    help="held-out trajectories to record (default: the config's test split); with as many "
+                         "as --samples, every rollout comes from its own trajectory (independent samples)")
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--context", default="pixel", choices=("latent", "pixel"))
     ap.add_argument("--actions", default="relative", choices=("nwm", "relative"))
@@ -59,7 +62,7 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
 
     cfg = C.load_config(a.config)
-    test_ds, _ = C.dataset(cfg, "test")
+    test_ds, _ = C.dataset(cfg, "test", num_traj=a.test_traj)
     wm, what = world_model(a.model)
     print(f"evaluating {what}")
     lp = cfg.lpips.load()

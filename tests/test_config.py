@@ -99,3 +99,22 @@ def test_override_then_save_then_load_is_the_identity(lr, r, steps, state, clip)
     assert (cfg.acc.lr, cfg.acc.lora.r, cfg.acc.steps, cfg.acc.context_state, cfg.acc.clip_norm) == (lr, r, steps, state, clip)
     assert config.from_dict(RunConfig, json.loads(json.dumps(config.to_dict(cfg)))) == cfg
     assert config.from_dict(ACCConfig, config.to_dict(cfg.acc)) == cfg.acc
+
+
+def test_sim_splits_and_more_held_out_trajectories():
+    import numpy as np
+
+    from mwmjax.train.config import dataset
+
+    cfg = config.override(load_config(Path(__file__).resolve().parents[1] / "experiments" / "configs" / "tiny_stage1.yaml"),
+                          "data.sim={seed: 3, num_traj: 8, traj_len: 12}", "data.image_size=16")
+    train, _ = dataset(cfg, "train")
+    test, spec = dataset(cfg, "test")
+    more, _ = dataset(cfg, "test", num_traj=6)
+    assert (train.num_trajectories, test.num_trajectories, more.num_trajectories) == (8, 4, 6)
+    assert spec.name == "sim"
+    # held out: another operator drives (its first pose track is not the training one's)
+    assert not np.allclose(train.poses(0), more.poses(0))
+    nwm = config.override(cfg, "data.source=nwm", "data.root=/nonexistent")
+    with pytest.raises(MWMError, match="built-in world"):
+        dataset(nwm, "test", num_traj=6)

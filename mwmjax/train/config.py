@@ -167,13 +167,17 @@ def dataset_spec(cfg: RunConfig) -> DatasetSpec:
     return load_dataset_spec(cfg.data.dataset if cfg.data.source == "nwm" else "sim")
 
 
-def dataset(cfg: RunConfig, split: str | None = None):
-    """-> (TrajectoryDataset, DatasetSpec) for data.source "nwm" (a folder) or "sim" (built-in world)."""
+def dataset(cfg: RunConfig, split: str | None = None, num_traj: int | None = None):
+    """-> (TrajectoryDataset, DatasetSpec) for data.source "nwm" (a folder) or "sim" (built-in world).
+    num_traj (sim only): record this many trajectories of the split instead of the config's count
+    (e.g. more held-out ones for an evaluation with the power to decide)."""
     d = cfg.data
     split = split or d.split
     if d.source == "nwm":
         if not d.root:
             raise MWMError("data.source 'nwm' needs data.root: an NWM-format dataset folder (see `mwm data ingest`)")
+        if num_traj is not None:
+            raise MWMError("num_traj applies to the built-in world (data.source: sim), not to a dataset folder")
         spec = dataset_spec(cfg)
         return NWMFolderDataset(d.root, split, spec, image_size=d.image_size, on_bad=d.on_bad), spec
     from mwmjax.sim.synth import synth_arrays
@@ -181,6 +185,6 @@ def dataset(cfg: RunConfig, split: str | None = None):
     s = d.sim
     # test trajectories come from a different operator seed in the same world
     seed = s.seed + (0 if split == "train" else 10_000)
-    n = s.num_traj if split == "train" else max(4, s.num_traj // 4)
+    n = num_traj or (s.num_traj if split == "train" else max(4, s.num_traj // 4))
     frames, poses = synth_arrays(seed, n, s.traj_len, d.image_size, world_seed=s.world)
     return ArrayDataset(frames, poses, on_bad=d.on_bad), dataset_spec(cfg)
