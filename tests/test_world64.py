@@ -1,0 +1,43 @@
+"""The shipped 64x64 world model of the built-in world (mwmjax/assets/world64): it loads, and on
+held-out 1-s jumps its 5-step prediction is closer to the truth than copying the last frame."""
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mwmjax.data.samples import Stage1Samples
+from mwmjax.model import SamplerConfig, load_model
+from mwmjax.train.config import dataset, load_config
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "mwmjax" / "assets" / "world64" / "stage1.safetensors"
+CONFIG = ROOT / "experiments" / "configs" / "world64_stage1_w192.yaml"
+
+
+def test_shipped_world64_model_beats_copy_last_on_held_out_one_second_jumps():
+    wm, extra = load_model(MODEL)  # checksum verified
+    assert extra["step"] == 12000 and wm.cfg.hidden_size == 192 and wm.tok_cfg.kind == "vae"
+    cfg = load_config(CONFIG)
+    assert wm.cfg == cfg.model
+    # 16 held-out trajectories (the test operator), one 1-s jump (4 frames at 4 Hz) from each
+    test, spec = dataset(cfg, "test", num_traj=16)
+    b = Stage1Samples(spec, context_size=4, goals_per_obs=1, min_goal_offset=4, max_goal_offset=4, len_traj_pred=8)
+    rows = b.index(test)
+    rows = np.stack([rows[rows[:, 0] == i][len(rows[rows[:, 0] == i]) // 2] for i in range(16)])
+    s = [b.sample(test, r, np.random.default_rng(0)) for r in rows]
+    obs, goal = np.stack([x["obs"] for x in s]), np.stack([x["goals"][0] for x in s])
+    y, rel_t = np.stack([x["actions"][0] for x in s]), np.stack([x["rel_t"][0] for x in s])
+
+    @jax.jit
+    def predict(obs, y, rel_t):
+        ctx = wm.encode(obs)
+        return ctx[:, -1], wm.encode(goal), wm.predict(ctx, y, rel_t, jax.random.PRNGKey(0), SamplerConfig.parse("ddim5"))
+
+    last, truth, pred = predict(jnp.asarray(obs), jnp.asarray(y), jnp.asarray(rel_t))
+    err = lambda a: np.asarray(jnp.mean((a - truth) ** 2, axis=(1, 2, 3)))  # noqa: E731  per-sample latent MSE
+    model, copy = err(pred), err(last)
+    # measured on these 16: model 0.55, copy 0.86, difference -0.31 (s.e. 0.09); it must stay 2 s.e. below 0
+    d = model - copy
+    assert d.mean() + 2 * d.std(ddof=1) / np.sqrt(len(d)) < 0, (model.mean(), copy.mean())
