@@ -1,17 +1,18 @@
-# Stage II (ACC + ICSD) of the built-in world's 64x64 latent world model (world64_stage1.yaml):
+# Stage II (ACC + ICSD) of the built-in world's shipped 64x64 latent world model
+# (mwmjax/assets/world64/stage1.safetensors, from world64_stage1_w192.yaml; run from the repository root):
 # LoRA on every adaLN modulation (alpha/r = 0.25 as the paper's r 64 alpha 16), the paper's LPIPS
 # loss on the clipped VAE decode, MWM's truncation subset, 8 one-second steps (a stride of 4 frames
 # at 4 Hz, Stage I's relative action meaning) in a 40-frame window.
 #   mwm train acc --config experiments/configs/world64_acc.yaml --out runs/world64_acc
 stage: acc
 seed: 1
-init: {world_model: runs/world64_stage1/model.safetensors}
+init: {world_model: mwmjax/assets/world64/stage1.safetensors}
 tokenizer: {kind: vae, vae_path: runs/vae/vae}
 data:
   source: sim
   dataset: sim
   image_size: 64
-  latents: runs/world64_latents.npz
+  latents: runs/world64_acc_latents.npz  # its own file: its cache tag (the model's float16 tokenizer, these data settings) differs from Stage I's
   gap: 4
   num_future: 8
   window: 40
