@@ -118,3 +118,5 @@ def test_sim_splits_and_more_held_out_trajectories():
     nwm = config.override(cfg, "data.source=nwm", "data.root=/nonexistent")
     with pytest.raises(MWMError, match="built-in world"):
         dataset(nwm, "test", num_traj=6)
+    with pytest.raises(MWMError, match="num_traj"):
+        dataset(cfg, "test", num_traj=0)

@@ -185,6 +185,8 @@ def dataset(cfg: RunConfig, split: str | None = None, num_traj: int | None = Non
     s = d.sim
     # test trajectories come from a different operator seed in the same world
     seed = s.seed + (0 if split == "train" else 10_000)
-    n = num_traj or (s.num_traj if split == "train" else max(4, s.num_traj // 4))
+    if num_traj is not None and num_traj < 1:
+        raise MWMError(f"num_traj must be >= 1, got {num_traj}")
+    n = num_traj if num_traj is not None else (s.num_traj if split == "train" else max(4, s.num_traj // 4))
     frames, poses = synth_arrays(seed, n, s.traj_len, d.image_size, world_seed=s.world)
     return ArrayDataset(frames, poses, on_bad=d.on_bad), dataset_spec(cfg)
