@@ -129,13 +129,10 @@ def save_model(path, wm: WorldModel, extra: dict | None = None, storage: str = "
     if storage not in STORAGE_DTYPES:
         raise MWMError(f"save_model storage must be one of {STORAGE_DTYPES}, got {storage!r}")
 
-    def stored(tree):
-        cast = lambda a: a.astype(storage) if jnp.issubdtype(a.dtype, jnp.floating) else a  # noqa: E731
-        return jax.tree_util.tree_map(lambda a: cast(jnp.asarray(a)), tree)
-
     meta = {"format": FORMAT, "cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
             "dataset_spec": config.to_dict(wm.spec), "extra": extra or {}}
-    tree = stored({"params": wm.params, "tok_params": wm.tok_params if wm.tok_params is not None else {}})
+    tree = {"params": wm.params, "tok_params": wm.tok_params if wm.tok_params is not None else {}}
+    tree = jax.tree_util.tree_map(lambda a: a.astype(storage) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
     checkpoints.save_tree(path, tree, metadata=meta)
 
 

@@ -25,17 +25,18 @@ def test_shipped_world64_model_beats_copy_last_on_held_out_one_second_jumps():
     test, spec = dataset(cfg, "test", num_traj=16)
     b = Stage1Samples(spec, context_size=4, goals_per_obs=1, min_goal_offset=4, max_goal_offset=4, len_traj_pred=8)
     rows = b.index(test)
-    rows = np.stack([rows[rows[:, 0] == i][len(rows[rows[:, 0] == i]) // 2] for i in range(16)])
+    per_traj = [rows[rows[:, 0] == i] for i in range(16)]
+    rows = np.stack([r[len(r) // 2] for r in per_traj])  # the middle start frame of each
     s = [b.sample(test, r, np.random.default_rng(0)) for r in rows]
     obs, goal = np.stack([x["obs"] for x in s]), np.stack([x["goals"][0] for x in s])
     y, rel_t = np.stack([x["actions"][0] for x in s]), np.stack([x["rel_t"][0] for x in s])
 
     @jax.jit
-    def predict(obs, y, rel_t):
+    def predict(obs, goal, y, rel_t):
         ctx = wm.encode(obs)
         return ctx[:, -1], wm.encode(goal), wm.predict(ctx, y, rel_t, jax.random.PRNGKey(0), SamplerConfig.parse("ddim5"))
 
-    last, truth, pred = predict(jnp.asarray(obs), jnp.asarray(y), jnp.asarray(rel_t))
+    last, truth, pred = predict(*(jnp.asarray(a) for a in (obs, goal, y, rel_t)))
     err = lambda a: np.asarray(jnp.mean((a - truth) ** 2, axis=(1, 2, 3)))  # noqa: E731  per-sample latent MSE
     model, copy = err(pred), err(last)
     # measured on these 16: model 0.55, copy 0.86, difference -0.31 (s.e. 0.09); it must stay 2 s.e. below 0
