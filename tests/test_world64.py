@@ -13,7 +13,7 @@ from mwmjax.train.config import dataset, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "mwmjax" / "assets" / "world64" / "stage1.safetensors"
-CONFIG = ROOT / "experiments" / "configs" / "world64_stage1_w192.yaml"
+CONFIG = ROOT / "mwmjax" / "configs" / "world64_stage1.yaml"
 
 
 def test_shipped_world64_model_beats_copy_last_on_held_out_one_second_jumps():

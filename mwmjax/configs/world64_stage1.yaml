@@ -1,9 +1,9 @@
 # The shipped 64x64 Stage I world model of the built-in world (mwmjax/assets/world64/stage1.safetensors):
-# world64_stage1.yaml at width 192 (8.3 M parameters) for 12000 steps. The width-256 model of
-# world64_stage1.yaml had not yet learnt to use its context after 3000 steps (65 min in an earlier
+# experiments/configs/world64_stage1_w256.yaml at width 192 (8.3 M parameters) for 12000 steps. The width-256 model
+# had not yet learnt to use its context after 3000 steps (65 min in an earlier
 # session); this one takes 4x the updates (2.5 steps/s on 2 cores: 74 min with encoding the data).
 # Data, goals and optimiser are the same. Results: docs/world64.md.
-#   mwm train stage1 --config experiments/configs/world64_stage1_w192.yaml --out runs/world64_stage1_w192
+#   mwm train stage1 --config world64_stage1 --out runs/world64_stage1
 stage: stage1
 seed: 0
 model: {input_size: 8, patch_size: 2, in_channels: 4, hidden_size: 192, depth: 8, num_heads: 4, context_size: 4}

@@ -1,7 +1,7 @@
 # Phase 2: whole 64x64 frames, L1 + LPIPS (pretrained AlexNet) + KL 1e-6 (SD's first-stage
 # objective without its discriminator), continuing from phase 1. Writes runs/vae/vae (a diffusers
 # AutoencoderKL folder with the fitted latent shift and scale) and runs/vae/vae_eval.json.
-#   mwm train vae --config experiments/configs/world64_vae.yaml --out runs/vae --steps 1200
+#   mwm train vae --config world64_vae --out runs/vae --steps 1200
 # The tokenizer the world64 models use was stopped at step 1200 of this 2500-step schedule
 # (`--steps 1200`; held-out PSNR 23.2 dB, LPIPS 0.080): the command above makes exactly it.
 stage: vae

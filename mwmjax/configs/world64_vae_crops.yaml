@@ -1,6 +1,6 @@
 # Phase 1 of the built-in world's SD-VAE-architecture tokenizer (64x64 frames, 8x downsampling to
 # 8x8x4 latents): L1 only on random 32x32 crops, cheap enough to get the colours and layout right.
-#   mwm train vae --config experiments/configs/world64_vae_crops.yaml --out runs/vae_crops
+#   mwm train vae --config world64_vae_crops --out runs/vae_crops
 stage: vae
 seed: 0
 data:

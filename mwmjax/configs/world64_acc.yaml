@@ -1,9 +1,9 @@
 # Stage II (ACC + ICSD) of the built-in world's shipped 64x64 latent world model
-# (mwmjax/assets/world64/stage1.safetensors, from world64_stage1_w192.yaml; run from the repository root):
+# (mwmjax/assets/world64/stage1.safetensors, from world64_stage1.yaml; run from the repository root):
 # LoRA on every adaLN modulation (alpha/r = 0.25 as the paper's r 64 alpha 16), the paper's LPIPS
 # loss on the clipped VAE decode, MWM's truncation subset, 8 one-second steps (a stride of 4 frames
 # at 4 Hz, Stage I's relative action meaning) in a 40-frame window.
-#   mwm train acc --config experiments/configs/world64_acc.yaml --out runs/world64_acc
+#   mwm train acc --config world64_acc --out runs/world64_acc
 stage: acc
 seed: 1
 init: {world_model: mwmjax/assets/world64/stage1.safetensors}

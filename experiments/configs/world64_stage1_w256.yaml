@@ -2,8 +2,8 @@
 # from world64_vae.yaml), pre-encoded once (data.latents). CDiT width 256, depth 8, patch 2
 # (16 tokens per frame, 14.7 M parameters); goals 1..8 frames ahead (up to 2 s at 4 Hz, covering
 # the 1-fps rollout stride of 4).
-#   mwm train stage1 --config experiments/configs/world64_stage1.yaml --out runs/world64_stage1
-# Superseded by world64_stage1_w192.yaml (the shipped model); kept for its measured result
+#   mwm train stage1 --config experiments/configs/world64_stage1_w256.yaml --out runs/world64_stage1_w256
+# Superseded by mwmjax/configs/world64_stage1.yaml (width 192, the shipped model); kept for its measured result
 # (docs/world64.md): after these 3000 steps it still lost to copy-last at 1 s.
 stage: stage1
 seed: 0
