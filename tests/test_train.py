@@ -11,7 +11,7 @@ import jax
 import numpy as np
 import pytest
 
-from mwmjax.checkpoints import load_tree
+from mwmjax.checkpoints import load_tree, save_tree
 from mwmjax.cli import main
 from mwmjax.config import override, with_value
 from mwmjax.errors import MWMError
@@ -91,6 +91,26 @@ def test_bad_checkpoints_are_refused(tmp_path):
         loop.run_stage1(TINY, run, max_steps=4, resume=True, progress=False)
     with pytest.raises(MWMError, match="no checkpoint"):
         loop.run_stage1(TINY, tmp_path / "empty", resume=True, progress=False)
+
+
+def test_resume_fills_in_config_fields_added_since_the_checkpoint(tmp_path):
+    """A checkpoint whose saved config lacks a field (written before the field existed) resumes
+    when the run uses that field's default; a saved config this version cannot read is refused."""
+    run = tmp_path / "run"
+    loop.run_stage1(TINY, run, max_steps=2, progress=False)
+    ck = run / "checkpoint.safetensors"
+    tree, meta = load_tree(ck)
+    del meta["config"]["train"]["fsdp"]  # as a version without the field wrote it
+    save_tree(ck, tree, metadata=meta)
+    loop.run_stage1(TINY, run, max_steps=3, resume=True, progress=False)
+    assert _state(run)[1]["step"] == 3
+    with pytest.raises(MWMError, match="different config"):  # a missing field whose default the run does not use
+        loop.run_stage1(override(load_config(TINY), "train.fsdp=true"), run, max_steps=4, resume=True, progress=False)
+    tree, meta = load_tree(ck)
+    meta["config"]["train"]["no_such_field"] = 1
+    save_tree(ck, tree, metadata=meta)
+    with pytest.raises(MWMError, match="cannot read"):
+        loop.run_stage1(TINY, run, max_steps=4, resume=True, progress=False)
 
 
 def test_acc_runner_end_to_end_and_resume(tmp_path):

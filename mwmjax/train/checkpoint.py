@@ -10,6 +10,7 @@ checkpoint is refused, never trained on.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -50,10 +51,12 @@ def save(run_dir, *, stage: str, step: int, state, key, iterator_state: dict, co
     return path
 
 
-def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "vae", "data")):
+def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer", "train", "acc", "vae", "data"),
+         complete: Callable[[dict], dict] | None = None):
     """-> (state, key, step, iterator_state). Refuses a checkpoint of another stage or whose config
     (`mwmjax.config.to_dict` of the run's RunConfig) differs in the sections that define the
-    computation (`check_keys`)."""
+    computation (`check_keys`). `complete` maps the saved config to its full form (the defaults
+    of fields added since it was written filled in) before the two are compared."""
     path = Path(run_dir) / FILENAME
     if not path.exists():
         raise MWMError(f"no checkpoint to resume at {path}: run without --resume first")
@@ -70,6 +73,12 @@ def load(run_dir, *, stage: str, config: dict, check_keys=("model", "tokenizer",
     if meta["stage"] != stage:
         raise MWMError(f"{path} is a {meta['stage']!r} checkpoint; cannot resume it as {stage!r}")
     saved = meta.get("config", {})
+    if complete is not None:
+        try:
+            saved = complete(saved)
+        except (MWMError, TypeError, ValueError) as e:
+            raise MWMError(f"{path} was written with a config this version cannot read ({e}); "
+                           "resume it with the mwmjax version that wrote it or start a new run directory") from None
     diff = [k for k in check_keys if json.dumps(saved.get(k), sort_keys=True) != json.dumps(config.get(k), sort_keys=True)]
     if diff:
         raise MWMError(f"{path} was written with a different config (sections {diff} differ); "

@@ -182,7 +182,8 @@ class Start:
 def _start(cfg: RunConfig, run_dir: Path, stage: str, resume: bool, fresh: Callable) -> Start:
     key = jax.random.PRNGKey(cfg.seed)
     if resume:
-        state, key, step, it_state = checkpoint.load(run_dir, stage=stage, config=config.to_dict(cfg))
+        state, key, step, it_state = checkpoint.load(run_dir, stage=stage, config=config.to_dict(cfg),
+                                                     complete=lambda saved: config.to_dict(load_config(saved)))
         return Start(state, key, step, it_state)
     return Start(fresh(key), key)
 
