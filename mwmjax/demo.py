@@ -1,16 +1,17 @@
 """`mwm demo`: the paper's comparison in miniature, in the built-in world, on a CPU.
 
-Four rows, all measured in this run on held-out episodes of the built-in world:
+Three model rows, all measured in this run on held-out trajectories of the built-in world:
   Stage I, DDIM 25 · Stage I, DDIM 5 (the NWM-style baseline) · Stage I + ACC + ICSD, DDIM 5 (MWM)
-  · the same post-training with the latent L2 loss (MWM (L2))
-with rollout LPIPS at 1/2/4/8/16 model steps (NWM's 1-fps rollout protocol), open- and
-closed-loop image-goal navigation with the chosen actions executed by the simulated robot
-(SR with a Wilson interval, NE, collisions), planning ATE/RPE (NWM's Table III protocol on the
-held-out split) and milliseconds per plan.
+beside the copy-last-frame and mean-frame baselines on the same samples, with rollout LPIPS and
+PSNR at 1, 2 and 4 s (NWM's 1-fps rollout protocol), open- and closed-loop image-goal navigation
+with the chosen actions executed by the simulated robot (SR with a Wilson interval, NE,
+collisions), planning ATE/RPE (NWM's Table III protocol on the held-out split) and milliseconds
+per plan. Every claim is a paired difference with a 95 % t-interval (`claims`).
 
-Models: by default the small checkpoints shipped in `mwmjax/assets/demo/` (trained by this
-project's own pipeline from `mwmjax/configs/demo_*.yaml`, see the manifest beside them);
-`retrain=True` rebuilds them from nothing; `quick=True` runs the whole pipeline at toy size.
+Models: by default the 64x64 latent world model shipped in `mwmjax/assets/world64/` (Stage I and
+its ACC + ICSD adapter, trained by this project's own pipeline from `mwmjax/configs/world64_*.yaml`;
+the manifest beside them holds the commands); `retrain=True` rebuilds them from nothing (tokenizer,
+Stage I, ACC); `quick=True` runs the whole pipeline at toy size on the pixel tokenizer.
 """
 
 from __future__ import annotations
@@ -33,22 +34,30 @@ from mwmjax.files import write_json, write_text
 from mwmjax.model import SamplerConfig, WorldModel, load_model
 from mwmjax.train.config import RunConfig, load_config
 
-ASSETS = Path(__file__).parent / "assets" / "demo"
-# MWM is ACC + ICSD with the paper's LPIPS loss; "MWM (L2)" the same with the latent L2 loss.
-ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"), ("MWM (L2)", "ddim5"))
-HORIZONS = (1, 2, 4, 8, 16)
+ASSETS = Path(__file__).parent / "assets" / "world64"
+# MWM is ACC + ICSD with the paper's LPIPS loss (its L2 and L1 variants are `--ablations`).
+ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"))
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
     """The demo's evaluation sizes. The models, the data and the planner (`cem`) are the run
-    configs' (mwmjax/configs/demo_*.yaml); `overrides` ("section.key=value") change both."""
+    configs' (mwmjax/configs/world64_*.yaml); `overrides` ("section.key=value") change the
+    Stage I and ACC configs. `vae_configs` (with `vae_steps`) train the tokenizer for `retrain`,
+    each continuing from the one before; none for a pixel tokenizer."""
 
-    stage1_config: str = "demo_stage1"
-    acc_config: str = "demo_acc"
+    stage1_config: str = "world64_stage1"
+    acc_config: str = "world64_acc"
+    vae_configs: tuple[str, ...] = ("world64_vae_crops", "world64_vae")
+    vae_steps: tuple[int | None, ...] = (None, 1200)  # the shipped tokenizer stopped at step 1200
     stage1_steps: int | None = None
     acc_steps: int | None = None
-    rollout_samples: int = 64
+    # 256 rollouts, one per held-out trajectory: a 1-s difference to copy-last of about 0.02 LPIPS
+    # needs about this many to decide (64 left it inconclusive, docs/world64.md)
+    rollout_samples: int = 256
+    test_traj: int | None = 256  # held-out trajectories recorded (None: the config's test split)
+    rollout_batch: int = 32
+    horizons: tuple[int, ...] = (1, 2, 4)  # seconds of NWM's 1-fps rollout
     plan_samples: int = 6
     nav_episodes: int = 32
     replan_every: int = 4
@@ -61,13 +70,26 @@ class DemoSettings:
     seed: int = 0
     overrides: tuple[str, ...] = ()
 
+    def __post_init__(self):
+        if len(self.vae_steps) != len(self.vae_configs):
+            raise MWMError(f"DemoSettings.vae_steps needs one entry per vae config ({len(self.vae_configs)}), "
+                           f"got {len(self.vae_steps)}")
+        if not self.horizons or min(self.horizons) < 1:
+            raise MWMError(f"DemoSettings.horizons must be whole seconds >= 1, got {self.horizons}")
+
+    @property
+    def num_future(self) -> int:
+        """Frames rolled out: the longest horizon at the built-in world's 4 Hz."""
+        return 4 * max(self.horizons)
+
     def configs(self) -> tuple[RunConfig, RunConfig]:
         """(Stage I run config, ACC run config) with the overrides applied."""
         return tuple(override(load_config(name), *self.overrides) for name in (self.stage1_config, self.acc_config))
 
 
 QUICK = DemoSettings(
-    rollout_samples=4, plan_samples=4, nav_episodes=4, replan_every=4, ablation_steps=3,
+    stage1_config="demo_stage1", acc_config="demo_acc", vae_configs=(), vae_steps=(), test_traj=None,
+    rollout_samples=4, rollout_batch=4, plan_samples=4, nav_episodes=4, replan_every=4, ablation_steps=3,
     overrides=("model={input_size: 16, patch_size: 2, in_channels: 12, hidden_size: 32, depth: 1, num_heads: 2, "
                "context_size: 4}",
                "data.image_size=32", "data.sim={seed: 0, num_traj: 8, traj_len: 80}", "data.num_workers=0",
@@ -76,34 +98,46 @@ QUICK = DemoSettings(
 )
 
 
+def _own_latents(cfg: RunConfig, path: Path) -> RunConfig:
+    """cfg with its latent cache (if it uses one) at path: the demo's files stay in its folder."""
+    return with_value(cfg, "data.latents", str(path)) if cfg.data.latents else cfg
+
+
 def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict:
-    """Stage I then ACC + ICSD with the demo configs -> {"Stage I": wm, "MWM": wm, "_runs": paths}."""
+    """The tokenizer (st.vae_configs, if any), Stage I, then ACC + ICSD with the demo configs, every
+    file under `out` -> {"Stage I": wm, "MWM": wm, "_runs": paths}."""
     from mwmjax.train import loop
 
     s1, ac = st.configs()
+    runs = {}
+    for i, (name, steps) in enumerate(zip(st.vae_configs, st.vae_steps)):
+        vc = load_config(name)
+        if i:  # each phase continues from the one before
+            vc = with_value(vc, "vae.init", runs[f"vae{i - 1}"])
+        log(f"demo: tokenizer phase {i + 1} of {len(st.vae_configs)} ({name}, {steps or vc.vae.steps} steps)")
+        runs[f"vae{i}"] = loop.run_vae(vc, out / f"vae{i}", max_steps=steps, progress=progress)["model"]
+    s1, ac = _own_latents(s1, out / "stage1_latents.npz"), _own_latents(ac, out / "acc_latents.npz")
+    if st.vae_configs:  # Stage I embeds this tokenizer in its model file; ACC uses the model's
+        s1 = with_value(s1, "tokenizer.vae_path", runs[f"vae{len(st.vae_configs) - 1}"])
     log(f"demo: Stage I training ({s1.train.steps} steps in the config, running {st.stage1_steps or 'all'})")
     r1 = loop.run_stage1(s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
-    ac = with_value(ac, "init.world_model", r1["model"])
     log("demo: ACC + ICSD post-training (LPIPS loss)")
-    r2 = loop.run_acc(ac, out / "acc", max_steps=st.acc_steps, progress=progress)
-    log("demo: ACC + ICSD post-training (latent L2 loss)")
-    r3 = loop.run_acc(with_value(ac, "acc.loss", "l2"), out / "acc_l2", max_steps=st.acc_steps, progress=progress)
-    return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "MWM (L2)": load_model(r3["model"])[0],
-            "_runs": {"stage1": str(out / "stage1"), "acc": str(out / "acc"), "acc_l2": str(out / "acc_l2")}}
+    r2 = loop.run_acc(with_value(ac, "init.world_model", r1["model"]), out / "acc", max_steps=st.acc_steps,
+                      progress=progress)
+    runs.update(stage1=str(out / "stage1"), acc=str(out / "acc"))
+    return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "_runs": runs}
 
 
 def shipped_models() -> dict:
-    """The checkpoints that ship with the package: the Stage I model, and the ACC adapters (LPIPS
-    and latent-L2 losses) each merged into it."""
+    """The checkpoints that ship with the package: the Stage I model, and its ACC + ICSD adapter
+    (LPIPS loss) merged into it."""
     path = ASSETS / "stage1.safetensors"
-    if not path.exists():
-        raise MWMError(f"the shipped demo checkpoints are missing ({path}); run `mwm demo --retrain`")
+    if not path.exists() or not (ASSETS / "acc_adapter").is_dir():
+        raise MWMError(f"the shipped demo checkpoints are missing ({ASSETS}); run `mwm demo --retrain`")
     base, _ = load_model(path)
-    out = {"Stage I": base, "_manifest": json.loads((ASSETS / "manifest.json").read_text())}
-    for name, folder in (("MWM", "acc_adapter"), ("MWM (L2)", "acc_l2_adapter")):
-        adapters, lcfg = lora.load_peft(ASSETS / folder, base.params)
-        out[name] = base.replace(params=lora.merge(base.params, adapters, lcfg))
-    return out
+    adapters, lcfg = lora.load_peft(ASSETS / "acc_adapter", base.params)
+    return {"Stage I": base, "MWM": base.replace(params=lora.merge(base.params, adapters, lcfg)),
+            "_manifest": json.loads((ASSETS / "manifest.json").read_text())}
 
 
 def _rollout_row(run: dict) -> dict:
@@ -120,9 +154,9 @@ def baseline_rows(rollout: dict) -> dict:
 
 
 def _rollout_config(st: DemoSettings, sampler: str) -> E.RolloutEvalConfig:
-    """The demo's rollout evaluation: 1-fps rollouts scored at HORIZONS on st.rollout_samples."""
-    return E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=HORIZONS,
-                               num_future=64, batch_size=st.rollout_samples, max_samples=st.rollout_samples,
+    """The demo's rollout evaluation: 1-fps rollouts scored at st.horizons on st.rollout_samples."""
+    return E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=st.horizons,
+                               num_future=st.num_future, batch_size=st.rollout_batch, max_samples=st.rollout_samples,
                                seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
 
 
@@ -203,13 +237,15 @@ def claims(rows: dict) -> list[dict]:
                 rows[name]["lpips_values"][h], rows[COPY]["lpips_values"][h])
             add(f"{name} predicts better than copying the last frame at {h[:-1]} s (PSNR)",
                 rows[name]["psnr_values"][h], rows[COPY]["psnr_values"][h], lower_is_better=False)
-    far = [h for h in ("8s", "16s") if h in rows[M5]["lpips_values"]]
+    # the few-step gap and what post-training does to it, where rollouts compound (after 1 s)
+    far = sorted((h for h in rows[M5]["lpips_values"] if float(h[:-1]) > 1
+                  and all(h in rows[n]["lpips_values"] for n in (B5, B25))), key=lambda h: float(h[:-1]))
     for h in far:
-        add(f"the few-step gap: Stage I is better with 25 DDIM steps than with 5 at {h[:-1]} steps (LPIPS)",
+        add(f"the few-step gap: Stage I is better with 25 DDIM steps than with 5 at {h[:-1]} s (LPIPS)",
             rows[B25]["lpips_values"][h], rows[B5]["lpips_values"][h])
-        add(f"post-training improves {h[:-1]}-step rollout LPIPS at 5 DDIM steps",
+        add(f"post-training improves {h[:-1]}-s rollout LPIPS at 5 DDIM steps",
             rows[M5]["lpips_values"][h], rows[B5]["lpips_values"][h])
-        add(f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} steps "
+        add(f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} s "
             f"(LPIPS, margin {NONINFERIORITY_MARGIN})",
             rows[M5]["lpips_values"][h], rows[B25]["lpips_values"][h], kind="no worse", margin=NONINFERIORITY_MARGIN)
     if "ms_per_plan" in rows[M5] and "ms_per_plan" in rows[B25]:
@@ -226,7 +262,7 @@ def claims(rows: dict) -> list[dict]:
 
 def report_markdown(res: dict) -> str:
     rows = res["rows"]
-    hs = [f"{h}s" for h in HORIZONS]
+    hs = [f"{h}s" for h in res["settings"]["horizons"]]
     head = (["model (sampler)"] + [f"LPIPS@{h[:-1]}" for h in hs] + [f"PSNR@{h[:-1]}" for h in hs]
             + ["loop", "SR [95% CI]", "NE (m)", "coll./ep", "ATE", "RPE", "ms per plan (planning eval)"])
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -251,8 +287,8 @@ def report_markdown(res: dict) -> str:
             f"samples × {cem['repeats']} repeat(s), {cem['iterations']} iteration(s), top-{cem['topk']}, "
             f"{cem['len_traj']} steps, "
             f"scored by −LPIPS (pretrained AlexNet) to the goal image; success within {st['success_radius']} m; "
-            f"closed loop replans every {st['replan_every']} steps. LPIPS at k model steps of NWM's 1-fps rollout "
-            f"(4 frames per step). Total time {res['seconds']:.0f} s on {res['device']}.\n",
+            f"closed loop replans every {st['replan_every']} steps. LPIPS and PSNR at t seconds of NWM's 1-fps "
+            f"rollout (one model step per second, 4 frames at 4 Hz). Total time {res['seconds']:.0f} s on {res['device']}.\n",
             "\n".join(lines), "\n\n## The paper's claims, as measured here\n",
             "Each claim compares two rows on the same samples: the mean per-sample difference (first row "
             "named minus the second) with its paired 95 % t-interval and the number of pairs n. It holds "
@@ -345,15 +381,16 @@ def _seed_interval(values) -> list[float]:
 
 
 def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = False, ablations: bool = False,
-             progress: bool = True, log=print) -> dict:
-    """Run the demo and write report.md, metrics.json and PNG figures into out_dir."""
+             settings: DemoSettings | None = None, progress: bool = True, log=print) -> dict:
+    """Run the demo and write report.md, metrics.json and PNG figures into out_dir. `settings`
+    replaces the evaluation sizes (default: QUICK with `quick`, else DemoSettings())."""
     from mwmjax import weights
     from mwmjax.lpips import canonical_net
     from mwmjax.sim.world import WorldConfig, make_world
     from mwmjax.train.config import dataset
 
     t0 = time.perf_counter()
-    st = QUICK if quick else DemoSettings()
+    st = settings or (QUICK if quick else DemoSettings())
     s1cfg, acc_cfg = st.configs()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -366,8 +403,8 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
         source = ("toy-size pipeline trained in this run" if quick else "retrained in this run") + f" ({models['_runs']})"
     else:
         models = shipped_models()
-        source = f"shipped checkpoints ({ASSETS}; {models['_manifest'].get('command', '')})"
-    test_ds, _ = dataset(s1cfg, "test")
+        source = f"shipped checkpoints ({ASSETS}; made by: {' && '.join(models['_manifest']['commands'])})"
+    test_ds, _ = dataset(s1cfg, "test", num_traj=st.test_traj)
     world_seed = s1cfg.data.sim.world
     world = make_world(world_seed, WorldConfig())
     rows, figures = {}, []
@@ -380,7 +417,8 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
         for pattern in ("rollout_*.png", "nav_map_0.png", "nav_candidates_0.png", "plan_candidates_0.png"):
             figures += [str(p.relative_to(out)) for p in sorted(sub.glob(pattern))[:1]]
     rows = {**baseline_rows(next(iter(rows.values()))["rollout"]), **rows}
-    abl = _ablations(models["Stage I"], acc_cfg, test_ds, lp, st, out / "ablations", progress, log) if ablations else None
+    abl = (_ablations(models["Stage I"], _own_latents(acc_cfg, out / "ablations" / "acc_latents.npz"), test_ds, lp, st,
+                      out / "ablations", progress, log) if ablations else None)
     res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),
            "cem": config.to_dict(acc_cfg.cem), "world_seed": world_seed, "models": source,
            "device": f"{jax.default_backend()} ({jax.device_count()} device)",

@@ -104,7 +104,7 @@ def test_copy_last_frame_claims_compare_with_the_copy_row_in_both_metrics():
             B25: {"1s": _vals(16.0, -1.0, 0.1), "4s": _vals(15.0, +1.0, 0.1)},
             M5: {"1s": _vals(16.0, +1.0, 0.1), "4s": _vals(15.0, +1.0, 0.1)}}
     out = demo.claims(_rows(lp, psnr))
-    assert len(out) == 8  # 2 rows × 2 horizons × 2 metrics; no far horizon, no navigation
+    assert len(out) == 8 + 3  # 2 rows × 2 horizons × 2 metrics, the 3 few-step claims at 4 s; no navigation
     assert _find(out, B25, "copying", "at 1 s", "LPIPS")["verdict"] == "holds"
     assert _find(out, B25, "copying", "at 1 s", "PSNR")["verdict"] == "does not hold"
     assert _find(out, B25, "copying", "at 4 s", "PSNR")["verdict"] == "holds"
@@ -118,11 +118,11 @@ def test_far_horizon_claims_pick_the_right_pairs():
     is MWM 5 vs Stage I 25 against the margin."""
     lp = {B5: {"8s": _vals(0.6)}, B25: {"8s": _vals(0.45)}, M5: {"8s": _vals(0.455, 0.0, 0.0001)}}
     out = demo.claims(_rows(lp))
-    gap = _find(out, "few-step gap", "8 steps")
+    gap = _find(out, "few-step gap", "at 8 s")
     assert gap["verdict"] == "holds" and gap["diff"] == pytest.approx(-0.15)
-    imp = _find(out, "improves", "8-step")
+    imp = _find(out, "improves", "8-s rollout")
     assert imp["verdict"] == "holds" and imp["diff"] == pytest.approx(-0.145)
-    nw = _find(out, "at least as good", "8 steps")
+    nw = _find(out, "at least as good", "at 8 s")
     assert nw["verdict"] == "holds" and nw["diff"] == pytest.approx(0.005)  # within the 0.01 margin
     lp[M5]["8s"] = _vals(0.5)
     assert _find(demo.claims(_rows(lp)), "at least as good")["verdict"] == "does not hold"
@@ -160,7 +160,7 @@ def test_success_claims_are_paired_per_episode(succ_m5, succ_b5, want):
 
 def test_verdicts_and_intervals_are_reported_as_found():
     out = demo.claims(_rows({B5: {"8s": _vals(0.6)}, B25: {"1s": _vals(0.5), "8s": _vals(0.45)}}, nav=_nav(ms_b25=50.0)))
-    res = {"rows": {}, "settings": {"rollout_samples": 1, "plan_samples": 1, "nav_episodes": 1, "seed": 0,
+    res = {"rows": {}, "settings": {"rollout_samples": 1, "plan_samples": 1, "nav_episodes": 1, "seed": 0, "horizons": [1],
                                     "success_radius": 0.5, "replan_every": 1},
            "cem": {"num_samples": 1, "repeats": 1, "iterations": 1, "topk": 1, "len_traj": 8},
            "mode": "test", "world_seed": 0, "seconds": 1.0, "device": "cpu", "claims": out, "figures": [],
@@ -186,9 +186,12 @@ def test_the_claims_as_worded():
         f"{M5} predicts better than copying the last frame at 1 s (PSNR)",
         f"{M5} predicts better than copying the last frame at 4 s (LPIPS)",
         f"{M5} predicts better than copying the last frame at 4 s (PSNR)",
-        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 8 steps (LPIPS)",
-        "post-training improves 8-step rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 8 steps (LPIPS, margin 0.01)",
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 4 s (LPIPS)",
+        "post-training improves 4-s rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 4 s (LPIPS, margin 0.01)",
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 8 s (LPIPS)",
+        "post-training improves 8-s rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 8 s (LPIPS, margin 0.01)",
         "5-step MWM plans at least 4x faster than the 25-step baseline",
         "planning success follows (open loop): MWM succeeds more often than Stage I DDIM 5",
         "planning success follows (closed loop): MWM succeeds more often than Stage I DDIM 5",
@@ -208,11 +211,24 @@ def test_two_digit_horizons_are_named_whole():
     hs = ("1s", "4s", "16s")
     lp = {name: {h: _vals(0.5) for h in hs} for name in (B5, B25, M5, COPY)}
     got = [c["claim"] for c in demo.claims(_rows(lp))]
-    assert got[8:] == [
-        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 16 steps (LPIPS)",
-        "post-training improves 16-step rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 16 steps (LPIPS, margin 0.01)",
+    assert got[-3:] == [
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 16 s (LPIPS)",
+        "post-training improves 16-s rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 16 s (LPIPS, margin 0.01)",
     ]
+
+
+def test_the_few_step_claims_start_after_one_second_where_every_row_has_the_horizon():
+    lp = {name: {h: _vals(0.5) for h in ("1s", "2s")} for name in (B5, B25, M5, COPY)}
+    got = [c["claim"] for c in demo.claims(_rows(lp))]
+    assert [c for c in got if "copying" not in c] == [
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 2 s (LPIPS)",
+        "post-training improves 2-s rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at 2 s (LPIPS, margin 0.01)",
+    ]
+    rows = _rows(lp)
+    del rows[B5]["lpips_values"]["2s"]  # a horizon one of the compared rows lacks gives no claim
+    assert not [c for c in demo.claims(rows) if "few-step" in c["claim"]]
 
 
 def test_speed_and_success_claims_need_both_rows():

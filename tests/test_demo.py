@@ -1,9 +1,10 @@
 """`mwm demo --quick` end to end: the whole pipeline at toy size, report structure, finite numbers."""
 
 import json
+from pathlib import Path
 
 from mwmjax.cli import main
-from mwmjax.demo import COPY, HORIZONS, MEAN, QUICK, ROWS, check_finite
+from mwmjax.demo import COPY, MEAN, QUICK, ROWS, check_finite
 
 
 def test_demo_quick_end_to_end(tmp_path, capsys):
@@ -14,7 +15,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert res["mode"] == "quick"
     names = list(res["rows"])
     assert names[:2] == [COPY, MEAN] and len(names) == len(ROWS) + 2
-    hs = [f"{h}s" for h in HORIZONS]
+    hs = [f"{h}s" for h in QUICK.horizons]
     n = res["settings"]["rollout_samples"]
     for name, row in res["rows"].items():
         assert name in report
@@ -61,3 +62,47 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
 
 def test_check_finite_finds_nan():
     assert check_finite({"a": [1.0, {"b": float("nan")}], "c": 2}) == [".a[1].b"]
+
+
+def test_retrain_trains_the_tokenizer_then_stage1_and_acc_on_it(tmp_path):
+    """`mwm demo --retrain`'s chain at toy size: two tokenizer phases (the second continuing from
+    the first's folder, stopped at its vae_steps), then Stage I and ACC on that tokenizer, each
+    with its own latent cache under the run folder."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+    import yaml
+
+    from mwmjax import checkpoints, demo, vae
+
+    fx = Path(__file__).parent / "fixtures"
+    lp = {"net": "alex", "path": str(fx / "alexnet_features_random.pth"), "lin_path": str(fx / "lpips_alex_lin_v0.1.pth")}
+    phase = {"stage": "vae", "seed": 0, "lpips": lp, "log": {"every": 1, "ckpt_every": 100, "sample_every": 0},
+             "data": {"source": "sim", "dataset": "sim", "image_size": 32, "num_workers": 0,
+                      "sim": {"seed": 0, "num_traj": 8, "traj_len": 80}},
+             "vae": {"arch": {"block_out_channels": [8, 8, 8, 8], "layers_per_block": 1, "norm_num_groups": 4},
+                     "batch_size": 2, "steps": 2, "crop": 16, "lr": 1e-3, "warmup": 1, "lpips_weight": 0.0,
+                     "fit_frames": 8, "eval_frames": 4}}
+    paths = []
+    for i, v in enumerate([phase["vae"], {**phase["vae"], "crop": None, "steps": 5}]):
+        paths.append(tmp_path / f"vae_{i}.yaml")
+        paths[-1].write_text(yaml.safe_dump({**phase, "vae": v}))
+    lp_set = "lpips={net: alex, path: " + lp["path"] + ", lin_path: " + lp["lin_path"] + "}"
+    st = dataclasses.replace(
+        demo.QUICK, vae_configs=tuple(map(str, paths)), vae_steps=(None, 1),
+        overrides=demo.QUICK.overrides + (
+            "model={input_size: 4, patch_size: 2, in_channels: 4, hidden_size: 32, depth: 1, num_heads: 2, context_size: 4}",
+            "tokenizer.vae_path=not-this-one", "tokenizer.kind=vae", "data.latents=not-this-one.npz", "train.steps=3", "acc.steps=1",
+            lp_set))
+    m = demo.train_models(tmp_path / "train", st, progress=False, log=lambda *a: None)
+    vae1 = m["_runs"]["vae1"]
+    meta = checkpoints.load_tree(Path(vae1).parent / "checkpoint.safetensors")[1]
+    assert meta["step"] == 1 and meta["config"]["vae"]["init"] == m["_runs"]["vae0"]  # phase 2 from phase 1
+    params, _ = vae.load_vae(vae1)
+    for name in ("Stage I", "MWM"):  # both models carry the tokenizer this run trained
+        ours = jax.tree_util.tree_leaves(m[name].tok_params)
+        assert len(ours) == len(jax.tree_util.tree_leaves(params))
+        assert all(np.array_equal(np.asarray(a), np.asarray(b)) for a, b in zip(ours, jax.tree_util.tree_leaves(params)))
+    assert (tmp_path / "train" / "stage1_latents.npz").exists() and (tmp_path / "train" / "acc_latents.npz").exists()
+    assert not Path("not-this-one.npz").exists()

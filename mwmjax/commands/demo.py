@@ -4,7 +4,7 @@
 def register(sub):
     p = sub.add_parser("demo", help="reproduce the paper's comparison in miniature in the built-in world")
     p.add_argument("--out", default="demo_report", help="report folder (default: demo_report)")
-    p.add_argument("--quick", action="store_true", help="the whole pipeline at toy size (about 3 minutes; CI smoke test)")
+    p.add_argument("--quick", action="store_true", help="the whole pipeline at toy size (about 1 minute; CI smoke test)")
     p.add_argument("--retrain", action="store_true", help="rebuild the demo models from nothing instead of the shipped ones")
     p.add_argument("--ablations", action="store_true", help="add ACC loss / context state / stage ablations")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")

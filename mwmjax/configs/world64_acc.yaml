@@ -7,7 +7,7 @@
 stage: acc
 seed: 1
 init: {world_model: mwmjax/assets/world64/stage1.safetensors}
-tokenizer: {kind: vae, vae_path: runs/vae/vae}
+# no tokenizer section: ACC from a model file encodes and decodes with the tokenizer embedded in it
 data:
   source: sim
   dataset: sim
