@@ -3,6 +3,8 @@
 import json
 from pathlib import Path
 
+import pytest
+
 from mwmjax.cli import main
 from mwmjax.demo import COPY, MEAN, QUICK, ROWS, check_finite
 
@@ -64,6 +66,40 @@ def test_check_finite_finds_nan():
     assert check_finite({"a": [1.0, {"b": float("nan")}], "c": 2}) == [".a[1].b"]
 
 
+def test_retrain_chain_passes_each_stage_the_one_before(tmp_path, monkeypatch):
+    """`mwm demo --retrain`'s wiring, the training calls recorded instead of run (the slow test
+    below runs them): tokenizer phase 2 starts from phase 1's folder and stops at its vae_steps,
+    Stage I encodes with the last phase's tokenizer, ACC starts from Stage I's model, and the
+    latent caches move into the run folder."""
+    import dataclasses
+
+    from mwmjax import demo
+    from mwmjax.train import loop
+
+    calls = []
+    toy = str(Path(demo.__file__).parent / "assets" / "demo" / "stage1.safetensors")
+
+    def record(kind):
+        def run(cfg, run_dir, *, max_steps=None, progress=True):
+            calls.append((kind, cfg, Path(run_dir), max_steps))
+            return {"model": str(Path(run_dir) / "vae") if kind == "vae" else toy}
+        return run
+
+    for kind in ("vae", "stage1", "acc"):
+        monkeypatch.setattr(loop, f"run_{kind}", record(kind))
+    st = dataclasses.replace(demo.DemoSettings(), stage1_steps=7, acc_steps=3)
+    out = tmp_path / "train"
+    m = demo.train_models(out, st, progress=False, log=lambda *a: None)
+    (k1, v1, d1, n1), (k2, v2, d2, n2), (k3, s1, d3, n3), (k4, ac, d4, n4) = calls
+    assert (k1, k2, k3, k4) == ("vae", "vae", "stage1", "acc") and (n1, n2, n3, n4) == (None, 1200, 7, 3)
+    assert v1.vae.init is None and v2.vae.init == str(d1 / "vae") and v2.vae.lpips_weight > 0  # world64_vae
+    assert s1.tokenizer.vae_path == str(d2 / "vae") and s1.model.hidden_size == 192
+    assert s1.data.latents == str(out / "stage1_latents.npz") and ac.data.latents == str(out / "acc_latents.npz")
+    assert ac.init.world_model == toy and ac.acc.loss == "lpips"
+    assert set(m) == {"Stage I", "MWM", "_runs"} and m["_runs"]["vae1"] == str(d2 / "vae")
+
+
+@pytest.mark.slow
 def test_retrain_trains_the_tokenizer_then_stage1_and_acc_on_it(tmp_path):
     """`mwm demo --retrain`'s chain at toy size: two tokenizer phases (the second continuing from
     the first's folder, stopped at its vae_steps), then Stage I and ACC on that tokenizer, each
