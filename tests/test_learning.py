@@ -2,6 +2,7 @@
 follows the parameters at its configured rate, and the ACC truncation index is uniform over the
 training subset. (Parity tests prove each formula; these catch a step that climbs instead.)"""
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -67,12 +68,88 @@ def test_ema_moves_toward_the_params_at_the_configured_rate(stage1_run):
     new, _ = step(state, batch, jax.random.PRNGKey(3), None)
     d = S1.ema_decay
     leaves = jax.tree_util.tree_leaves
+    assert len(leaves(new["ema"])) == len(leaves(new["params"])) > 0
     for e0, p1, e1 in zip(leaves(state["ema"]), leaves(new["params"]), leaves(new["ema"])):
         e0, p1, e1 = (np.asarray(a, np.float64) for a in (e0, p1, e1))
         np.testing.assert_allclose(e1, d * e0 + (1 - d) * p1, rtol=0, atol=1e-6)
     moved = [np.abs(np.asarray(a) - np.asarray(b)).max() for a, b in zip(jax.tree_util.tree_leaves(new["params"]),
                                                                         jax.tree_util.tree_leaves(state["params"]))]
     assert max(moved) > 1e-4  # the parameters did change, so params' ≠ params is tested
+
+
+def _same(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                                             jax.tree_util.tree_leaves(b)))
+
+
+def test_stage1_step_reports_its_metrics_and_reads_every_setting_from_hypers(stage1_run):
+    """The compiled step's metrics are loss, mse, vb, grad_norm and the lr it used; hypers passed
+    to it replace the config's values (one compiled step serves a sweep): lr 0 leaves the
+    parameters, a weight decay or a clip norm changes the update, EMA decay 0 makes the EMA the
+    new parameters."""
+    step, batch = stage1_run["step"], stage1_run["batch"]
+    state, _ = stage1_run["first"]
+    key = jax.random.PRNGKey(5)
+    new, m = step(state, batch, key, None)
+    assert set(m) == {"loss", "mse", "vb", "grad_norm", "lr"} and float(m["lr"]) == pytest.approx(S1.lr)
+    assert float(m["grad_norm"]) > 0 and float(m["mse"]) > 0
+    h = stage1.Stage1Hypers.of(S1)
+    assert _same(step(state, batch, key, None, h)[0], new)  # the config's own values: the same update
+    still, m0 = step(state, batch, key, None, dataclasses.replace(h, lr=np.float32(0.0)))
+    assert float(m0["lr"]) == 0.0 and _same(still["params"], state["params"])
+    for change in ({"weight_decay": np.float32(0.5)}, {"clip_norm": np.float32(1e-9)}):
+        other, _ = step(state, batch, key, None, dataclasses.replace(h, **change))
+        assert not _same(other["params"], new["params"]), change
+    ema0, _ = step(state, batch, key, None, dataclasses.replace(h, ema_decay=np.float32(0.0)))
+    assert _same(ema0["ema"], ema0["params"])
+
+
+def test_stage1_step_follows_its_lr_schedule_from_the_optimiser_step():
+    cfg = stage1.Stage1Config(lr=3e-3, lr_schedule="warmup_constant", warmup=4)
+    step = stage1.make_train_step(stage1.Stage1Setup(MC, pixel_tokenizer(), cfg), donate=False)
+    rng = np.random.default_rng(1)
+    batch = {"obs_latents": jnp.asarray(rng.normal(0, 0.5, (2, 2, 4, 4, 3)), jnp.float32),
+             "goal_latents": jnp.asarray(rng.normal(0, 0.5, (2, 1, 4, 4, 3)), jnp.float32),
+             "actions": jnp.zeros((2, 1, 3), jnp.float32), "rel_t": jnp.full((2, 1), 1 / 128, jnp.float32)}
+    state = stage1.init_state(cdit.init(jax.random.PRNGKey(0), MC))
+    lrs = []
+    for i in range(3):
+        state, m = step(state, batch, jax.random.PRNGKey(i), None)
+        lrs.append(float(m["lr"]))
+    np.testing.assert_allclose(lrs, [0.0, 3e-3 / 4, 3e-3 / 2], rtol=1e-6)
+
+
+def test_stage1_hypers_carry_each_setting_in_its_own_field():
+    h = stage1.Stage1Hypers.of(stage1.Stage1Config(lr=1e-3, weight_decay=0.02, clip_norm=None, ema_decay=0.99))
+    assert (h.lr, h.weight_decay, h.clip_norm, h.ema_decay) == (np.float32(1e-3), np.float32(0.02), np.inf, np.float32(0.99))
+    assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.ema_decay))
+    assert stage1.Stage1Hypers.of(stage1.Stage1Config(clip_norm=3.0)).clip_norm == np.float32(3.0)
+
+
+def test_learning_rate_scales_the_base_it_is_given():
+    const = stage1.Stage1Config(lr=1e-3, lr_schedule="constant")
+    assert float(stage1.learning_rate(const, 5)) == pytest.approx(1e-3)
+    assert float(stage1.learning_rate(const, 5, np.float32(2e-3))) == pytest.approx(2e-3)
+    warm = stage1.Stage1Config(lr=1e-3, lr_schedule="warmup_constant", warmup=10)
+    assert float(stage1.learning_rate(warm, 5, np.float32(2e-3))) == pytest.approx(1e-3)
+    with pytest.raises(ValueError, match="lr_schedule"):
+        stage1.Stage1Config(lr_schedule="linear")
+
+
+def test_encode_batch_encodes_images_and_passes_latents_through():
+    from mwmjax.tokenizer import tokenizer_encode
+
+    tok = pixel_tokenizer(space_to_depth=2)
+    rng = np.random.default_rng(2)
+    obs = jnp.asarray(rng.uniform(-1, 1, (2, 2, 8, 8, 3)), jnp.float32)
+    goals = jnp.asarray(rng.uniform(-1, 1, (2, 3, 8, 8, 3)), jnp.float32)
+    ctx, gl = stage1.encode_batch({"obs": obs, "goals": goals}, None, tok)
+    want = lambda x: tokenizer_encode(None, tok, x.reshape((-1, 8, 8, 3))).reshape(x.shape[:2] + (4, 4, 12))  # noqa: E731
+    np.testing.assert_array_equal(np.asarray(ctx), np.asarray(want(obs)))
+    np.testing.assert_array_equal(np.asarray(gl), np.asarray(want(goals)))
+    c2, g2 = stage1.encode_batch({"obs": obs, "goals": goals, "obs_latents": ctx + 1, "goal_latents": gl - 1}, None, tok)
+    np.testing.assert_array_equal(np.asarray(c2), np.asarray(ctx + 1))
+    np.testing.assert_array_equal(np.asarray(g2), np.asarray(gl - 1))
 
 
 # ============================================================================ ACC
