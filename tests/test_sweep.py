@@ -17,7 +17,7 @@ import jax
 import numpy as np
 import pytest
 
-from mwmjax.checkpoints import load_tree
+from mwmjax.checkpoints import load_tree, save_tree
 from mwmjax.cli import main
 from mwmjax.commands.sweep import parse_grid
 from mwmjax.config import override, with_value
@@ -168,6 +168,13 @@ def test_sweep_resume_is_exact(tmp_path, monkeypatch):
     with pytest.raises(MWMError, match="different config"):  # another grid is another sweep
         sweep.run_sweep("stage1", cfg, {"train.ema_decay": [0.5, 0.99]}, 1, tmp_path / "split", max_steps=6,
                         resume=True, progress=False)
+    # a group checkpoint written before a config field existed resumes when the runs use its default
+    ck = tmp_path / "split" / "groups" / "0" / "checkpoint.safetensors"
+    tree, meta = load_tree(ck)
+    for c in meta["config"]["runs"]:
+        del c["train"]["fsdp"]
+    save_tree(ck, tree, metadata=meta)
+    sweep.run_sweep("stage1", cfg, grid, 1, tmp_path / "split", max_steps=4, resume=True, progress=False)
 
 
 @pytest.fixture(scope="module")

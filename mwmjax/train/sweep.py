@@ -174,7 +174,9 @@ def _start(tr, runs: list[SweepRun], its: list, gdir: Path, tag: str, resume: bo
     """-> (stacked state, stacked base keys (K, 2), step): the group's checkpoint (its iterators
     moved to their saved positions) when resuming and one exists, else each run's fresh state."""
     if resume and (gdir / checkpoint.FILENAME).exists():
-        state, keys, step, it_states = checkpoint.load(gdir, stage=tag, config=_fingerprint(runs), check_keys=("runs",))
+        state, keys, step, it_states = checkpoint.load(
+            gdir, stage=tag, config=_fingerprint(runs), check_keys=("runs",),
+            complete=lambda saved: {"runs": [config.to_dict(load_config(c)) for c in saved.get("runs", [])]})
         for it, s in zip(its, it_states["runs"]):
             it.load_state_dict(s)
         return state, keys, step
