@@ -84,6 +84,10 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     folder, functions = prepare(a.target)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the mutated copy must be what tests import
+    # One persistent compile cache per target, shared by its mutants: a mutant changes the traced
+    # program of its own function only (a new cache key), so everything else it compiles loads.
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(folder / "jax-cache"))
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
     if not a.results:
         rc = subprocess.run(["mutmut", "run", *(a.mutants or functions)], cwd=folder, env=env).returncode
         if rc:

@@ -23,6 +23,12 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
 
 
+def pytest_collection_modifyitems(config, items):
+    """The tests marked `long` first, the rest in their order: with `-n 2` a long test collected
+    near the end would run alone while the other worker idles."""
+    items.sort(key=lambda item: item.get_closest_marker("long") is None)
+
+
 @pytest.fixture(scope="session")
 def fixtures() -> Path:
     return FIXTURES

@@ -6,12 +6,11 @@ from pathlib import Path
 import pytest
 
 from mwmjax.cli import main
-from mwmjax.demo import COPY, MEAN, QUICK, ROWS, check_finite
+from mwmjax.demo import ABLATIONS, COPY, MEAN, QUICK, ROWS, check_finite
 
 
-def test_demo_quick_end_to_end(tmp_path, capsys):
-    out = tmp_path / "report"
-    assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
+def _check_quick_report(out: Path, capsys) -> dict:
+    """The report, metrics and figures of a `mwm demo --quick --ablations` run in out -> metrics."""
     report = (out / "report.md").read_text()
     res = json.loads((out / "metrics.json").read_text())
     assert res["mode"] == "quick"
@@ -46,9 +45,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     assert any("rollout_" in f for f in res["figures"]) and any("nav_map" in f for f in res["figures"])
     assert "report.md" in capsys.readouterr().out
     abl = res["ablations"]
-    assert set(abl) == {"Stage I only", "ACC loss L2 (latent)", "ACC loss L1 (latent)", "ACC loss LPIPS",
-                        "context x̂0 (MWM code)", "context IC state (ICSD)", "truncation subset {100..900} (MWM code)",
-                        "truncation subset DDIM-5 steps", "ACC only (no Stage I)"}
+    assert set(abl) == {"Stage I only", *ABLATIONS}
     assert check_finite(abl) == [] and "## Ablations" in report
     k = QUICK.ablation_seeds
     for name, a in abl.items():
@@ -58,7 +55,65 @@ def test_demo_quick_end_to_end(tmp_path, capsys):
     # the variants that restate the base ACC config are one set of runs, trained once in one sweep
     base_runs = abl["ACC loss LPIPS"]["runs"]
     assert abl["context IC state (ICSD)"]["runs"] == base_runs == abl["truncation subset {100..900} (MWM code)"]["runs"]
+    assert abl["context IC state (ICSD)"]["lpips"] == abl["ACC loss LPIPS"]["lpips"]
+    return res
+
+
+@pytest.mark.long
+def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
+    """`mwm demo --quick --ablations`, every part real but the ablations' ACC training: the sweep
+    call is recorded and each of its runs gets its own copy of the Stage I model, scaled by a
+    factor of its own (the slow test below trains them). So the grid, the seeds, which variants
+    share runs and the per-seed intervals are checked in the default suite."""
+    import jax
+
+    from mwmjax.config import override
+    from mwmjax.model import load_model, save_model
+    from mwmjax.train import sweep
+
+    calls = []
+
+    def recorded_sweep(stage, base, grid, seeds, out, *, resume=False, progress=True):
+        calls.append((stage, base, grid, seeds))
+        runs = []
+        for i, point in enumerate(grid):
+            init = override(base, *(f"{k}={v}" for k, v in point.items())).init.world_model
+            wm = load_model(init)[0]
+            for s in range(seeds):
+                f = 1.0 + 0.1 * (i * seeds + s + 1)
+                path = Path(out) / f"p{i}_s{s}.safetensors"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                save_model(path, wm.replace(params=jax.tree.map(lambda a: a * f, wm.params)))
+                runs.append({"name": f"p{i}_s{s}", "model": str(path)})
+        return {"runs": runs}
+
+    monkeypatch.setattr(sweep, "run_sweep", recorded_sweep)
+    out = tmp_path / "report"
+    assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
+    _check_quick_report(out, capsys)
+    ((stage, base, grid, seeds),) = calls
+    abl_dir = out / "ablations"
+    assert stage == "acc" and seeds == QUICK.ablation_seeds and base.acc.steps == QUICK.ablation_steps
+    assert base.init.world_model == str(abl_dir / "base_stage1.safetensors") and base.acc.loss == "lpips"
+    assert grid == [{"acc.loss": "l2"}, {"acc.loss": "l1"}, {"acc.loss": "lpips"}, {"acc.context_state": "x0"},
+                    {"acc.subset": "inference"}, {"init.world_model": str(abl_dir / "base_scratch.safetensors")}]
+    res = json.loads((out / "metrics.json").read_text())["ablations"]
+    k = QUICK.ablation_seeds
+    assert res["ACC loss LPIPS"]["runs"] == [f"p2_s{s}" for s in range(k)]
+    assert res["ACC only (no Stage I)"]["runs"] == [f"p5_s{s}" for s in range(k)]
+    lp = [a["lpips"]["1s"] for name, a in res.items() if name not in ("context IC state (ICSD)", "truncation subset {100..900} (MWM code)")]
+    assert len(set(lp)) == len(lp)  # every distinct setting scored on its own models
+
+
+@pytest.mark.slow
+def test_demo_quick_end_to_end_with_trained_ablations(tmp_path, capsys):
+    """`mwm demo --quick --ablations` with nothing replaced: the ablations' six ACC settings
+    trained as one sweep, one compile each."""
+    out = tmp_path / "report"
+    assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
+    _check_quick_report(out, capsys)
     sw = json.loads((out / "ablations" / "sweep" / "sweep.json").read_text())
+    k = QUICK.ablation_seeds
     assert len(sw["runs"]) == 6 * k and sw["compiles"] == len(sw["groups"]) == 6
 
 

@@ -191,6 +191,35 @@ def test_acc_steps_lower_the_acc_loss(demo_acc, seed):
     assert losses[-1] < 0.9 * losses[0], losses
 
 
+def test_acc_step_reports_its_metrics_and_reads_every_setting_from_hypers(demo_acc):
+    """Hypers passed to the compiled ACC step replace the config's values (one compiled step
+    serves a sweep): the config's own values give the same update, lr 0 leaves the adapters, a
+    weight decay or a clip norm changes the update, and the LoRA scale α/r changes the loss of
+    adapters that are no longer zero."""
+    step, state, batch, frozen, c = demo_acc
+    key = jax.random.PRNGKey(1000)
+    new, m = step(state, batch, key, frozen)
+    assert set(m) == {"loss", "latent_mse", "k", "grad_norm", "lr"} and float(m["lr"]) == pytest.approx(c.lr)
+    assert float(m["grad_norm"]) > 0 and float(m["latent_mse"]) > 0
+    h = acc.ACCHypers.of(c)
+    assert _same(step(state, batch, key, frozen, h)[0]["lora"], new["lora"])
+    still, m0 = step(state, batch, key, frozen, dataclasses.replace(h, lr=np.float32(0.0)))
+    assert float(m0["lr"]) == 0.0 and _same(still["lora"], state["lora"])
+    for change in ({"weight_decay": np.float32(0.5)}, {"clip_norm": np.float32(1e-9)}):
+        other, _ = step(state, batch, key, frozen, dataclasses.replace(h, **change))
+        assert not _same(other["lora"], new["lora"]), change
+    _, m1 = step(new, batch, key, frozen, h)
+    _, m2 = step(new, batch, key, frozen, dataclasses.replace(h, lora_scale=np.float32(4 * h.lora_scale)))
+    assert float(m1["loss"]) != float(m2["loss"])
+
+
+def test_acc_hypers_carry_each_setting_in_its_own_field():
+    c = acc.ACCConfig(lr=1e-3, weight_decay=0.02, clip_norm=None, lora=lora.LoRAConfig(r=8, alpha=2))
+    h = acc.ACCHypers.of(c)
+    assert (h.lr, h.weight_decay, h.clip_norm, h.lora_scale) == (np.float32(1e-3), np.float32(0.02), np.inf, np.float32(0.25))
+    assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.lora_scale))
+
+
 # ============================================================================ the truncation index
 # χ² critical values at p = 1e-4 for K − 1 degrees of freedom (a fixed-key test: it fails only if
 # the draw is not uniform, or on a 1-in-10⁴ unlucky change of the PRNG).

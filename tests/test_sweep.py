@@ -112,6 +112,7 @@ def test_seed_table_is_the_t_interval():
     assert t2["n"] == 1 and t2["metrics"]["loss"] == {"mean": 5.0, "ci95": None, "values": [5.0]}
 
 
+@pytest.mark.long
 def test_stage1_sweep_runs_are_the_solo_runs(tmp_path):
     """The issue's "done when" at test size: 2 learning rates × 2 seeds are 4 runs, one compiled
     step, and each ends where `mwm train stage1 --set train.lr=… --set seed=…` ends."""
@@ -206,6 +207,7 @@ def test_acc_sweep_runs_are_the_solo_runs(tmp_path, base_model):
         assert peft["lora_alpha"] == r["overrides"]["acc.lora.alpha"]
 
 
+@pytest.mark.long
 def test_cli_sweep_with_two_groups(tmp_path, capsys):
     """Clipping on or off is a program choice: two groups, two compilations."""
     assert main(["sweep", "stage1", "--config", str(TINY), "--grid", "train.clip_norm=null,1.0", "--seeds", "1", "--out",
@@ -233,8 +235,8 @@ out = Path(sys.argv[2])
 def losses(d, s):
     return {r["name"]: [json.loads(l)["loss"] for l in (d / "runs" / r["name"] / "metrics.jsonl").read_text().splitlines()]
             for r in s["runs"]}
-# 4 runs on 4 devices: one run per device; 2 runs of batch 4 on 4 devices: 2 x 2 (runs x data)
-for grid, seeds in (({"train.lr": ["3e-4", "1e-3"]}, 2), ({"train.lr": ["1e-3"]}, 2)):
+# 2 runs of batch 4 on 4 devices: a 2 x 2 mesh, so both axes (runs and data) are split
+for grid, seeds in (({"train.lr": ["1e-3"]}, 2),):
     ref = sweep.run_sweep("stage1", cfg, grid, seeds, out / f"ref{seeds}{len(grid['train.lr'])}", max_steps=3,
                           devices=1, progress=False)
     sh = sweep.run_sweep("stage1", cfg, grid, seeds, out / f"sh{seeds}{len(grid['train.lr'])}", max_steps=3,
@@ -253,6 +255,7 @@ print("ok")
 """
 
 
+@pytest.mark.long
 def test_sweep_sharded_over_runs_and_data(tmp_path):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True, env=env,

@@ -32,6 +32,7 @@ def _state(run):
     return tree["state"], meta
 
 
+@pytest.mark.long
 def test_resume_is_bit_for_bit(tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
     loop.run_stage1(TINY, straight, max_steps=6, progress=False)
@@ -113,6 +114,7 @@ def test_resume_fills_in_config_fields_added_since_the_checkpoint(tmp_path):
         loop.run_stage1(TINY, run, max_steps=4, resume=True, progress=False)
 
 
+@pytest.mark.long
 def test_acc_runner_end_to_end_and_resume(tmp_path):
     base = tmp_path / "base"
     loop.run_stage1(TINY, base, max_steps=2, progress=False)
@@ -166,6 +168,7 @@ print("ok")
 """
 
 
+@pytest.mark.long
 def test_data_parallel_step_equals_single_device(tmp_path):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True, env=env,
@@ -173,6 +176,7 @@ def test_data_parallel_step_equals_single_device(tmp_path):
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
 
 
+@pytest.mark.long
 def test_pre_encoded_latents_train_exactly_as_images(tmp_path):
     """data.latents: the dataset is encoded once through the tokenizer and cached; Stage I and
     ACC on the cached latents give the losses of encoding every batch (the posterior mean is what

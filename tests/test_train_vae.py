@@ -30,6 +30,7 @@ def _images(n, s=16, seed=0):
     return np.clip(img * 0.5, -1, 1).astype(np.float32)
 
 
+@pytest.mark.long
 def test_training_lowers_the_reconstruction_error():
     """On a fixed batch, 40 steps cut the L1 reconstruction error by more than 30 % (with LPIPS on,
     through a random LPIPS network: the test is of the optimisation, not of perceptual quality).
@@ -64,6 +65,7 @@ def test_config_refuses_a_loss_with_nothing_to_reconstruct():
         TV.VAETrainConfig(kl_weight=-1.0)
 
 
+@pytest.mark.long
 def test_run_vae_end_to_end_writes_a_diffusers_folder_load_vae_reads(tmp_path):
     """`mwm train vae` at toy size: built-in-world frames, 6 steps (4 on crops, then 2 more on whole
     frames from the first phase's folder), the fitted shift and scale in config.json, the folder
