@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import cdit, lora
+from mwmjax import cdit, lora, optim
 from mwmjax import diffusion as D
 from mwmjax.checkpoints.nwm import load_nwm
 from mwmjax.lpips import LPIPSConfig, init_lpips, load_lpips
@@ -86,6 +86,50 @@ def test_one_compile_every_k_and_frozen_backbone(tiny):
     after = jax.tree_util.tree_map(lambda a: np.asarray(a).tobytes(), params)
     assert before == after
     assert float(jnp.abs(state["lora"]["blocks.adaLN_modulation"]["B"]).max()) > 0  # adapters did move
+
+
+def test_acc_step_applies_lora_dropout_only_when_configured(tiny):
+    """The step hands its dropout key to the rollout when lora.dropout > 0: with adapters that are
+    no longer zero, the same step key gives another loss with dropout 0.5 than with none."""
+    cfg, params, tok, lc, lp = tiny
+    adapters = acc.init_state(jax.random.PRNGKey(1), params, acc.ACCConfig(lora=lora.LoRAConfig(r=4)))["lora"]
+    adapters = jax.tree_util.tree_map(lambda a: a + 0.1, adapters)  # B ≠ 0: dropout changes the output
+    state = {"lora": adapters, "opt": optim.adamw_init(adapters)}
+    b, frozen = _batch(jax.random.PRNGKey(7), n=1), acc.Frozen(params, None, lp)
+
+    def loss(dropout):
+        c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=dropout))
+        return float(acc.make_acc_step(acc.ACCSetup(cfg, tok, c, lc), donate=False)(state, b, jax.random.PRNGKey(3),
+                                                                                   frozen)[1]["loss"])
+
+    assert loss(0.5) != loss(0.0)
+
+
+def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
+    """With a VAE tokenizer the step encodes image batches through `frozen.tok_params` (the
+    posterior mean): the same loss as the batch given as pre-encoded latents."""
+    from mwmjax.tokenizer import tokenizer_encode
+
+    tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
+    cfg = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
+    params = cdit.init(jax.random.PRNGKey(0), cfg)
+    params = jax.tree_util.tree_map_with_path(
+        lambda p, a: 0.02 * jax.random.normal(jax.random.PRNGKey(len(p)), a.shape) if "final" in str(p) else a, params)
+    c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=0.0))
+    step = acc.make_acc_step(acc.ACCSetup(cfg, tok_cfg, c, LPIPSConfig("alex")), donate=False)
+    state = acc.init_state(jax.random.PRNGKey(1), params, c)
+    frozen = acc.Frozen(params, tok_params, None)
+    ks = jax.random.split(jax.random.PRNGKey(2), 3)
+    images = {"obs": jax.random.uniform(ks[0], (1, 2, 32, 32, 3), minval=-1, maxval=1),
+              "targets": jax.random.uniform(ks[1], (1, 1, 32, 32, 3), minval=-1, maxval=1),
+              "actions": jax.random.normal(ks[2], (1, 1, 3)) * 0.3, "rel_t": jnp.full((1, 1), 1 / 128)}
+    enc = lambda a: tokenizer_encode(tok_params, tok_cfg, a.reshape((-1,) + a.shape[2:])).reshape(a.shape[:2] + (4, 4, 4))
+    latents = {"obs_latents": enc(images["obs"]), "target_latents": enc(images["targets"]), "targets": images["targets"],
+               "actions": images["actions"], "rel_t": images["rel_t"]}
+    key = jax.random.PRNGKey(4)
+    a, b = step(state, images, key, frozen)[1], step(state, latents, key, frozen)[1]
+    assert float(a["loss"]) > 0
+    np.testing.assert_allclose(float(a["loss"]), float(b["loss"]), rtol=1e-5)
 
 
 def test_gradient_only_for_lora_leaves(tiny):
