@@ -132,6 +132,33 @@ def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
     np.testing.assert_allclose(float(a["loss"]), float(b["loss"]), rtol=1e-5)
 
 
+def test_lpips_clip_reaches_the_loss(tiny, monkeypatch):
+    """lpips_clip: "always" clips the decoded prediction to [−1, 1] before LPIPS, "never" does
+    not, "vae" clips only with a VAE tokenizer (so not with this pixel tokenizer); frame_loss with
+    clip=True is LPIPS of the clipped frame."""
+    cfg, params, tok, lc, lp = tiny
+    adapters = acc.init_state(jax.random.PRNGKey(1), params, acc.ACCConfig(lora=lora.LoRAConfig(r=4)))["lora"]
+    b = _batch(jax.random.PRNGKey(5), n=1)
+    ctx, targets, tl = acc.prepare_batch(b, None, tok)
+    data = acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"])
+    seen, frame_loss = [], acc.frame_loss
+    monkeypatch.setattr(acc, "frame_loss", lambda *a: seen.append(a[-1]) or frame_loss(*a))
+    for clip in ("always", "never", "vae"):
+        c = acc.ACCConfig(loss="l2", lpips_clip=clip, lora=lora.LoRAConfig(r=4, dropout=0.0))
+        acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c, lc), data, jnp.asarray(4),
+                         jnp.zeros((1, 2, 8, 8, 3)), None)
+    assert seen == [True, False, False]
+    # (LPIPS needs frames of 32 pixels or more: the AlexNet's first convolution has stride 4)
+    x = 1.5 * jax.random.normal(jax.random.PRNGKey(0), (2, 32, 32, 3))
+    y = jax.random.uniform(jax.random.PRNGKey(1), (2, 32, 32, 3), minval=-1, maxval=1)
+    z = jnp.zeros((2, 4, 4, 3))
+    c = acc.ACCConfig(loss="lpips")
+    clipped = frame_loss(z, z, x, y, c, lp, lc, clip=True)[0]
+    assert np.isfinite(clipped).all()
+    np.testing.assert_allclose(clipped, frame_loss(z, z, jnp.clip(x, -1, 1), y, c, lp, lc)[0], rtol=1e-6)
+    assert not np.allclose(clipped, frame_loss(z, z, x, y, c, lp, lc)[0])
+
+
 def test_gradient_only_for_lora_leaves(tiny):
     """The differentiated argument is the adapter tree alone: the backbone never gets a gradient."""
     cfg, params, tok, lc, lp = tiny
