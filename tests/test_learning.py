@@ -119,10 +119,33 @@ def test_stage1_step_follows_its_lr_schedule_from_the_optimiser_step():
     np.testing.assert_allclose(lrs, [0.0, 3e-3 / 4, 3e-3 / 2], rtol=1e-6)
 
 
+def test_compiled_steps_donate_the_training_state_not_the_batch():
+    """Both compiled steps (default donate=True) hand the old state's buffers to the new state, so
+    a run holds one copy of parameters and optimiser moments; the batch and the frozen weights stay
+    the caller's. (JAX's CPU backend donates too: a donated array reads as deleted.)"""
+    rng = np.random.default_rng(1)
+    arr = lambda *shape: jnp.asarray(rng.normal(0, 0.5, shape), jnp.float32)  # noqa: E731
+    params = cdit.init(jax.random.PRNGKey(0), MC)
+    s1_batch = {"obs_latents": arr(2, 2, 4, 4, 3), "goal_latents": arr(2, 1, 4, 4, 3),
+                "actions": jnp.zeros((2, 1, 3), jnp.float32), "rel_t": jnp.full((2, 1), 1 / 128, jnp.float32)}
+    state = stage1.init_state(jax.tree_util.tree_map(jnp.copy, params))  # its own buffers: they are donated
+    stage1.make_train_step(stage1.Stage1Setup(MC, pixel_tokenizer(), S1))(state, s1_batch, jax.random.PRNGKey(0), None)
+    c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=2, dropout=0.0))
+    acc_state = acc.init_state(jax.random.PRNGKey(1), params, c)
+    acc_batch = {"obs": arr(1, 2, 4, 4, 3), "targets": arr(1, 1, 4, 4, 3), "actions": arr(1, 1, 3),
+                 "rel_t": jnp.full((1, 1), 1 / 128, jnp.float32)}
+    frozen = acc.Frozen(params, None, None)
+    acc.make_acc_step(acc.ACCSetup(MC, pixel_tokenizer(), c))(acc_state, acc_batch, jax.random.PRNGKey(0), frozen)
+    deleted = lambda tree: [a.is_deleted() for a in jax.tree_util.tree_leaves(tree)]  # noqa: E731
+    assert all(deleted(state["params"])) and all(deleted(acc_state["lora"]))
+    assert not any(deleted(s1_batch) + deleted(acc_batch) + deleted(frozen.params))
+
+
 def test_stage1_hypers_carry_each_setting_in_its_own_field():
     h = stage1.Stage1Hypers.of(stage1.Stage1Config(lr=1e-3, weight_decay=0.02, clip_norm=None, ema_decay=0.99))
     assert (h.lr, h.weight_decay, h.clip_norm, h.ema_decay) == (np.float32(1e-3), np.float32(0.02), np.inf, np.float32(0.99))
     assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.ema_decay))
+    assert stage1.Stage1Hypers.of(stage1.Stage1Config(clip_norm=2.5)).clip_norm == np.float32(2.5)
     assert stage1.Stage1Hypers.of(stage1.Stage1Config(clip_norm=3.0)).clip_norm == np.float32(3.0)
 
 
@@ -214,10 +237,11 @@ def test_acc_step_reports_its_metrics_and_reads_every_setting_from_hypers(demo_a
 
 
 def test_acc_hypers_carry_each_setting_in_its_own_field():
-    c = acc.ACCConfig(lr=1e-3, weight_decay=0.02, clip_norm=None, lora=lora.LoRAConfig(r=8, alpha=2))
+    c = acc.ACCConfig(lr=1e-3, weight_decay=0.02, clip_norm=5.0, lora=lora.LoRAConfig(r=8, alpha=2))
     h = acc.ACCHypers.of(c)
-    assert (h.lr, h.weight_decay, h.clip_norm, h.lora_scale) == (np.float32(1e-3), np.float32(0.02), np.inf, np.float32(0.25))
+    assert (h.lr, h.weight_decay, h.clip_norm, h.lora_scale) == (np.float32(1e-3), np.float32(0.02), 5.0, np.float32(0.25))
     assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.lora_scale))
+    assert acc.ACCHypers.of(dataclasses.replace(c, clip_norm=None)).clip_norm == np.inf  # no clipping
 
 
 # ============================================================================ the truncation index
