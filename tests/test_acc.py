@@ -132,6 +132,19 @@ def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
     np.testing.assert_allclose(float(a["loss"]), float(b["loss"]), rtol=1e-5)
 
 
+def test_latent_losses_are_the_per_sample_mean_error():
+    """loss "l2" is the latent mse and "l1" the mean absolute latent error, per sample (no images
+    needed); both report the latent mse beside."""
+    rng = np.random.default_rng(0)
+    x0, target = (jnp.asarray(rng.normal(size=(2, 4, 4, 3)), jnp.float32) for _ in range(2))
+    mse = np.mean((np.asarray(x0) - np.asarray(target)) ** 2, axis=(1, 2, 3))
+    mae = np.mean(np.abs(np.asarray(x0) - np.asarray(target)), axis=(1, 2, 3))
+    for loss, want in (("l2", mse), ("l1", mae)):
+        got, got_mse = acc.frame_loss(x0, target, None, None, acc.ACCConfig(loss=loss), None, None)
+        np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=loss)
+        np.testing.assert_allclose(got_mse, mse, rtol=1e-6, err_msg=loss)
+
+
 def test_lpips_clip_reaches_the_loss(tiny, monkeypatch):
     """lpips_clip: "always" clips the decoded prediction to [−1, 1] before LPIPS, "never" does
     not, "vae" clips only with a VAE tokenizer (so not with this pixel tokenizer); frame_loss with
