@@ -444,6 +444,38 @@ def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged):
     np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
     assert np.all(np.abs(np.asarray(r.mu[:, :2])) > 1e-3)  # not the zero deltas after the horizon
     assert np.all(np.asarray(r.deltas)[0, 2:] == 0) and np.all(np.asarray(r.deltas)[1, 3:] == 0)
+    # the candidates were scored at the pose their n active steps reach (positions held after it)
+    pos, yaw = P.plan_path(jnp.asarray(d.reshape(-1, 4, 3)), jnp.asarray(np.repeat(n, 48)), *P.action_bounds(wm))
+    want = P.PoseScorer(yaw_weight=1.0)(None, None, pos, yaw, jnp.asarray(np.repeat(TARGET, 48, axis=0)))
+    np.testing.assert_allclose(np.asarray(r.scores), np.asarray(want).reshape(2, 48), rtol=1e-5, atol=1e-5)
+
+
+def test_candidate_keys_follow_their_documented_derivation():
+    """(E, R, N) rollout keys: row r·N + n of split(fold_in(k_e, 1), R·N), for any E (here 3)."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 3)
+    got = np.asarray(P.candidate_keys(keys, 2, 4))
+    assert got.shape == (3, 2, 4) + keys.shape[1:]
+    for e in range(3):
+        rows = np.asarray(jax.random.split(jax.random.fold_in(keys[e], 1), 8))
+        np.testing.assert_array_equal(got[e].reshape(rows.shape), rows)
+
+
+def test_score_rollouts_kept_latents_do_not_depend_on_the_chunk(wm, ctx):
+    """score_rollouts in chunks (the last one padded) returns the scores and the terminal latents
+    of one call over all rows."""
+    e, n, r, lt = 2, 3, 2, 2
+    deltas = jax.random.uniform(jax.random.PRNGKey(0), (e, n, lt, 3), minval=-0.5, maxval=0.5)
+    n_steps = jnp.full((e, n), lt, jnp.int32)
+    keys = P.candidate_keys(jax.random.split(jax.random.PRNGKey(1), e), r, n)
+    goal = P.PixelScorer().prepare(P.decode_frames(wm, ctx[:, -1]))
+    run = functools.partial(P.score_rollouts, wm, ctx, goal, deltas, n_steps, keys, P.PixelScorer(), S1,
+                            keep_latents=True)
+    whole, chunked = run(chunk=0), run(chunk=5)  # 12 rows: chunks of 5, 5 and 2 + 3 padding
+    assert whole[1].shape == (e, r, n) + ctx.shape[2:]
+    # the tiny random model's latents reach O(200): float32 rounding of a differently blocked batch
+    # is ~1e-5 there, so the absolute tolerance is 1e-4
+    for a, b in zip(whole, chunked):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-4)
 
 
 def test_cem_permuting_episodes_permutes_the_plans(wm, ctx, converged):
