@@ -460,22 +460,29 @@ def test_candidate_keys_follow_their_documented_derivation():
         np.testing.assert_array_equal(got[e].reshape(rows.shape), rows)
 
 
-def test_score_rollouts_kept_latents_do_not_depend_on_the_chunk(wm, ctx):
-    """score_rollouts in chunks (the last one padded) returns the scores and the terminal latents
-    of one call over all rows."""
+def test_score_rollouts_scores_each_rows_rollout_whatever_the_chunk(wm, ctx):
+    """score_rollouts runs row (e, r, n) as `rollout` of its own deltas for its n_steps active
+    steps, with its own key and the given sampler, and scores that terminal frame; in chunks (the
+    last one padded) it returns the scores and terminal latents of one call over all rows."""
     e, n, r, lt = 2, 3, 2, 2
     deltas = jax.random.uniform(jax.random.PRNGKey(0), (e, n, lt, 3), minval=-0.5, maxval=0.5)
-    n_steps = jnp.full((e, n), lt, jnp.int32)
+    n_steps = jnp.asarray([[2, 1, 2], [1, 2, 1]], jnp.int32)
     keys = P.candidate_keys(jax.random.split(jax.random.PRNGKey(1), e), r, n)
-    goal = P.PixelScorer().prepare(P.decode_frames(wm, ctx[:, -1]))
-    run = functools.partial(P.score_rollouts, wm, ctx, goal, deltas, n_steps, keys, P.PixelScorer(), S1,
-                            keep_latents=True)
+    scorer = P.PixelScorer()
+    goal = scorer.prepare(P.decode_frames(wm, ctx[:, -1]))
+    run = functools.partial(P.score_rollouts, wm, ctx, goal, deltas, n_steps, keys, scorer, S1, keep_latents=True)
     whole, chunked = run(chunk=0), run(chunk=5)  # 12 rows: chunks of 5, 5 and 2 + 3 padding
     assert whole[1].shape == (e, r, n) + ctx.shape[2:]
     # the tiny random model's latents reach O(200): float32 rounding of a differently blocked batch
     # is ~1e-5 there, so the absolute tolerance is 1e-4
     for a, b in zip(whole, chunked):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-4)
+    rows = lambda a: jnp.broadcast_to(a[:, None], (e, r) + a.shape[1:]).reshape((e * r * n,) + a.shape[2:])  # noqa: E731
+    term = P.rollout(wm, jnp.repeat(ctx, r * n, axis=0), rows(deltas), 1.0 / P.REL_T_SCALE,
+                     keys.reshape((e * r * n,) + keys.shape[3:]), S1, return_all=False, n_active=rows(n_steps))
+    np.testing.assert_allclose(np.asarray(whole[1]).reshape(term.shape), np.asarray(term), rtol=1e-5, atol=1e-4)
+    want = scorer(term, P.decode_frames(wm, term), None, None, jnp.repeat(goal, r * n, axis=0))
+    np.testing.assert_allclose(np.asarray(whole[0]).reshape(-1), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
 def test_cem_permuting_episodes_permutes_the_plans(wm, ctx, converged):
