@@ -462,14 +462,19 @@ def test_candidate_keys_follow_their_documented_derivation():
 
 def test_score_rollouts_scores_each_rows_rollout_whatever_the_chunk(wm, ctx):
     """score_rollouts runs row (e, r, n) as `rollout` of its own deltas for its n_steps active
-    steps, with its own key and the given sampler, and scores that terminal frame; in chunks (the
-    last one padded) it returns the scores and terminal latents of one call over all rows."""
+    steps, with its own key and the given sampler, and hands the scorer that terminal latent, its
+    decoded frame and the pose `plan_path` gives; in chunks (the last one padded) it returns the
+    scores and terminal latents of one call over all rows."""
     e, n, r, lt = 2, 3, 2, 2
     deltas = jax.random.uniform(jax.random.PRNGKey(0), (e, n, lt, 3), minval=-0.5, maxval=0.5)
     n_steps = jnp.asarray([[2, 1, 2], [1, 2, 1]], jnp.int32)
     keys = P.candidate_keys(jax.random.split(jax.random.PRNGKey(1), e), r, n)
-    scorer = P.PixelScorer()
-    goal = scorer.prepare(P.decode_frames(wm, ctx[:, -1]))
+    def fn(latents, images, positions, yaw, goal):  # every argument reaches the score
+        return (-jnp.mean(jnp.abs(images - goal), axis=(1, 2, 3)) + 1e-3 * jnp.mean(latents, axis=(1, 2, 3))
+                + 0.1 * positions[:, -1, 0] - 0.2 * positions[:, -1, 1] + 0.05 * yaw)
+
+    scorer = P.FunctionScorer(fn)
+    goal = P.decode_frames(wm, ctx[:, -1])
     run = functools.partial(P.score_rollouts, wm, ctx, goal, deltas, n_steps, keys, scorer, S1, keep_latents=True)
     whole, chunked = run(chunk=0), run(chunk=5)  # 12 rows: chunks of 5, 5 and 2 + 3 padding
     assert whole[1].shape == (e, r, n) + ctx.shape[2:]
@@ -481,7 +486,8 @@ def test_score_rollouts_scores_each_rows_rollout_whatever_the_chunk(wm, ctx):
     term = P.rollout(wm, jnp.repeat(ctx, r * n, axis=0), rows(deltas), 1.0 / P.REL_T_SCALE,
                      keys.reshape((e * r * n,) + keys.shape[3:]), S1, return_all=False, n_active=rows(n_steps))
     np.testing.assert_allclose(np.asarray(whole[1]).reshape(term.shape), np.asarray(term), rtol=1e-5, atol=1e-4)
-    want = scorer(term, P.decode_frames(wm, term), None, None, jnp.repeat(goal, r * n, axis=0))
+    pos, yaw = P.plan_path(rows(deltas), rows(n_steps), *P.action_bounds(wm))
+    want = fn(term, P.decode_frames(wm, term), pos, yaw, jnp.repeat(goal, r * n, axis=0))
     np.testing.assert_allclose(np.asarray(whole[0]).reshape(-1), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
