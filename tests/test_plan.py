@@ -371,6 +371,18 @@ def test_cem_repeats_draw_independent_noise(best_and_mean):
             assert gap.min() > 1e-2, (a, b, gap)
 
 
+def test_cem_samples_come_from_their_own_key_stream(wm, best_and_mean):
+    """Iteration i of episode e samples mu + std·normal(fold_in(fold_in(k_e, i), 0)), a stream
+    apart from its rollouts' keys (fold_in(·, 1), `candidate_keys`): here iteration 0 from the
+    initial distribution."""
+    best = best_and_mean[0]
+    keys = jax.random.split(jax.random.PRNGKey(21), 2)
+    mu, std = P.initial_distribution(wm, BRANCH, 2)
+    for e in range(2):
+        z = D.normal(jax.random.fold_in(jax.random.fold_in(keys[e], 0), 0), (BRANCH.num_samples, 3))
+        np.testing.assert_allclose(np.asarray(best.samples[e]), np.asarray(mu[e] + std[e] * z), rtol=1e-6, atol=1e-7)
+
+
 def test_cem_aggregate_best_and_mean_over_repeats(wm, best_and_mean, branch_goal):
     """Same key, same candidates: "best" is the max over repeats of the raw scores, "mean" their
     mean, so best >= mean everywhere and > wherever the repeats differ."""

@@ -49,6 +49,20 @@ def test_rank_of_the_cems_last_candidates_equals_its_scores(wm, ctx, goal, plann
     assert got.raw.shape == (2, 2, 6) and np.ptp(np.asarray(got.scores), axis=1).min() > 0
 
 
+def test_rank_reproduces_the_cems_scores_at_a_shortened_horizon(wm, ctx, goal):
+    """With n < L active steps the CEM rolls its candidates out as `plan_deltas(samples, L, n)`
+    (the final-yaw term on step n − 1, nothing after): ranking those deltas for n steps with the
+    last iteration's keys gives the CEM's scores (an image scorer sees the yaw term)."""
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    n = jnp.asarray([2, 1], jnp.int32)
+    r = P.cem_plan(wm, ctx, goal, keys, CEM, P.PixelScorer(), n_steps=n)
+    n_cand = jnp.repeat(n, 6)
+    cand = P.plan_deltas(r.samples.reshape(-1, 3), 3, n_cand).reshape(2, 6, 3, 3)
+    last = jax.vmap(lambda k: jax.random.fold_in(k, CEM.iterations - 1))(keys)
+    got = P.rank(wm, ctx, goal, cand, last, P.RankConfig.from_cem(CEM), P.PixelScorer(), n_steps=n_cand.reshape(2, 6))
+    np.testing.assert_allclose(np.asarray(got.scores), np.asarray(r.scores), rtol=1e-6, atol=1e-7)
+
+
 def test_rank_of_the_cems_final_plan_equals_its_score(wm, ctx, goal, planned):
     """The plan (the refit mean) ranked alone with the final rollout's keys fold_in(k_e, I) gets
     the CEM's `score`; another key gives another score (the keys reach the rollout)."""
