@@ -383,6 +383,15 @@ def test_cem_samples_come_from_their_own_key_stream(wm, best_and_mean):
         np.testing.assert_allclose(np.asarray(best.samples[e]), np.asarray(mu[e] + std[e] * z), rtol=1e-6, atol=1e-7)
 
 
+def test_cem_history_is_each_iterations_best_and_elite_mean(best_and_mean):
+    """history_best / history_elite (E, I): the best candidate score and the mean of the top-K
+    scores of each iteration (here the one iteration whose scores come back)."""
+    for r in best_and_mean:
+        scores = np.sort(np.asarray(r.scores), axis=1)[:, ::-1]
+        np.testing.assert_allclose(np.asarray(r.history_best[:, -1]), scores[:, 0], rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(r.history_elite[:, -1]), scores[:, :BRANCH.topk].mean(1), rtol=1e-6)
+
+
 def test_cem_aggregate_best_and_mean_over_repeats(wm, best_and_mean, branch_goal):
     """Same key, same candidates: "best" is the max over repeats of the raw scores, "mean" their
     mean, so best >= mean everywhere and > wherever the repeats differ."""
