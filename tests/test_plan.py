@@ -385,9 +385,11 @@ def test_cem_samples_come_from_their_own_key_stream(wm, best_and_mean):
 
 def test_cem_history_is_each_iterations_best_and_elite_mean(best_and_mean):
     """history_best / history_elite (E, I): the best candidate score and the mean of the top-K
-    scores of each iteration (here the one iteration whose scores come back)."""
+    scores of each iteration (here the one iteration whose scores come back); best_score (E,) is
+    each episode's own best."""
     for r in best_and_mean:
         scores = np.sort(np.asarray(r.scores), axis=1)[:, ::-1]
+        np.testing.assert_allclose(np.asarray(r.best_score), scores[:, 0], rtol=1e-6)
         np.testing.assert_allclose(np.asarray(r.history_best[:, -1]), scores[:, 0], rtol=1e-6)
         np.testing.assert_allclose(np.asarray(r.history_elite[:, -1]), scores[:, :BRANCH.topk].mean(1), rtol=1e-6)
 
@@ -465,6 +467,9 @@ def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged):
     np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
     assert np.all(np.abs(np.asarray(r.mu[:, :2])) > 1e-3)  # not the zero deltas after the horizon
     assert np.all(np.asarray(r.deltas)[0, 2:] == 0) and np.all(np.asarray(r.deltas)[1, 3:] == 0)
+    held, _ = P.plan_path(r.deltas, jnp.asarray(n), *P.action_bounds(wm))  # the plan's path stops at step n − 1
+    np.testing.assert_allclose(np.asarray(r.positions), np.asarray(held), rtol=1e-6, atol=1e-6)
+    assert np.all(np.asarray(r.positions)[0, 2:] == np.asarray(r.positions)[0, 1])
     # the candidates were scored at the pose their n active steps reach (positions held after it)
     pos, yaw = P.plan_path(jnp.asarray(d.reshape(-1, 4, 3)), jnp.asarray(np.repeat(n, 48)), *P.action_bounds(wm))
     want = P.PoseScorer(yaw_weight=1.0)(None, None, pos, yaw, jnp.asarray(np.repeat(TARGET, 48, axis=0)))
