@@ -286,6 +286,25 @@ def test_function_scorer_and_config_errors(wm, ctx):
                    dataclasses.replace(CONVERGE, mu=None, scale=None), P.PoseScorer())
 
 
+def test_initial_distribution_prefers_arguments_then_config_then_dataset(wm):
+    """(E, 3) float32 mean and std: explicit mu/scale win over CEMConfig's, which win over the
+    dataset spec's cem_mu / cem_var_scale; a dataset without them (and no other source) for
+    either one is a clear error."""
+    spec = wm.spec
+    cfg = P.CEMConfig(mu=(0.1, 0.2, 0.3), scale=(0.4, 0.5, 0.6))
+    for kw, want in (({}, (spec.cem_mu, spec.cem_var_scale)), ({"cfg": cfg}, (cfg.mu, cfg.scale)),
+                     ({"cfg": cfg, "mu": (1.0, 2.0, 3.0), "scale": (4.0, 5.0, 6.0)}, ((1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))):
+        c = kw.pop("cfg", P.CEMConfig())
+        mu, std = P.initial_distribution(wm, c, 2, **kw)
+        assert mu.shape == std.shape == (2, 3) and mu.dtype == std.dtype == jnp.float32
+        np.testing.assert_allclose(np.asarray(mu), np.broadcast_to(want[0], (2, 3)), rtol=1e-6)
+        np.testing.assert_allclose(np.asarray(std), np.broadcast_to(want[1], (2, 3)), rtol=1e-6)
+    for missing in ({"cem_mu": None}, {"cem_var_scale": None}):
+        bare = wm.replace(spec=dataclasses.replace(spec, **missing))
+        with pytest.raises(MWMError, match="cem_mu, cem_var_scale"):
+            P.initial_distribution(bare, P.CEMConfig(), 2)
+
+
 def test_planner_shares_the_compilation_and_checks_shapes(wm, ctx, converged):
     r0, _ = converged
     before = P.TRACE_COUNT["cem"]
