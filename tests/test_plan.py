@@ -137,7 +137,7 @@ def test_stride_actions_and_errors(wm, ctx):
     np.testing.assert_array_equal(np.asarray(s), np.asarray(d).reshape(2, 2, 4, 3).sum(2))
     with pytest.raises(MWMError, match="strides"):
         P.stride_actions(d, 3)
-    with pytest.raises(MWMError, match="context"):
+    with pytest.raises(MWMError, match="takes 4 context frames, got 3"):
         P.rollout(wm, ctx[:, :3], d[:, :1], 0.0, jax.random.PRNGKey(0), S1)
     with pytest.raises(MWMError, match="context must be"):
         P.rollout(wm, ctx, d[:, :1], 0.0, jax.random.PRNGKey(0), S1, context="pixels")
@@ -547,7 +547,7 @@ def test_cem_permuting_episodes_permutes_the_plans(wm, ctx, converged):
     for name in ("deltas", "positions", "mu", "std", "samples", "scores", "history_best"):
         np.testing.assert_allclose(np.asarray(getattr(swapped, name)), np.asarray(getattr(r0, name))[::-1],
                                    rtol=1e-5, atol=1e-6, err_msg=name)
-    with pytest.raises(MWMError, match="episode keys"):
+    with pytest.raises(MWMError, match="3 episode keys for 2 episodes"):
         P.cem_plan(wm, ctx, TARGET, jax.random.split(jax.random.PRNGKey(0), 3), CONVERGE, P.PoseScorer())
 
 
