@@ -405,10 +405,15 @@ def test_cem_samples_come_from_their_own_key_stream(wm, best_and_mean):
 def test_cem_history_is_each_iterations_best_and_elite_mean(best_and_mean):
     """history_best / history_elite (E, I): the best candidate score and the mean of the top-K
     scores of each iteration (here the one iteration whose scores come back); best_score (E,) is
-    each episode's own best."""
+    each episode's own best, best_sample its candidate; without a final rollout (BRANCH) the
+    terminal is zeros and the score NaN."""
     for r in best_and_mean:
         scores = np.sort(np.asarray(r.scores), axis=1)[:, ::-1]
         np.testing.assert_allclose(np.asarray(r.best_score), scores[:, 0], rtol=1e-6)
+        best = np.argmax(np.asarray(r.scores), axis=1)
+        np.testing.assert_array_equal(np.asarray(r.best_sample), np.asarray(r.samples)[np.arange(2), best])
+        assert r.terminal.shape == (2, 8, 8, 12) and not np.asarray(r.terminal).any()
+        assert r.score.shape == (2,) and np.isnan(np.asarray(r.score)).all()
         np.testing.assert_allclose(np.asarray(r.history_best[:, -1]), scores[:, 0], rtol=1e-6)
         np.testing.assert_allclose(np.asarray(r.history_elite[:, -1]), scores[:, :BRANCH.topk].mean(1), rtol=1e-6)
 
