@@ -118,6 +118,9 @@ def test_rollout_slides_the_context_and_masks_inactive_steps(ctx):
     part = _rollout(LIN, ctx, acts, rel, keys, jnp.array([1, 3]))
     np.testing.assert_allclose(np.asarray(part[0]), np.asarray(jnp.broadcast_to(got[0, :1], got[0].shape)), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(part[1]), np.asarray(got[1]), rtol=1e-5, atol=1e-5)
+    # one key is split into the rows' keys
+    one = _rollout(LIN, ctx, acts, rel, jax.random.PRNGKey(2), full)
+    np.testing.assert_array_equal(np.asarray(one), np.asarray(got))
 
 
 def test_rollout_time_jumps_to_each_horizon(ctx):
