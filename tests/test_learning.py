@@ -145,7 +145,6 @@ def test_stage1_hypers_carry_each_setting_in_its_own_field():
     h = stage1.Stage1Hypers.of(stage1.Stage1Config(lr=1e-3, weight_decay=0.02, clip_norm=None, ema_decay=0.99))
     assert (h.lr, h.weight_decay, h.clip_norm, h.ema_decay) == (np.float32(1e-3), np.float32(0.02), np.inf, np.float32(0.99))
     assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.ema_decay))
-    assert stage1.Stage1Hypers.of(stage1.Stage1Config(clip_norm=2.5)).clip_norm == np.float32(2.5)
     assert stage1.Stage1Hypers.of(stage1.Stage1Config(clip_norm=3.0)).clip_norm == np.float32(3.0)
 
 

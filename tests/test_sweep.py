@@ -236,16 +236,14 @@ def losses(d, s):
     return {r["name"]: [json.loads(l)["loss"] for l in (d / "runs" / r["name"] / "metrics.jsonl").read_text().splitlines()]
             for r in s["runs"]}
 # 2 runs of batch 4 on 4 devices: a 2 x 2 mesh, so both axes (runs and data) are split
-for grid, seeds in (({"train.lr": ["1e-3"]}, 2),):
-    ref = sweep.run_sweep("stage1", cfg, grid, seeds, out / f"ref{seeds}{len(grid['train.lr'])}", max_steps=3,
-                          devices=1, progress=False)
-    sh = sweep.run_sweep("stage1", cfg, grid, seeds, out / f"sh{seeds}{len(grid['train.lr'])}", max_steps=3,
-                         devices=4, progress=False)
-    a, b = losses(out / f"ref{seeds}{len(grid['train.lr'])}", ref), losses(out / f"sh{seeds}{len(grid['train.lr'])}", sh)
-    assert a.keys() == b.keys()
-    for k in a:
-        np.testing.assert_allclose(a[k], b[k], rtol=2e-5)
-    assert sh["compiles"] == 1
+grid = {"train.lr": ["1e-3"]}
+ref = sweep.run_sweep("stage1", cfg, grid, 2, out / "ref", max_steps=3, devices=1, progress=False)
+sh = sweep.run_sweep("stage1", cfg, grid, 2, out / "sh", max_steps=3, devices=4, progress=False)
+a, b = losses(out / "ref", ref), losses(out / "sh", sh)
+assert a.keys() == b.keys()
+for k in a:
+    np.testing.assert_allclose(a[k], b[k], rtol=2e-5)
+assert sh["compiles"] == 1
 from mwmjax.train import parallel
 assert dict(parallel.runs_mesh(4, 4, 4).shape) == {"runs": 4, "data": 1}
 assert dict(parallel.runs_mesh(4, 2, 4).shape) == {"runs": 2, "data": 2}
