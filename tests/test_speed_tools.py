@@ -1,5 +1,6 @@
-"""Smoke runs of the speed tools beside the package: bench_vs_torch (needs the optional PyTorch,
-`pip install -e ".[bench]"`) and the prepared GPU check, both on tiny shapes."""
+"""Smoke runs of the speed tools beside the package: bench_vs_torch and bench_nwm_plan (need the
+optional PyTorch, `pip install -e ".[bench]"`, and diffusers) and the prepared GPU check, on tiny
+shapes."""
 
 import importlib.util
 
@@ -32,6 +33,30 @@ def test_bench_vs_torch_refuses_a_model_that_does_not_match(tmp_path):
     shutil.copy(bench_vs_torch.FIXTURES / "cdit_io.npz", tmp_path)
     with pytest.raises(SystemExit, match="does not reproduce NWM's cdit_io.npz"):
         bench_vs_torch.check_parity(tmp_path)
+
+
+def test_bench_nwm_plan_asks_for_a_checkout_of_nwm(tmp_path):
+    from experiments import bench_nwm_plan
+
+    with pytest.raises(SystemExit, match="git clone https://github.com/facebookresearch/nwm"):
+        bench_nwm_plan.main(["--nwm-repo", str(tmp_path)])
+
+
+def test_bench_nwm_plans_torch_networks_compute_ours():
+    """NWM's side of the planning benchmark runs the same CDiT, SD-VAE and LPIPS as ours (same
+    weights), and refuses to time a network that differs."""
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("diffusers")
+    from experiments import bench_nwm_plan as B
+
+    wm, lp = B.vae_model("CDiT-S/2"), B.random_lpips()
+    model, ae, tlp = B.torch_models(wm, lp)
+    err = B.check_same_networks(wm, lp, model, ae, tlp)
+    assert set(err) == {"CDiT", "VAE decode", "LPIPS"} and max(err.values()) < 1e-4, err
+    with torch.no_grad():
+        tlp.lins[0].weight.mul_(2.0)  # layer 1 counts twice
+    with pytest.raises(SystemExit, match="LPIPS"):
+        B.check_same_networks(wm, lp, model, ae, tlp)
 
 
 def _check_gpu_rows(rows, out, want):

@@ -1,0 +1,291 @@
+"""CEM on NWM's setting, ours against NWM's planner loop, side by side in one process.
+
+    pip install -e ".[bench]"                     # PyTorch (CPU wheel) and diffusers (the SD-VAE NWM uses)
+    git clone https://github.com/facebookresearch/nwm ../nwm
+    python experiments/bench_nwm_plan.py --nwm-repo ../nwm                    # 2 candidates x 8 steps
+    python experiments/bench_nwm_plan.py --nwm-repo ../nwm --num-samples 4 --rounds 3
+
+The setting: CDiT-S/2 on 28×28×4 latents, the SD-VAE at 224×224, DDIM 5, one CEM iteration of
+N candidates × L steps for one episode, −LPIPS (AlexNet) of the terminal frame against the goal,
+no final rollout; random weights, the same in both frameworks.
+
+NWM's side is its planner loop as `planning_eval.py` writes it (`generate_actions`,
+`autoregressive_rollout`, `isolated_nwm_infer.model_forward_wrapper`): every prediction step
+VAE-encodes the candidates' 4 context frames (a `latent_dist.sample()`), runs NWM's own
+`create_diffusion("ddim5").ddim_sample_loop` over the CDiT, decodes and clips the frame; after L
+steps LPIPS scores the last frames and the top k refit μ, σ. It runs with the modules NWM uses:
+diffusers' `AutoencoderKL`, the CDiT of experiments/torch_cdit.py (NWM's architecture and key
+names, proven equal to NWM's forward by experiments/bench_vs_torch.py) and lpips' AlexNet
+network, written out below (the lpips package needs torchvision). Before timing, the script
+checks that the three torch networks compute what ours compute on the same weights. NWM's
+planner runs the CDiT under `torch.compile` on a GPU; here it runs eagerly on the CPU.
+
+Our side is `plan.Planner` for the same setting, plus encoding the episode's 4 context images once
+(our rollouts stay in latent space). The two are timed interleaved (ours, NWM's, ours, ...), so
+load from other jobs hits both alike; the table gives seconds per candidate-step (plan seconds /
+(N × L)) and NWM's ÷ ours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mwmjax import lpips as L
+from mwmjax import plan as P
+from mwmjax import vae
+from mwmjax.checkpoints.nwm import from_params
+from mwmjax.model import SamplerConfig
+from mwmjax.tokenizer import tokenizer_decode, tokenizer_encode
+
+# `python experiments/bench_nwm_plan.py` puts experiments/ on sys.path, not the repository root
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from experiments.bench_plan import cdit_calls, random_lpips, vae_model  # noqa: E402
+
+IMAGE = 224
+ALEX = ((3, 64, 11, 4, 2), (64, 192, 5, 1, 2), (192, 384, 3, 1, 1), (384, 256, 3, 1, 1), (256, 256, 3, 1, 1))
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError as e:
+        raise SystemExit('bench_nwm_plan needs PyTorch: pip install -e ".[bench]"') from e
+    return torch
+
+
+def _nwm_diffusion(repo: Path):
+    """NWM's `create_diffusion` from a checkout of its repository."""
+    if not (repo / "diffusion" / "gaussian_diffusion.py").is_file():
+        raise SystemExit(f"--nwm-repo {repo}: no diffusion/gaussian_diffusion.py there; "
+                         "git clone https://github.com/facebookresearch/nwm and pass its folder")
+    sys.path.insert(0, str(repo))
+    from diffusion import create_diffusion
+
+    return create_diffusion
+
+
+def torch_lpips(params: dict):
+    """lpips.LPIPS(net="alex") in eval mode, weights from our LPIPS tree: torchvision's AlexNet
+    features cut after each ReLU, unit-normalised, squared difference, the 1×1 `lin` layers,
+    spatial mean, summed over the five layers. forward(a, b): (B, 3, H, W) in [-1, 1] -> (B,)."""
+    torch = _torch()
+    from torch import nn
+
+    class LPIPS(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.convs = nn.ModuleList(nn.Conv2d(i, o, k, stride=s, padding=p) for i, o, k, s, p in ALEX)
+            self.lins = nn.ModuleList(nn.Conv2d(o, 1, 1, bias=False) for _, o, _, _, _ in ALEX)
+            self.register_buffer("shift", torch.tensor(L.SHIFT)[None, :, None, None])
+            self.register_buffer("scale", torch.tensor(L.SCALE)[None, :, None, None])
+
+        def feats(self, x):
+            x, out = (x - self.shift) / self.scale, []
+            for i, conv in enumerate(self.convs):
+                if i in (1, 2):  # torchvision's MaxPool2d(3, 2) before the 2nd and 3rd convolutions
+                    x = nn.functional.max_pool2d(x, 3, 2)
+                x = torch.relu(conv(x))
+                out.append(x / (torch.sqrt(torch.sum(x * x, dim=1, keepdim=True)) + L.NORM_EPS))
+            return out
+
+        def forward(self, a, b):
+            d = 0
+            for lin, fa, fb in zip(self.lins, self.feats(a), self.feats(b)):
+                d = d + lin((fa - fb) ** 2).mean(dim=(2, 3))
+            return d.flatten()
+
+    m = LPIPS().eval()
+    with torch.no_grad():
+        for conv, lin, p, w in zip(m.convs, m.lins, params["net"], params["lin"]):
+            conv.weight.copy_(torch.from_numpy(np.array(np.transpose(np.asarray(p["kernel"]), (3, 2, 0, 1)), np.float32)))
+            conv.bias.copy_(torch.from_numpy(np.array(p["bias"], np.float32)))
+            lin.weight.copy_(torch.from_numpy(np.array(w, np.float32).reshape(1, -1, 1, 1)))
+    return m
+
+
+def torch_models(wm, lpips_params):
+    """(CDiT, AutoencoderKL, LPIPS) in torch with our world model's and LPIPS's weights."""
+    torch = _torch()
+    from diffusers.models import AutoencoderKL
+
+    from experiments.torch_cdit import CDiT
+
+    c = wm.cfg
+    model = CDiT(input_size=c.input_size, patch_size=c.patch_size, in_channels=c.in_channels, hidden_size=c.hidden_size,
+                 depth=c.depth, num_heads=c.num_heads, mlp_ratio=c.mlp_ratio, context_size=c.context_size,
+                 learn_sigma=c.learn_sigma).eval()
+    model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in from_params(wm.params, c).items()})
+    vcfg = wm.tok_cfg.vae
+    kw = {k: v for k, v in vae.diffusers_config(vcfg, IMAGE).items() if not k.startswith("_")}
+    ae = AutoencoderKL(**kw).eval()
+    ae.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in vae.to_diffusers_state_dict(wm.tok_params, vcfg).items()})
+    return model, ae, torch_lpips(lpips_params)
+
+
+def check_same_networks(wm, lpips_params, model, ae, lp) -> dict:
+    """Max relative |torch − ours| of the CDiT, the VAE decoder and LPIPS on random inputs;
+    SystemExit unless each is within 1e-3 (float32 sums in another order)."""
+    torch = _torch()
+    rng = np.random.default_rng(3)
+    c = wm.cfg
+    s, ch = c.input_size, c.in_channels
+    x = rng.normal(size=(2, s, s, ch)).astype(np.float32)
+    xc = rng.normal(size=(2, c.context_size, s, s, ch)).astype(np.float32)
+    y, t, r = rng.normal(size=(2, 3)).astype(np.float32), np.array([10, 500]), np.full((2,), 1 / 128, np.float32)
+    a, b = (rng.uniform(-1, 1, (2, IMAGE, IMAGE, 3)).astype(np.float32) for _ in range(2))
+    from mwmjax import cdit
+
+    ours = {
+        "CDiT": np.moveaxis(np.asarray(jax.jit(cdit.apply, static_argnums=1)(wm.params, c, x, t, y, xc, r)), -1, 1),
+        "VAE decode": np.moveaxis(np.asarray(jax.jit(tokenizer_decode, static_argnums=1)(wm.tok_params, wm.tok_cfg, x)), -1, 1),
+        "LPIPS": np.asarray(jax.jit(L.lpips, static_argnums=1)(lpips_params, L.LPIPSConfig(), a, b)),
+    }
+    nchw = lambda v: torch.from_numpy(np.ascontiguousarray(np.moveaxis(v, -1, -3)))  # noqa: E731
+    with torch.inference_mode():
+        theirs = {
+            "CDiT": model(nchw(x), torch.from_numpy(t), torch.from_numpy(y), nchw(xc), torch.from_numpy(r)).numpy(),
+            "VAE decode": ae.decode(nchw(x) / wm.tok_cfg.vae.scaling_factor).sample.numpy(),
+            "LPIPS": lp(nchw(a), nchw(b)).numpy(),
+        }
+    err = {k: float(np.abs(ours[k] - theirs[k]).max() / max(np.abs(theirs[k]).max(), 1e-30)) for k in ours}
+    bad = {k: v for k, v in err.items() if not v < 1e-3}
+    if bad:
+        raise SystemExit(f"torch and ours differ on the same weights ({bad}); refusing to time them")
+    return err
+
+
+def nwm_plan(models, create_diffusion, obs, goal, samples: int, len_traj: int, topk: int, seed: int):
+    """NWM's `generate_actions` for one episode, one CEM iteration, no final rollout.
+
+    obs: (1, 4, 3, H, W), goal: (1, 3, H, W) in [-1, 1] -> (μ, σ) after the refit. Action
+    normalisation and yaw bookkeeping are elementwise on (N, L, 3) and omitted.
+    """
+    torch = _torch()
+    model, ae, lp = models
+    diffusion = create_diffusion("ddim5")
+    g = torch.Generator().manual_seed(seed)
+    mu, sigma = torch.zeros(3), torch.ones(3)
+    sample = torch.randn(samples, 3, generator=g) * sigma + mu
+    deltas = torch.cat([sample[:, None, :2].repeat(1, len_traj, 1), torch.zeros(samples, len_traj, 1)], dim=-1)
+    deltas[:, -1, -1] += sample[:, -1] * np.pi
+    curr = obs.repeat(samples, 1, 1, 1, 1)
+    num_cond = curr.shape[1]
+    for i in range(len_traj):  # autoregressive_rollout -> model_forward_wrapper
+        b, t = curr.shape[:2]
+        x = ae.encode(curr.flatten(0, 1)).latent_dist.sample(generator=g).mul_(0.18215).unflatten(0, (b, t))
+        z = torch.randn(b, 4, x.shape[-2], x.shape[-1], generator=g)
+        kwargs = dict(y=deltas[:, i], x_cond=x[:, :num_cond], rel_t=torch.full((b,), 1 / 128))
+        lat = diffusion.ddim_sample_loop(model.forward, z.shape, z, clip_denoised=False, model_kwargs=kwargs, progress=False,
+                                         device=torch.device("cpu"))
+        pred = torch.clip(ae.decode(lat / 0.18215).sample, -1.0, 1.0)
+        curr = torch.cat([curr, pred[:, None]], dim=1)[:, 1:]
+    loss = lp(pred, goal.repeat(samples, 1, 1, 1))
+    top = deltas[torch.argsort(loss)[:topk]][:, -1]
+    return top.mean(0), top.std(0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--nwm-repo", type=Path, required=True, help="a checkout of facebookresearch/nwm")
+    ap.add_argument("--num-samples", type=int, default=2, help="CEM candidates N (>= 2)")
+    ap.add_argument("--len-traj", type=int, default=8, help="plan steps L")
+    ap.add_argument("--rounds", type=int, default=2, help="timed rounds (after one untimed call each)")
+    a = ap.parse_args(argv)
+    create_diffusion = _nwm_diffusion(a.nwm_repo.resolve())
+    torch = _torch()
+    torch.set_num_threads(os.cpu_count() or 1)
+
+    wm = vae_model("CDiT-S/2")
+    lpips_params = random_lpips()
+    models = torch_models(wm, lpips_params)
+    err = check_same_networks(wm, lpips_params, *models)
+    print("same networks, max relative |torch − ours|: " + ", ".join(f"{k} {v:.1e}" for k, v in err.items()))
+
+    rng = np.random.default_rng(0)
+    c = wm.cfg.context_size
+    obs = rng.uniform(-1, 1, (1, c, IMAGE, IMAGE, 3)).astype(np.float32)
+    goal = rng.uniform(-1, 1, (1, IMAGE, IMAGE, 3)).astype(np.float32)
+    topk = max(2, a.num_samples // 2)  # the refit takes a std
+    cfg = P.CEMConfig(num_samples=a.num_samples, topk=topk, iterations=1, repeats=1, len_traj=a.len_traj,
+                      sampler=SamplerConfig("ddim", 5), final_rollout=False)
+    scorer = P.LPIPSScorer(lpips_params)
+    encode = jax.jit(lambda p, x: jax.vmap(lambda f: tokenizer_encode(p, wm.tok_cfg, f))(x))  # (E, 4, H, W, 3) -> latents
+    ctx = encode(wm.tok_params, jnp.asarray(obs))
+    t0 = time.perf_counter()
+    planner = P.Planner(wm, cfg, scorer, ctx, jnp.asarray(goal))
+    compile_s = time.perf_counter() - t0
+
+    def ours(i):
+        ctx = encode(wm.tok_params, jnp.asarray(obs))
+        return jax.block_until_ready(planner(wm, ctx, jnp.asarray(goal), jax.random.PRNGKey(i)).deltas)
+
+    nchw = lambda v: torch.from_numpy(np.ascontiguousarray(np.moveaxis(v, -1, -3)))  # noqa: E731
+
+    def theirs(i):
+        with torch.inference_mode():
+            return nwm_plan(models, create_diffusion, nchw(obs), nchw(goal), a.num_samples, a.len_traj, topk, i)
+
+    # The parts of one of NWM's prediction steps for the N candidates, and our rollout's CDiT
+    # forwards alone (bench_plan.cdit_calls: a scan of 5 L forwards at N rows).
+    model, ae, _ = models
+    frames = nchw(np.repeat(obs[0], a.num_samples, axis=0))
+    lat = torch.from_numpy(np.asarray(rng.normal(size=(a.num_samples, 4, 28, 28)), np.float32))
+    cond = lat[:, None].repeat(1, c, 1, 1, 1)
+    y, rel = torch.zeros(a.num_samples, 3), torch.full((a.num_samples,), 1 / 128)
+
+    def nwm_part(fn):
+        def run(i):
+            with torch.inference_mode():
+                return fn()
+        return run
+
+    parts = {
+        "NWM: VAE-encode the 4 context frames": nwm_part(lambda: ae.encode(frames).latent_dist.sample()),
+        "NWM: 5 CDiT forwards": nwm_part(lambda: [model(lat, torch.full((a.num_samples,), t), y, cond, rel)
+                                                  for t in (999, 799, 599, 399, 199)]),
+        "NWM: VAE-decode the frame": nwm_part(lambda: ae.decode(lat).sample),
+    }
+    ours_cdit = cdit_calls(wm, a.num_samples, 5 * a.len_traj)
+    z = jnp.asarray(np.moveaxis(lat.numpy(), 1, -1))
+    goals = jnp.broadcast_to(jnp.asarray(goal), (a.num_samples,) + goal.shape[1:])
+    score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
+    own = {"ours: its CDiT forwards alone": lambda i: jax.block_until_ready(ours_cdit(i)),
+           "ours: decode + −LPIPS of the terminal frame (÷ L)": lambda i: jax.block_until_ready(score(scorer, z + i, goals))}
+    fns = {"ours": ours, "NWM": theirs, **parts, **own}
+    times = {k: [] for k in fns}
+    for f in fns.values():  # one untimed call each
+        f(0)
+    for i in range(a.rounds):
+        for name, f in fns.items():
+            t0 = time.perf_counter()
+            f(i + 1)
+            times[name].append(time.perf_counter() - t0)
+    steps = a.num_samples * a.len_traj
+    per = {k: np.array(v) / steps for k, v in times.items()}  # seconds per candidate-step
+    for k in parts:
+        per[k] = np.array(times[k]) / a.num_samples  # one step's part, per candidate
+    o, n = per["ours"], per["NWM"]
+    print(f"\nCEM, CDiT-S/2 + SD-VAE {IMAGE}, DDIM 5, {a.num_samples} candidates × {a.len_traj} steps, −LPIPS, "
+          f"{a.rounds} rounds interleaved; torch {torch.__version__} ({torch.get_num_threads()} threads), jax "
+          f"{jax.__version__} on {jax.devices()[0].device_kind}; our compile {compile_s:.1f} s, not included\n")
+    print("| planner | s per candidate-step, min | median | NWM ÷ ours, min | median |")
+    print("|---|---:|---:|---:|---:|")
+    print(f"| NWM's loop (PyTorch, eager) | {n.min():.3f} | {statistics.median(n):.3f} | | |")
+    print(f"| ours (`plan.Planner`) | {o.min():.3f} | {statistics.median(o):.3f} | {n.min() / o.min():.1f} | "
+          f"{statistics.median(n) / statistics.median(o):.1f} |")
+    print("\n| part, per candidate-step | s, min | median |\n|---|---:|---:|")
+    for k in (*parts, *own):
+        print(f"| {k} | {per[k].min():.3f} | {statistics.median(per[k]):.3f} |")
+
+if __name__ == "__main__":
+    main()
