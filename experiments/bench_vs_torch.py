@@ -4,6 +4,8 @@
     python experiments/bench_vs_torch.py           # S/2 and B/2 at batch 1 and 8
     python experiments/bench_vs_torch.py --full    # ... and batch 120
     python experiments/bench_vs_torch.py --quick   # tiny shapes, a smoke run
+    python experiments/bench_vs_torch.py --dtype bfloat16                        # both in bf16 (torch: CPU autocast)
+    python experiments/bench_vs_torch.py --dtype bfloat16 --torch-dtype float32  # ours bf16, torch float32
 
 First the PyTorch model (experiments/torch_cdit.py) is proven equal to NWM's: it loads the
 fixture checkpoint `tests/fixtures/cdit_nwm.pth.tar` by NWM's key names and must reproduce
@@ -97,8 +99,9 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
-def pair(cfg: cdit.CDiTConfig, batch: int, rounds: int, dot) -> dict:
-    """Time ours and torch interleaved on the same weights and inputs; also the jnp.dot rate."""
+def pair(cfg: cdit.CDiTConfig, batch: int, rounds: int, dot, torch_dtype: str = "float32") -> dict:
+    """Time ours (in cfg.dtype) and torch (float32, or under CPU autocast to bfloat16) interleaved
+    on the same weights and inputs; also the jnp.dot rate."""
     torch = _torch()
     from experiments.torch_cdit import CDiT
 
@@ -120,10 +123,10 @@ def pair(cfg: cdit.CDiTConfig, batch: int, rounds: int, dot) -> dict:
         return f(jparams, cfg, *j_args).block_until_ready()
 
     def theirs():
-        with torch.inference_mode():
+        with torch.inference_mode(), torch.autocast("cpu", torch.bfloat16, enabled=torch_dtype == "bfloat16"):
             return model(*t_args)
 
-    out_j, out_t = np.moveaxis(np.asarray(ours()), -1, 1), theirs().numpy()  # warm-up, and the outputs compared
+    out_j, out_t = np.moveaxis(np.asarray(ours()), -1, 1), theirs().float().numpy()  # warm-up, and the outputs compared
     diff = float(np.abs(out_j - out_t).max() / max(np.abs(out_t).max(), 1e-30))
     tj, tt, td = [], [], []
     for _ in range(rounds):
@@ -144,11 +147,12 @@ DOT_N = 2048
 DOT_FLOPS = 2 * DOT_N**3
 
 
-def make_dot(n: int):
+def make_dot(n: int, dtype: str = "float32"):
+    """A timed (n, n) matmul in dtype (bfloat16: float32 accumulation, as the CDiT's matmuls)."""
     global DOT_FLOPS
     DOT_FLOPS = 2 * n**3
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    f = jax.jit(lambda a: a @ a)
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32).astype(dtype)
+    f = jax.jit(lambda a: jnp.matmul(a, a, preferred_element_type=jnp.float32))
     f(a).block_until_ready()
     return lambda: f(a).block_until_ready()
 
@@ -162,6 +166,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="tiny shapes (input 8, h 96, depth 2, batch 2), 2 rounds")
     ap.add_argument("--threads", type=int, default=0,
                     help="pin the process to this many cores and give torch as many threads (0: all, as is)")
+    ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"], help="our CDiT's compute dtype")
+    ap.add_argument("--torch-dtype", choices=["float32", "bfloat16"],
+                    help="torch's: float32, or bfloat16 under CPU autocast (default: --dtype)")
     ap.add_argument("--fixtures", type=Path, default=FIXTURES)
     a = ap.parse_args(argv)
     torch = _torch()
@@ -171,21 +178,23 @@ def main(argv=None):
     err = check_parity(a.fixtures)
     print(f"parity: torch CDiT reproduces NWM's cdit_io.npz (max abs error {err:.2g}); so does ours")
     if a.quick:
-        runs = [("tiny", cdit.CDiTConfig(**FIXTURE_CFG), 2)]
-        rounds, dot = 2, make_dot(256)
+        runs = [("tiny", cdit.CDiTConfig(**FIXTURE_CFG, dtype=a.dtype), 2)]
+        rounds, dot = 2, make_dot(256, a.dtype)
     else:
         batches = a.batches + ([120] if a.full and 120 not in a.batches else [])
-        runs = [(m, cdit.CDiTConfig.preset(m), b) for m in a.models for b in batches]
-        rounds, dot = a.rounds, make_dot(DOT_N)
+        runs = [(m, cdit.CDiTConfig.preset(m, dtype=a.dtype), b) for m in a.models for b in batches]
+        rounds, dot = a.rounds, make_dot(DOT_N, a.dtype)
+    torch_dtype = a.torch_dtype or a.dtype
     print(f"jax {jax.__version__} ({jax.default_backend()}), torch {torch.__version__} "
-          f"({torch.get_num_threads()} threads) on {len(os.sched_getaffinity(0))} cores; float32, ctx {runs[0][1].context_size}, "
+          f"({torch.get_num_threads()} threads) on {len(os.sched_getaffinity(0))} cores; ours {runs[0][1].dtype}, torch "
+          f"{torch_dtype}, ctx {runs[0][1].context_size}, "
           f"{runs[0][1].input_size}²×{runs[0][1].in_channels} latents; {rounds} interleaved rounds\n")
     print("| model | batch | torch ms/sample min · med | ours ms/sample min · med | × (min) | × (med) "
           "| ours GFLOP/s | % of jnp.dot | compile s | max rel diff |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     rows = []
     for name, cfg, b in runs:
-        r = pair(cfg, b, rounds, dot)
+        r = pair(cfg, b, rounds, dot, torch_dtype)
         rows.append((name, b, r))
         print(f"| {name} | {b} | {1e3 * r['torch_min']:.1f} · {1e3 * r['torch_med']:.1f} "
               f"| {1e3 * r['ours_min']:.1f} · {1e3 * r['ours_med']:.1f} "

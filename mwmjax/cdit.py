@@ -202,8 +202,8 @@ def _cross_attention(p: dict, query: jax.Array, kv: jax.Array, num_heads: int) -
     b, n, h = query.shape
     m, d = kv.shape[1], h // num_heads
     w, bias = p["in_proj"]["kernel"].astype(query.dtype), p["in_proj"]["bias"].astype(query.dtype)
-    q = (query @ w[:, :h] + bias[:h]).reshape(b, n, num_heads, d)
-    kvp = kv @ w[:, h:] + bias[h:]
+    q = (nn.matmul(query, w[:, :h]) + bias[:h]).reshape(b, n, num_heads, d)
+    kvp = nn.matmul(kv, w[:, h:]) + bias[h:]
     k, v = (
         jnp.concatenate([a, jnp.broadcast_to(extra.astype(a.dtype), (b, 1, h))], axis=1).reshape(b, m + 1, num_heads, d)
         for a, extra in ((kvp[..., :h], p["bias_k"]), (kvp[..., h:], p["bias_v"]))

@@ -56,6 +56,26 @@ def conv_init(key, kh: int, kw: int, cin: int, cout: int) -> Params:
 
 
 # ---------------------------------------------------------------------------- layers
+_LOW_PRECISION = (jnp.bfloat16, jnp.float16)
+
+
+def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """a @ b in a's dtype. Low-precision operands accumulate in float32 and round once: XLA's CPU
+    backend then runs the CPU's bf16 matrix units (AMX, AVX512-BF16; several times its float32
+    rate), which a bf16 result does not reach; GPUs accumulate in float32 either way."""
+    if a.dtype in _LOW_PRECISION:
+        return jnp.matmul(a, b, preferred_element_type=jnp.float32).astype(a.dtype)
+    return jnp.matmul(a, b)
+
+
+def einsum(spec: str, a: jax.Array, b: jax.Array, *, out_dtype=None) -> jax.Array:
+    """jnp.einsum of two operands with `matmul`'s accumulation rule; out_dtype overrides the
+    result's dtype (e.g. float32 logits)."""
+    if a.dtype in _LOW_PRECISION:
+        return jnp.einsum(spec, a, b, preferred_element_type=jnp.float32).astype(out_dtype or a.dtype)
+    return jnp.einsum(spec, a, b).astype(out_dtype or a.dtype)
+
+
 def linear(p: Params, x: jax.Array) -> jax.Array:
     """x: (..., in) -> (..., out).
 
@@ -63,7 +83,7 @@ def linear(p: Params, x: jax.Array) -> jax.Array:
     (r, out), "lora_scale" (α/r) and optionally "lora_dropout" {"key", "rate"}: the output gains
     scale·B·A·dropout(x) (peft's LoRA), computed unmerged so only A and B need gradients.
     """
-    y = jnp.matmul(x, p["kernel"].astype(x.dtype))
+    y = matmul(x, p["kernel"].astype(x.dtype))
     if "bias" in p:
         y = y + p["bias"].astype(x.dtype)
     if "lora_A" in p:
@@ -72,8 +92,8 @@ def linear(p: Params, x: jax.Array) -> jax.Array:
             rate = p["lora_dropout"]["rate"]
             keep = jax.random.bernoulli(p["lora_dropout"]["key"], 1.0 - rate, x.shape)
             xd = jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
-        low = jnp.matmul(xd, p["lora_A"].astype(x.dtype))
-        y = y + p["lora_scale"].astype(x.dtype) * jnp.matmul(low, p["lora_B"].astype(x.dtype))
+        low = matmul(xd, p["lora_A"].astype(x.dtype))
+        y = y + p["lora_scale"].astype(x.dtype) * matmul(low, p["lora_B"].astype(x.dtype))
     return y
 
 
@@ -149,9 +169,9 @@ def dot_product_attention(q, k, v) -> jax.Array:
                 pass
         return jax.nn.dot_product_attention(q, k, v)
     q, k, v = (a.transpose(0, 2, 1, 3) for a in (q, k, v))
-    logits = jnp.einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(q.shape[-1])), k)
-    w = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(v.dtype)
-    return jnp.einsum("bhqk,bhkd->bhqd", w, v).transpose(0, 2, 1, 3)
+    logits = einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(q.shape[-1])), k, out_dtype=jnp.float32)
+    w = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    return einsum("bhqk,bhkd->bhqd", w, v).transpose(0, 2, 1, 3)
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:

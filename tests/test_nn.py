@@ -1,0 +1,47 @@
+"""The shared layers' precision rules: float32 stays exact, low precision accumulates in float32."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mwmjax import nn
+
+
+@pytest.fixture(scope="module")
+def ab():
+    ka, kb = jax.random.split(jax.random.PRNGKey(0))
+    return jax.random.normal(ka, (3, 5, 512)), jax.random.normal(kb, (512, 7))
+
+
+def test_float32_matmul_and_einsum_are_numpys(ab):
+    a, b = ab
+    assert nn.matmul(a, b).dtype == jnp.float32
+    np.testing.assert_allclose(nn.matmul(a, b), np.asarray(a) @ np.asarray(b), rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(nn.einsum("xnk,ko->xno", a, b), jnp.einsum("xnk,ko->xno", a, b))
+
+
+@pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
+def test_low_precision_matmul_rounds_the_float32_product_once(ab, dtype):
+    a, b = (x.astype(dtype) for x in ab)
+    exact = (np.asarray(a, np.float64) @ np.asarray(b, np.float64)).astype(np.float32)
+    out = nn.matmul(a, b)
+    assert out.dtype == dtype
+    # within one rounding of the result, whatever order float32 sums in
+    np.testing.assert_allclose(np.asarray(out, np.float32), exact, rtol=2.0 ** -7 if dtype == jnp.bfloat16 else 2.0 ** -10, atol=1e-3)
+    logits = nn.einsum("xnk,ko->xno", a, b, out_dtype=jnp.float32)
+    assert logits.dtype == jnp.float32
+    np.testing.assert_allclose(logits, exact, rtol=1e-5, atol=1e-3)
+
+
+def test_attention_is_the_softmax_of_scaled_scores():
+    kq, kk, kv = jax.random.split(jax.random.PRNGKey(1), 3)
+    q, k, v = (jax.random.normal(key, (2, n, 3, 8)) for key, n in ((kq, 5), (kk, 9), (kv, 9)))
+    qn, kn, vn = (np.asarray(x, np.float64).transpose(0, 2, 1, 3) for x in (q, k, v))
+    s = qn @ kn.transpose(0, 1, 3, 2) / np.sqrt(8)
+    w = np.exp(s - s.max(-1, keepdims=True))
+    want = ((w / w.sum(-1, keepdims=True)) @ vn).transpose(0, 2, 1, 3)
+    np.testing.assert_allclose(nn.dot_product_attention(q, k, v), want, rtol=1e-5, atol=1e-6)
+    out16 = nn.dot_product_attention(*(x.astype(jnp.bfloat16) for x in (q, k, v)))
+    assert out16.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(out16, np.float32), want, atol=0.05)
