@@ -29,6 +29,7 @@ load from other jobs hits both alike; the table gives seconds per candidate-step
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
 import sys
@@ -200,6 +201,8 @@ def main(argv=None):
     ap.add_argument("--num-samples", type=int, default=2, help="CEM candidates N (>= 2)")
     ap.add_argument("--len-traj", type=int, default=8, help="plan steps L")
     ap.add_argument("--rounds", type=int, default=2, help="timed rounds (after one untimed call each)")
+    ap.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
+                    help="our CDiT's compute dtypes, one row each (NWM's loop runs float32 on a CPU: its autocast is CUDA's)")
     a = ap.parse_args(argv)
     create_diffusion = _nwm_diffusion(a.nwm_repo.resolve())
     torch = _torch()
@@ -221,13 +224,20 @@ def main(argv=None):
     scorer = P.LPIPSScorer(lpips_params)
     encode = jax.jit(lambda p, x: jax.vmap(lambda f: tokenizer_encode(p, wm.tok_cfg, f))(x))  # (E, 4, H, W, 3) -> latents
     ctx = encode(wm.tok_params, jnp.asarray(obs))
-    t0 = time.perf_counter()
-    planner = P.Planner(wm, cfg, scorer, ctx, jnp.asarray(goal))
-    compile_s = time.perf_counter() - t0
+    compile_s, planners = {}, {}
+    for dt in a.dtypes:
+        m = wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt))
+        t0 = time.perf_counter()
+        planners[dt] = m, P.Planner(m, cfg, scorer, ctx, jnp.asarray(goal))
+        compile_s[dt] = time.perf_counter() - t0
 
-    def ours(i):
-        ctx = encode(wm.tok_params, jnp.asarray(obs))
-        return jax.block_until_ready(planner(wm, ctx, jnp.asarray(goal), jax.random.PRNGKey(i)).deltas)
+    def ours(dt):
+        m, planner = planners[dt]
+
+        def run(i):
+            ctx = encode(m.tok_params, jnp.asarray(obs))
+            return jax.block_until_ready(planner(m, ctx, jnp.asarray(goal), jax.random.PRNGKey(i)).deltas)
+        return run
 
     nchw = lambda v: torch.from_numpy(np.ascontiguousarray(np.moveaxis(v, -1, -3)))  # noqa: E731
 
@@ -259,9 +269,10 @@ def main(argv=None):
     z = jnp.asarray(np.moveaxis(lat.numpy(), 1, -1))
     goals = jnp.broadcast_to(jnp.asarray(goal), (a.num_samples,) + goal.shape[1:])
     score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
-    own = {"ours: its CDiT forwards alone": lambda i: jax.block_until_ready(ours_cdit(i)),
+    own = {"ours: its CDiT forwards alone (float32)": lambda i: jax.block_until_ready(ours_cdit(i)),
            "ours: decode + −LPIPS of the terminal frame (÷ L)": lambda i: jax.block_until_ready(score(scorer, z + i, goals))}
-    fns = {"ours": ours, "NWM": theirs, **parts, **own}
+    mine = {f"ours, {dt}": ours(dt) for dt in a.dtypes}
+    fns = {**mine, "NWM": theirs, **parts, **own}
     times = {k: [] for k in fns}
     for f in fns.values():  # one untimed call each
         f(0)
@@ -274,15 +285,18 @@ def main(argv=None):
     per = {k: np.array(v) / steps for k, v in times.items()}  # seconds per candidate-step
     for k in parts:
         per[k] = np.array(times[k]) / a.num_samples  # one step's part, per candidate
-    o, n = per["ours"], per["NWM"]
+    n = per["NWM"]
+    compiled = ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items())
     print(f"\nCEM, CDiT-S/2 + SD-VAE {IMAGE}, DDIM 5, {a.num_samples} candidates × {a.len_traj} steps, −LPIPS, "
           f"{a.rounds} rounds interleaved; torch {torch.__version__} ({torch.get_num_threads()} threads), jax "
-          f"{jax.__version__} on {jax.devices()[0].device_kind}; our compile {compile_s:.1f} s, not included\n")
+          f"{jax.__version__} on {jax.devices()[0].device_kind}; our compile ({compiled}) not included\n")
     print("| planner | s per candidate-step, min | median | NWM ÷ ours, min | median |")
     print("|---|---:|---:|---:|---:|")
-    print(f"| NWM's loop (PyTorch, eager) | {n.min():.3f} | {statistics.median(n):.3f} | | |")
-    print(f"| ours (`plan.Planner`) | {o.min():.3f} | {statistics.median(o):.3f} | {n.min() / o.min():.1f} | "
-          f"{statistics.median(n) / statistics.median(o):.1f} |")
+    print(f"| NWM's loop (PyTorch, eager, float32) | {n.min():.3f} | {statistics.median(n):.3f} | | |")
+    for k in mine:
+        o = per[k]
+        print(f"| {k} (`plan.Planner`) | {o.min():.3f} | {statistics.median(o):.3f} | {n.min() / o.min():.1f} | "
+              f"{statistics.median(n) / statistics.median(o):.1f} |")
     print("\n| part, per candidate-step | s, min | median |\n|---|---:|---:|")
     for k in (*parts, *own):
         print(f"| {k} | {per[k].min():.3f} | {statistics.median(per[k]):.3f} |")

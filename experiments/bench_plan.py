@@ -6,7 +6,8 @@
                                                       # model, 16 samples x 8 steps, DDIM 5, -LPIPS)
     python experiments/bench_plan.py --breakdown --model M.safetensors --num-samples 120 --repeats 3
     python experiments/bench_plan.py --nwm            # NWM's setting: CDiT-S/2 + SD-VAE at 224, DDIM 5,
-                                                      # seconds per candidate-step against NWM's loop
+                                                      # seconds per candidate-step (NWM's loop beside
+                                                      # it: experiments/bench_nwm_plan.py)
     python experiments/bench_plan.py --xl --chunk 120 # CDiT-XL/2 + SD-VAE shapes (an accelerator)
 
 The breakdown times, interleaved round by round in one process (so a shared machine slows them
@@ -34,9 +35,6 @@ from mwmjax.model import SamplerConfig, WorldModel, load_model
 from mwmjax.tokenizer import TokenizerConfig, pixel_tokenizer
 
 DEMO_MODEL = "mwmjax/assets/demo/stage1.safetensors"
-# NWM's planner loop (its planning_eval.py: CDiT-S/2 + SD-VAE at 224, DDIM 5) measured earlier on
-# this project's 2-core machine, seconds per candidate-step (issue 14).
-NWM_S_PER_CANDIDATE_STEP = (8.5, 10.4)
 
 
 def _random_tree(shapes, seed: int, std: float = 0.02):
@@ -245,16 +243,13 @@ def main():
         return
     if a.nwm:
         r = nwm_setting(a.num_samples, a.len_traj, a.timing_repeats, a.chunk)
-        lo, hi = NWM_S_PER_CANDIDATE_STEP
         print("| setting | candidates × steps | compile s | s per plan | s per candidate-step | of which CDiT alone | "
               "decode + score alone |")
         print("|---|---:|---:|---:|---:|---:|---:|")
         print(f"| CDiT-S/2 + SD-VAE 224, DDIM 5, −LPIPS | {a.num_samples} × {a.len_traj} | {r['compile_s']:.1f} | "
               f"{r['s_per_plan']:.2f} | {r['s_per_candidate_step']:.3f} | {r['cdit_per_candidate_step']:.3f} | "
               f"{r['score_per_candidate_step']:.3f} |")
-        print(f"\nNWM's planner loop: {lo}–{hi} s per candidate-step (issue 14: measured earlier on this project's 2-core "
-              f"machine, not in this run; ×10 needs ≤ {lo / 10:.2f}–{hi / 10:.2f} s). A ratio means something only if both "
-              "were timed at the same load.")
+        print("\nNWM's planner loop beside this, in one process on the same weights: experiments/bench_nwm_plan.py")
         return
     if a.xl and jax.default_backend() == "cpu":
         print("warning: --xl on the CPU takes very long (a DDIM 5 plan is ~20k XL forward passes)")
