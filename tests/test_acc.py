@@ -172,6 +172,26 @@ def test_lpips_clip_reaches_the_loss(tiny, monkeypatch):
     assert not np.allclose(clipped, frame_loss(z, z, x, y, c, lp, lc)[0])
 
 
+def test_lpips_clip_vae_clips_with_a_vae_tokenizer(fixtures, monkeypatch):
+    """With a VAE tokenizer (the reference's case) lpips_clip "vae" clips like "always"; "never"
+    does not."""
+    tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
+    cfg = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
+    params = cdit.init(jax.random.PRNGKey(0), cfg)
+    adapters = acc.init_state(jax.random.PRNGKey(1), params, acc.ACCConfig(lora=lora.LoRAConfig(r=4)))["lora"]
+    ks = jax.random.split(jax.random.PRNGKey(2), 3)
+    data = acc.RolloutBatch(jax.random.normal(ks[0], (1, 2, 4, 4, 4)), jnp.zeros((1, 1, 32, 32, 3)),
+                            jax.random.normal(ks[1], (1, 1, 4, 4, 4)), jax.random.normal(ks[2], (1, 1, 3)),
+                            jnp.full((1, 1), 1 / 128))
+    seen, frame_loss = [], acc.frame_loss
+    monkeypatch.setattr(acc, "frame_loss", lambda *a: seen.append(a[-1]) or frame_loss(*a))
+    for clip in ("vae", "never", "always"):
+        c = acc.ACCConfig(loss="l2", lpips_clip=clip, lora=lora.LoRAConfig(r=4, dropout=0.0))
+        acc.rollout_loss(adapters, acc.Frozen(params, tok_params, None), acc.ACCSetup(cfg, tok_cfg, c, LPIPSConfig("alex")),
+                         data, jnp.asarray(4), jnp.zeros((1, 1, 4, 4, 4)), None)
+    assert tok_cfg.kind == "vae" and seen == [True, False, True]
+
+
 def test_gradient_only_for_lora_leaves(tiny):
     """The differentiated argument is the adapter tree alone: the backbone never gets a gradient."""
     cfg, params, tok, lc, lp = tiny
