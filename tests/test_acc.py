@@ -132,6 +132,24 @@ def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
     np.testing.assert_allclose(float(a["loss"]), float(b["loss"]), rtol=1e-5)
 
 
+def test_prepare_batch_keeps_the_given_images_and_decodes_only_missing_ones(fixtures):
+    """Target images the batch carries are the LPIPS targets as they are (a VAE round trip would
+    change them); a batch of latents alone gets its targets decoded from them."""
+    from mwmjax.tokenizer import tokenizer_decode, tokenizer_encode
+
+    tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
+    ks = jax.random.split(jax.random.PRNGKey(0), 2)
+    obs, targets = (jax.random.uniform(k, (1, n, 32, 32, 3), minval=-1, maxval=1) for k, n in zip(ks, (2, 3)))
+    ctx, got, tl = acc.prepare_batch({"obs": obs, "targets": targets}, tok_params, tok_cfg)
+    np.testing.assert_array_equal(got, targets)
+    np.testing.assert_allclose(tl[0], tokenizer_encode(tok_params, tok_cfg, targets[0]), rtol=1e-5, atol=1e-6)
+    assert ctx.shape == (1, 2, 4, 4, 4)
+    _, decoded, tl2 = acc.prepare_batch({"obs_latents": ctx, "target_latents": tl}, tok_params, tok_cfg)
+    np.testing.assert_array_equal(tl2, tl)
+    np.testing.assert_allclose(decoded[0], tokenizer_decode(tok_params, tok_cfg, tl[0]), rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(decoded - targets).max()) > 0.1  # so keeping the given images is observable
+
+
 def test_latent_losses_are_the_per_sample_mean_error():
     """loss "l2" is the latent mse and "l1" the mean absolute latent error, per sample (no images
     needed); both report the latent mse beside."""
