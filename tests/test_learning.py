@@ -174,6 +174,21 @@ def test_encode_batch_encodes_images_and_passes_latents_through():
     np.testing.assert_array_equal(np.asarray(g2), np.asarray(gl - 1))
 
 
+def test_encode_batch_draws_from_the_vae_posterior_with_its_key(fixtures):
+    """With a VAE tokenizer encode_batch uses the given weights, and a key draws from the
+    posterior (as the reference's `latent_dist.sample()`); without one it is the mean."""
+    from mwmjax.tokenizer import tokenizer_encode, vae_tokenizer
+
+    params, tok = vae_tokenizer(fixtures / "vae_tiny")
+    obs = jax.random.uniform(jax.random.PRNGKey(0), (1, 2, 32, 32, 3), minval=-1, maxval=1)
+    batch, key = {"obs": obs, "goals": obs[:, :1]}, jax.random.PRNGKey(1)
+    mean = tokenizer_encode(params, tok, obs[0])
+    drawn, _ = stage1.encode_batch(batch, params, tok, key)
+    np.testing.assert_allclose(drawn[0], tokenizer_encode(params, tok, obs[0], key), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(stage1.encode_batch(batch, params, tok)[0][0], mean, rtol=1e-5, atol=1e-6)
+    assert float(jnp.abs(drawn[0] - mean).max()) > 1e-3
+
+
 # ============================================================================ ACC
 @pytest.fixture(scope="module")
 def demo_acc():
