@@ -189,6 +189,35 @@ def test_encode_batch_draws_from_the_vae_posterior_with_its_key(fixtures):
     assert float(jnp.abs(drawn[0] - mean).max()) > 1e-3
 
 
+@pytest.mark.long
+def test_stage1_step_encodes_images_as_a_posterior_draw_from_its_key(fixtures):
+    """A Stage I step on images with a VAE tokenizer equals the step on the latents drawn with
+    the first half of its key (the reference samples `latent_dist` in training), through the
+    weights it is given."""
+    from mwmjax.tokenizer import tokenizer_encode, vae_tokenizer
+
+    tok_params, tok = vae_tokenizer(fixtures / "vae_tiny")
+    mc = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
+    step = stage1.make_train_step(stage1.Stage1Setup(mc, tok, S1), donate=False)
+    params = jax.tree_util.tree_map_with_path(  # weights in the zero-initialised layers, so the latents matter
+        lambda p, a: 0.05 * jax.random.normal(jax.random.PRNGKey(len(str(p))), a.shape) if "adaLN" in str(p) or "final" in str(p) else a,
+        cdit.init(jax.random.PRNGKey(0), mc))
+    state = stage1.init_state(params)
+    ks = jax.random.split(jax.random.PRNGKey(3), 2)
+    images = {"obs": jax.random.uniform(ks[0], (1, 2, 32, 32, 3), minval=-1, maxval=1),
+              "goals": jax.random.uniform(ks[1], (1, 1, 32, 32, 3), minval=-1, maxval=1),
+              "actions": jnp.full((1, 1, 3), 0.2), "rel_t": jnp.full((1, 1), 1 / 128)}
+    key = jax.random.PRNGKey(4)
+    kenc = jax.random.split(key)[0]
+    def latents(k):
+        return {"obs_latents": tokenizer_encode(tok_params, tok, images["obs"][0], k)[None],
+                "goal_latents": tokenizer_encode(tok_params, tok, images["goals"][0], k)[None],
+                "actions": images["actions"], "rel_t": images["rel_t"]}
+    loss = lambda b: float(step(state, b, key, tok_params)[1]["loss"])  # noqa: E731
+    assert loss(images) == pytest.approx(loss(latents(kenc)), rel=1e-5)
+    assert abs(loss(images) - loss(latents(None))) > 1e-4 * abs(loss(images))  # not the posterior mean
+
+
 # ============================================================================ ACC
 @pytest.fixture(scope="module")
 def demo_acc():

@@ -138,7 +138,8 @@ def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup:
     h = Stage1Hypers.of(train_cfg) if hypers is None else hypers
     schedule = D.make_schedule(None, train_cfg.num_diffusion_steps)
     kenc, kloss = jax.random.split(key)
-    ctx, goals = encode_batch(batch, tok_params, setup.tokenizer)
+    # images go through the VAE as a posterior draw, as the reference's `latent_dist.sample()`
+    ctx, goals = encode_batch(batch, tok_params, setup.tokenizer, kenc)
     x_cond, x_start, y, rel_t = flatten_goals(ctx, goals, batch["actions"], batch["rel_t"])
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
         state["params"], setup.model, schedule, x_cond, x_start, y, rel_t, kloss
