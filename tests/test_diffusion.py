@@ -224,3 +224,25 @@ def test_xstart_eps_inverse(i, scale):
     eps = jnp.full((1, 2, 2, 1), 0.3)
     xt = D.q_sample(s, x0, jnp.array([i]), eps)
     np.testing.assert_allclose(D.predict_xstart(s, xt, jnp.array([i]), eps), x0, rtol=2e-3, atol=2e-3)
+
+
+def test_ddim_sample_and_ddpm_sample_hand_the_loop_their_kind_eta_bounds_and_noise():
+    """The two wrappers are `sample` with their kind, η, bounds and per-step noise: given noise is
+    used as it is, and a key draws the (K, B, ...) noise `normal(key, (K,) + x.shape)`."""
+    s = D.make_schedule("ddim10")
+    fn = lambda x, t: jnp.concatenate([0.3 * x + 1e-3 * t[:, None, None, None], 0.1 * x], -1)  # noqa: E731
+    z = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 4, 3))
+    key = jax.random.PRNGKey(1)
+    noise = jax.random.normal(key, (s.num_steps,) + z.shape)
+    want = D.sample(fn, s, z, kind="ddim", eta=0.5, noise=noise, start=6, stop=2)
+    for kw in ({"noise": noise}, {"key": key}):
+        np.testing.assert_array_equal(D.ddim_sample(fn, s, z, eta=0.5, start=6, stop=2, **kw), want)
+    assert not np.allclose(want, D.sample(fn, s, z, kind="ddim", start=6, stop=2))  # η matters
+    assert not np.allclose(want, D.sample(fn, s, z, kind="ddim", eta=0.5, noise=noise, stop=2))  # so does start
+    want = D.sample(fn, s, z, kind="ddpm", noise=noise)
+    assert not np.allclose(want, D.sample(fn, s, z, kind="ddim", eta=1.0, noise=noise))
+    for kw in ({"noise": noise}, {"key": key}):
+        np.testing.assert_array_equal(D.ddpm_sample(fn, s, z, **kw), want)
+    x, (xs, x0s) = D.ddpm_sample(fn, s, z, key=key, return_all=True)
+    np.testing.assert_array_equal(x, want)
+    assert xs.shape == x0s.shape == (s.num_steps,) + z.shape
