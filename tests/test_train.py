@@ -179,8 +179,9 @@ def test_data_parallel_step_equals_single_device(tmp_path):
 @pytest.mark.long
 def test_pre_encoded_latents_train_exactly_as_images(tmp_path):
     """data.latents: the dataset is encoded once through the tokenizer and cached; Stage I and
-    ACC on the cached latents give the losses of encoding every batch (the posterior mean is what
-    encode returns; ACC checked with its latent loss), the cache is reused while its tag matches and rebuilt when the tokenizer
+    ACC on the cached latents give the losses of encoding every batch (this pixel tokenizer is
+    deterministic; with a VAE, Stage I draws from the posterior and the cache holds its mean; ACC
+    checked with its latent loss), the cache is reused while its tag matches and rebuilt when the tokenizer
     changes, and sample grids are drawn from decoded latents."""
     from mwmjax.data.latents import load_latents
 
