@@ -246,3 +246,17 @@ def test_ddim_sample_and_ddpm_sample_hand_the_loop_their_kind_eta_bounds_and_noi
     x, (xs, x0s) = D.ddpm_sample(fn, s, z, key=key, return_all=True)
     np.testing.assert_array_equal(x, want)
     assert xs.shape == x0s.shape == (s.num_steps,) + z.shape
+
+
+def test_discretized_likelihood_edge_bins_start_strictly_beyond_0999():
+    """The reference's bins: x < −0.999 takes the open lower tail, x > 0.999 the upper, anything
+    else (±0.999 itself included) the bin between x ± 1/255."""
+    x = jnp.asarray([-1.0, -0.999, 0.0, 0.999, 1.0], jnp.float32)
+    means, log_scales = jnp.full_like(x, 0.2), jnp.full_like(x, -1.0)
+    got = np.asarray(D.discretized_gaussian_log_likelihood(x, means, log_scales), np.float64)
+    cdf = lambda v: np.asarray(D.approx_standard_normal_cdf(jnp.asarray(v, jnp.float32)), np.float64)  # noqa: E731
+    c = (np.asarray(x) - 0.2) * np.exp(1.0)
+    plus, minus = cdf(c + np.exp(1.0) / 255), cdf(c - np.exp(1.0) / 255)
+    want = np.log(np.maximum(plus - minus, 1e-12))
+    want[0], want[-1] = np.log(plus[0]), np.log(1.0 - minus[-1])
+    np.testing.assert_allclose(got, want, rtol=2e-4)
