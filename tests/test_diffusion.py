@@ -235,6 +235,10 @@ def test_ddim_sample_and_ddpm_sample_hand_the_loop_their_kind_eta_bounds_and_noi
     key = jax.random.PRNGKey(1)
     noise = jax.random.normal(key, (s.num_steps,) + z.shape)
     want = D.sample(fn, s, z, kind="ddim", eta=0.5, noise=noise, start=6, stop=2)
+    x = z
+    for i in range(6, 1, -1):  # the same steps by hand, loop step j = K − 1 − i drawing noise[j]
+        x, _ = D.ddim_step(s, fn(x, jnp.full((2,), s.timestep_map[i])), x, i, 0.5, noise[s.num_steps - 1 - i])
+    np.testing.assert_allclose(want, x, rtol=1e-5, atol=1e-6)
     for kw in ({"noise": noise}, {"key": key}):
         np.testing.assert_array_equal(D.ddim_sample(fn, s, z, eta=0.5, start=6, stop=2, **kw), want)
     assert not np.allclose(want, D.sample(fn, s, z, kind="ddim", start=6, stop=2))  # η matters
@@ -260,3 +264,37 @@ def test_discretized_likelihood_edge_bins_start_strictly_beyond_0999():
     want = np.log(np.maximum(plus - minus, 1e-12))
     want[0], want[-1] = np.log(plus[0]), np.log(1.0 - minus[-1])
     np.testing.assert_allclose(got, want, rtol=2e-4)
+
+
+def test_sample_defaults_noise_forms_and_bounds():
+    """`sample` defaults to deterministic DDIM from the top to 0 and returns x alone; noise may be
+    an array or a function of the loop step; traced bounds run the same steps as static ones, an
+    empty range (start < stop, as ACC's k = top) returns x_T; stochastic samplers need noise."""
+    s = D.make_schedule("ddim10")
+    fn = lambda x, t: jnp.concatenate([0.3 * x + 1e-3 * t[:, None, None, None], 0.1 * x], -1)  # noqa: E731
+    z = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 4, 3))
+    noise = jax.random.normal(jax.random.PRNGKey(1), (s.num_steps,) + z.shape)
+    x = D.sample(fn, s, z)
+    np.testing.assert_array_equal(x, D.sample(fn, s, z, kind="ddim", eta=0.0, start=s.num_steps - 1, stop=0))
+    assert isinstance(x, jax.Array) and x.shape == z.shape
+    ddpm = D.sample(fn, s, z, kind="ddpm", noise=noise)
+    np.testing.assert_array_equal(D.sample(fn, s, z, kind="ddpm", noise=lambda j: noise[j]), ddpm)
+    run = jax.jit(lambda start, stop: D.sample(fn, s, z, start=start, stop=stop))
+    np.testing.assert_allclose(run(6, 2), D.sample(fn, s, z, start=6, stop=2), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(run(2, 3), z)
+    from_start = jax.jit(lambda start: D.sample(fn, s, z, start=start, stop=2))  # a traced start alone
+    np.testing.assert_allclose(from_start(6), D.sample(fn, s, z, start=6, stop=2), rtol=1e-6, atol=1e-6)
+    for kw in ({"kind": "ddpm"}, {"kind": "ddim", "eta": 0.5}):
+        with pytest.raises(ValueError, match="needs noise"):
+            D.sample(fn, s, z, **kw)
+
+
+def test_p_mean_variance_reports_the_models_eps_and_its_x0():
+    s = D.make_schedule("ddim10")
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 4, 4, 3))
+    out = jax.random.normal(jax.random.PRNGKey(1), (2, 4, 4, 6))
+    i = jnp.asarray([3, 7])
+    pm = D.p_mean_variance(s, out, x, i)
+    np.testing.assert_array_equal(pm["eps"], out[..., :3])
+    np.testing.assert_allclose(pm["pred_xstart"], D.predict_xstart(s, x, i, out[..., :3]), rtol=1e-6)
+    assert set(pm) == {"mean", "log_variance", "pred_xstart", "eps"}
