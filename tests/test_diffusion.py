@@ -216,6 +216,28 @@ def test_space_timesteps_laws(counts, T):
     assert np.all((a["betas"] > 0) & (a["betas"] < 1))
 
 
+def test_space_timesteps_values():
+    """IDDPM's respacing on hand-worked cases: "ddimN" takes the first integer stride giving N
+    steps (stride 1 included); a section of `size` steps keeps `count` of them at a stride of
+    (size − 1)/(count − 1), all of them when count == size, and cannot keep more."""
+    assert D.space_timesteps(1000, "ddim5") == [0, 200, 400, 600, 800]
+    assert D.space_timesteps(1000, "ddim1000") == list(range(1000))
+    assert D.space_timesteps(100, "2") == [0, 99]
+    assert D.space_timesteps(100, "1") == [0]
+    assert D.space_timesteps(10, "10") == list(range(10))
+    assert D.space_timesteps(10, "3,2") == [0, 2, 4, 5, 9]
+    with pytest.raises(ValueError, match="cannot divide a section of 10 steps into 11"):
+        D.space_timesteps(10, "11")
+
+
+def test_one_step_maths_keeps_a_low_precision_dtype():
+    s = D.make_schedule("ddim5")
+    x = jnp.ones((2, 2, 2, 1), jnp.bfloat16)
+    i = jnp.asarray([1, 3])
+    assert D.q_sample(s, x, i, x).dtype == jnp.bfloat16
+    assert D.predict_xstart(s, x, i, x).dtype == jnp.bfloat16
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 999), st.floats(-3, 3))
 def test_xstart_eps_inverse(i, scale):
