@@ -230,6 +230,25 @@ def test_space_timesteps_values():
         D.space_timesteps(10, "11")
 
 
+def test_schedule_defaults_sizes_and_validation():
+    """Defaults are NWM's (1000 training steps, create_diffusion("250")); None and "" keep every
+    step; the process follows num_steps; kept steps outside [0, num_steps) are refused; with two
+    kept steps the first posterior log-variance is the second's, as with more."""
+    assert D.linear_betas().shape == (1000,)
+    assert D.kept_steps() == D.space_timesteps(1000, "250") and len(D.kept_steps()) == 250
+    assert D.make_schedule().num_steps == 250
+    assert D.kept_steps("", 20) == D.kept_steps(None, 20) == list(range(20))
+    s500 = D.make_schedule("ddim5", 500)
+    np.testing.assert_allclose(s500.alphas_cumprod, np.cumprod(1 - D.linear_betas(500))[[0, 100, 200, 300, 400]], rtol=1e-6)
+    np.testing.assert_allclose(D.schedule_from_steps([0, 100]).alphas_cumprod,
+                               np.cumprod(1 - D.linear_betas(1000))[[0, 100]], rtol=1e-6)
+    for kept in ([], [-1, 3], [0, 500]):
+        with pytest.raises(ValueError, match=r"kept steps must lie in \[0, 500\)"):
+            D.schedule_arrays(kept, 500)
+    a = D.schedule_arrays([0, 500])
+    np.testing.assert_allclose(a["posterior_log_variance_clipped"], np.log(a["posterior_variance"][[1, 1]]), rtol=1e-12)
+
+
 def test_one_step_maths_keeps_a_low_precision_dtype():
     s = D.make_schedule("ddim5")
     x = jnp.ones((2, 2, 2, 1), jnp.bfloat16)
