@@ -3,6 +3,7 @@
     python experiments/mutation.py claims                 # a target of [tool.mwmjax.mutation] in pyproject.toml
     python experiments/mutation.py plan "mwmjax.plan.x_plan_deltas__*"   # only these mutants
     python experiments/mutation.py plan --results          # the tally and the survivors of the last run
+    python experiments/mutation.py plan --recheck          # each survivor against the tests as they are now
 
 A target runs in its own folder, mutation/TARGET/ (git ignores it): a pyproject.toml made of the
 repository's [tool.mutmut] and [tool.pytest.ini_options] plus the target's file and test
@@ -15,10 +16,13 @@ from __future__ import annotations
 
 import argparse
 import collections
+import concurrent.futures
 import json
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 try:
@@ -76,11 +80,66 @@ def tally(folder: Path, env: dict) -> dict:
     return dict(counts)
 
 
+def mutant_edit(diff: str) -> tuple[str, str]:
+    """`mutmut show` output -> (the original line, the mutated line) of a one-line mutant; a
+    deleted line gives "". ValueError for a mutant that spans several lines."""
+    lines = diff.splitlines()
+    old = [x[1:] for x in lines if x.startswith("-") and not x.startswith("---")]
+    new = [x[1:] for x in lines if x.startswith("+") and not x.startswith("+++")]
+    if len(old) != 1 or len(new) > 1:
+        raise ValueError(f"not a one-line mutant ({len(old)} lines out, {len(new)} in)")
+    return old[0], new[0] if new else ""
+
+
+def apply_edit(text: str, old: str, new: str) -> str:
+    """text with its one line `old` replaced by `new`; ValueError unless `old` is there exactly once."""
+    lines = text.split("\n")
+    hits = [i for i, x in enumerate(lines) if x == old]
+    if len(hits) != 1:
+        raise ValueError(f"the mutated line occurs {len(hits)} times in the source")
+    lines[hits[0]] = new
+    return "\n".join(lines)
+
+
+def recheck(folder: Path, target: dict, env: dict, workers: int = 2) -> dict:
+    """Apply each survivor of the last run to a fresh copy of the package and run the target's
+    tests as they are now (mutmut itself would not use tests added since its run): {name: status}."""
+    survivors = [line.rpartition(": ")[0].strip() for line in
+                 subprocess.run(["mutmut", "results"], cwd=folder, env=env, capture_output=True, text=True).stdout.splitlines()
+                 if line.strip().endswith(": survived")]
+
+    def one(name):
+        try:
+            show = subprocess.run(["mutmut", "show", name], cwd=folder, env=env, capture_output=True, text=True).stdout
+            old, new = mutant_edit(show)
+            with tempfile.TemporaryDirectory(prefix="mwm-mutant-") as work:
+                for d in ("mwmjax", "tests"):
+                    shutil.copytree(ROOT / d, Path(work) / d, ignore=shutil.ignore_patterns("__pycache__"))
+                src = Path(work) / target["file"]
+                src.write_text(apply_edit(src.read_text(), old, new))
+                r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:randomly", "-p", "no:cacheprovider",
+                                    *target["tests"]], cwd=work, env={**env, "PYTHONPATH": work}, capture_output=True, text=True)
+            return name, "killed" if r.returncode else "survived"
+        except ValueError as e:
+            return name, f"not rechecked: {e}"
+
+    out = {}
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        for name, status in pool.map(one, survivors):
+            out[name] = status
+            print(f"{status}: {name}", flush=True)
+    counts = collections.Counter(out.values())
+    print(json.dumps(dict(counts), sort_keys=True))
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("target")
     ap.add_argument("mutants", nargs="*", help="mutant-name globs (default: the target's `functions`, else all)")
     ap.add_argument("--results", action="store_true", help="only print the tally of the last run")
+    ap.add_argument("--recheck", action="store_true",
+                    help="apply each survivor of the last run to a copy of the package and run the current tests")
     a = ap.parse_args(argv)
     folder, functions = prepare(a.target)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the mutated copy must be what tests import
@@ -88,6 +147,10 @@ def main(argv=None) -> int:
     # program of its own function only (a new cache key), so everything else it compiles loads.
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(folder / "jax-cache"))
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
+    if a.recheck:
+        project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+        recheck(folder, project["tool"]["mwmjax"]["mutation"][a.target], env)
+        return 0
     if not a.results:
         rc = subprocess.run(["mutmut", "run", *(a.mutants or functions)], cwd=folder, env=env).returncode
         if rc:
