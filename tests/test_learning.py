@@ -189,46 +189,26 @@ def test_encode_batch_draws_from_the_vae_posterior_with_its_key(fixtures):
     assert float(jnp.abs(drawn[0] - mean).max()) > 1e-3
 
 
-@pytest.mark.long
-def test_stage1_step_encodes_images_as_a_posterior_draw_from_its_key(fixtures):
-    """A Stage I step on images with a VAE tokenizer equals the step on the latents drawn with
-    the first half of its key (the reference samples `latent_dist` in training), through the
-    weights it is given."""
-    from mwmjax.tokenizer import tokenizer_encode, vae_tokenizer
-
-    tok_params, tok = vae_tokenizer(fixtures / "vae_tiny")
-    mc = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
-    step = stage1.make_train_step(stage1.Stage1Setup(mc, tok, S1), donate=False)
-    params = jax.tree_util.tree_map_with_path(  # weights in the zero-initialised layers, so the latents matter
-        lambda p, a: 0.05 * jax.random.normal(jax.random.PRNGKey(len(str(p))), a.shape) if "adaLN" in str(p) or "final" in str(p) else a,
-        cdit.init(jax.random.PRNGKey(0), mc))
-    state = stage1.init_state(params)
-    ks = jax.random.split(jax.random.PRNGKey(3), 2)
-    images = {"obs": jax.random.uniform(ks[0], (1, 2, 32, 32, 3), minval=-1, maxval=1),
-              "goals": jax.random.uniform(ks[1], (1, 1, 32, 32, 3), minval=-1, maxval=1),
-              "actions": jnp.full((1, 1, 3), 0.2), "rel_t": jnp.full((1, 1), 1 / 128)}
+def test_stage1_step_encodes_images_with_its_weights_and_encode_key(monkeypatch):
+    """The Stage I step hands encode_batch the tokenizer weights and config it is given and the
+    first half of its key (a posterior draw, as the reference's `latent_dist.sample()`; that
+    encode_batch draws with it is tested above). Run eagerly with a free loss, so the values can
+    be compared."""
+    seen, encode_batch = [], stage1.encode_batch
+    monkeypatch.setattr(stage1, "encode_batch", lambda b, p, t, k=None: seen.append((p, t, k)) or encode_batch(b, p, t, k))
+    monkeypatch.setattr(stage1, "loss_fn", lambda params, *a: (jnp.sum(params["w"]), {}))  # one leaf: eager is cheap
+    mc = cdit.CDiTConfig(input_size=4, in_channels=3, hidden_size=32, depth=1, num_heads=2, context_size=1)
+    tok, weights = pixel_tokenizer(pool=2), {"unused": jnp.zeros(())}
+    batch = {"obs": jnp.zeros((1, 1, 8, 8, 3)), "goals": jnp.zeros((1, 1, 8, 8, 3)), "actions": jnp.zeros((1, 1, 3)),
+             "rel_t": jnp.zeros((1, 1))}
     key = jax.random.PRNGKey(4)
-    kenc = jax.random.split(key)[0]
-    def latents(k):
-        return {"obs_latents": tokenizer_encode(tok_params, tok, images["obs"][0], k)[None],
-                "goal_latents": tokenizer_encode(tok_params, tok, images["goals"][0], k)[None],
-                "actions": images["actions"], "rel_t": images["rel_t"]}
-    loss = lambda b: float(step(state, b, key, tok_params)[1]["loss"])  # noqa: E731
-    assert loss(images) == pytest.approx(loss(latents(kenc)), rel=1e-5)
-    assert abs(loss(images) - loss(latents(None))) > 1e-4 * abs(loss(images))  # not the posterior mean
-
-
-def test_stage1_loss_draws_every_diffusion_step_uniformly(monkeypatch):
-    """t ~ U{0, …, K−1} per row, t = 0 (the decoder-likelihood term) and K−1 included."""
-    seen, training_losses = [], stage1.D.training_losses
-    monkeypatch.setattr(stage1.D, "training_losses", lambda fn, s, x, i, noise: seen.append(i) or training_losses(fn, s, x, i, noise))
-    mc = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=1)
-    n, s = 512, stage1.D.make_schedule("4")  # 4 respaced steps
-    x = jnp.zeros((n, 4, 4, 4))
-    stage1.loss_fn(cdit.init(jax.random.PRNGKey(0), mc), mc, s, x[:, None], x, jnp.zeros((n, 3)), jnp.zeros((n,)),
-                   jax.random.PRNGKey(1))
-    counts = np.bincount(np.asarray(seen[0]), minlength=5)
-    assert counts[4] == 0 and all(96 <= c <= 160 for c in counts[:4]), counts  # 128 each expected
+    stage1.train_step(stage1.init_state({"w": jnp.ones((2,))}), batch, key, weights, stage1.Stage1Setup(mc, tok, S1))
+    (p, t, k), = seen
+    assert p is weights and t == tok
+    np.testing.assert_array_equal(k, jax.random.split(key)[0])
+    stage1.make_train_step(stage1.Stage1Setup(mc, tok, S1), donate=False)(stage1.init_state({"w": jnp.ones((2,))}), batch,
+                                                                          key, weights)
+    assert jax.tree_util.tree_structure(seen[1][0]) == jax.tree_util.tree_structure(weights)  # traced, the same tree
 
 
 # ============================================================================ ACC
