@@ -211,6 +211,19 @@ def test_stage1_step_encodes_images_with_its_weights_and_encode_key(monkeypatch)
     assert jax.tree_util.tree_structure(seen[1][0]) == jax.tree_util.tree_structure(weights)  # traced, the same tree
 
 
+def test_stage1_loss_draws_every_diffusion_step_uniformly(monkeypatch):
+    """t ~ U{0, …, K−1} per row, t = 0 (the decoder-likelihood term) and K−1 included."""
+    seen, training_losses = [], stage1.D.training_losses
+    monkeypatch.setattr(stage1.D, "training_losses", lambda fn, s, x, i, noise: seen.append(i) or training_losses(fn, s, x, i, noise))
+    mc = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=1)
+    n, s = 512, stage1.D.make_schedule("4")  # 4 respaced steps
+    x = jnp.zeros((n, 4, 4, 4))
+    stage1.loss_fn(cdit.init(jax.random.PRNGKey(0), mc), mc, s, x[:, None], x, jnp.zeros((n, 3)), jnp.zeros((n,)),
+                   jax.random.PRNGKey(1))
+    counts = np.bincount(np.asarray(seen[0]), minlength=5)
+    assert counts[4] == 0 and all(96 <= c <= 160 for c in counts[:4]), counts  # 128 each expected
+
+
 # ============================================================================ ACC
 @pytest.fixture(scope="module")
 def demo_acc():
