@@ -43,14 +43,14 @@ import numpy as np
 from mwmjax import lpips as L
 from mwmjax import plan as P
 from mwmjax import vae
-from mwmjax.checkpoints.nwm import from_params
 from mwmjax.model import SamplerConfig
 from mwmjax.tokenizer import tokenizer_decode, tokenizer_encode
 
 # `python experiments/bench_nwm_plan.py` puts experiments/ on sys.path, not the repository root
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from experiments.bench_plan import cdit_calls, random_lpips, vae_model  # noqa: E402
+from experiments.bench_plan import cdit_calls, interleaved, random_lpips, vae_model  # noqa: E402
+from experiments.bench_vs_torch import torch_cdit  # noqa: E402
 
 IMAGE = 224
 ALEX = ((3, 64, 11, 4, 2), (64, 192, 5, 1, 2), (192, 384, 3, 1, 1), (384, 256, 3, 1, 1), (256, 256, 3, 1, 1))
@@ -62,6 +62,11 @@ def _torch():
     except ImportError as e:
         raise SystemExit('bench_nwm_plan needs PyTorch: pip install -e ".[bench]"') from e
     return torch
+
+
+def _nchw(a: np.ndarray):
+    """(..., H, W, C) numpy -> a torch (..., C, H, W) tensor."""
+    return _torch().from_numpy(np.ascontiguousarray(np.moveaxis(a, -1, -3)))
 
 
 def _nwm_diffusion(repo: Path):
@@ -119,18 +124,11 @@ def torch_models(wm, lpips_params):
     torch = _torch()
     from diffusers.models import AutoencoderKL
 
-    from experiments.torch_cdit import CDiT
-
-    c = wm.cfg
-    model = CDiT(input_size=c.input_size, patch_size=c.patch_size, in_channels=c.in_channels, hidden_size=c.hidden_size,
-                 depth=c.depth, num_heads=c.num_heads, mlp_ratio=c.mlp_ratio, context_size=c.context_size,
-                 learn_sigma=c.learn_sigma).eval()
-    model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in from_params(wm.params, c).items()})
     vcfg = wm.tok_cfg.vae
     kw = {k: v for k, v in vae.diffusers_config(vcfg, IMAGE).items() if not k.startswith("_")}
     ae = AutoencoderKL(**kw).eval()
     ae.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in vae.to_diffusers_state_dict(wm.tok_params, vcfg).items()})
-    return model, ae, torch_lpips(lpips_params)
+    return torch_cdit(wm.params, wm.cfg), ae, torch_lpips(lpips_params)
 
 
 def check_same_networks(wm, lpips_params, model, ae, lp) -> dict:
@@ -151,12 +149,11 @@ def check_same_networks(wm, lpips_params, model, ae, lp) -> dict:
         "VAE decode": np.moveaxis(np.asarray(jax.jit(tokenizer_decode, static_argnums=1)(wm.tok_params, wm.tok_cfg, x)), -1, 1),
         "LPIPS": np.asarray(jax.jit(L.lpips, static_argnums=1)(lpips_params, L.LPIPSConfig(), a, b)),
     }
-    nchw = lambda v: torch.from_numpy(np.ascontiguousarray(np.moveaxis(v, -1, -3)))  # noqa: E731
     with torch.inference_mode():
         theirs = {
-            "CDiT": model(nchw(x), torch.from_numpy(t), torch.from_numpy(y), nchw(xc), torch.from_numpy(r)).numpy(),
-            "VAE decode": ae.decode(nchw(x) / wm.tok_cfg.vae.scaling_factor).sample.numpy(),
-            "LPIPS": lp(nchw(a), nchw(b)).numpy(),
+            "CDiT": model(_nchw(x), torch.from_numpy(t), torch.from_numpy(y), _nchw(xc), torch.from_numpy(r)).numpy(),
+            "VAE decode": ae.decode(_nchw(x) / wm.tok_cfg.vae.scaling_factor).sample.numpy(),
+            "LPIPS": lp(_nchw(a), _nchw(b)).numpy(),
         }
     err = {k: float(np.abs(ours[k] - theirs[k]).max() / max(np.abs(theirs[k]).max(), 1e-30)) for k in ours}
     bad = {k: v for k, v in err.items() if not v < 1e-3}
@@ -236,19 +233,17 @@ def main(argv=None):
 
         def run(i):
             ctx = encode(m.tok_params, jnp.asarray(obs))
-            return jax.block_until_ready(planner(m, ctx, jnp.asarray(goal), jax.random.PRNGKey(i)).deltas)
+            return planner(m, ctx, jnp.asarray(goal), jax.random.PRNGKey(i)).deltas
         return run
-
-    nchw = lambda v: torch.from_numpy(np.ascontiguousarray(np.moveaxis(v, -1, -3)))  # noqa: E731
 
     def theirs(i):
         with torch.inference_mode():
-            return nwm_plan(models, create_diffusion, nchw(obs), nchw(goal), a.num_samples, a.len_traj, topk, i)
+            return nwm_plan(models, create_diffusion, _nchw(obs), _nchw(goal), a.num_samples, a.len_traj, topk, i)
 
     # The parts of one of NWM's prediction steps for the N candidates, and our rollout's CDiT
     # forwards alone (bench_plan.cdit_calls: a scan of 5 L forwards at N rows).
     model, ae, _ = models
-    frames = nchw(np.repeat(obs[0], a.num_samples, axis=0))
+    frames = _nchw(np.repeat(obs[0], a.num_samples, axis=0))
     lat = torch.from_numpy(np.asarray(rng.normal(size=(a.num_samples, 4, 28, 28)), np.float32))
     cond = lat[:, None].repeat(1, c, 1, 1, 1)
     y, rel = torch.zeros(a.num_samples, 3), torch.full((a.num_samples,), 1 / 128)
@@ -269,18 +264,11 @@ def main(argv=None):
     z = jnp.asarray(np.moveaxis(lat.numpy(), 1, -1))
     goals = jnp.broadcast_to(jnp.asarray(goal), (a.num_samples,) + goal.shape[1:])
     score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
-    own = {"ours: its CDiT forwards alone (float32)": lambda i: jax.block_until_ready(ours_cdit(i)),
-           "ours: decode + −LPIPS of the terminal frame (÷ L)": lambda i: jax.block_until_ready(score(scorer, z + i, goals))}
+    own = {"ours: its CDiT forwards alone (float32)": ours_cdit,
+           "ours: decode + −LPIPS of the terminal frame (÷ L)": lambda i: score(scorer, z + i, goals)}
     mine = {f"ours, {dt}": ours(dt) for dt in a.dtypes}
     fns = {**mine, "NWM": theirs, **parts, **own}
-    times = {k: [] for k in fns}
-    for f in fns.values():  # one untimed call each
-        f(0)
-    for i in range(a.rounds):
-        for name, f in fns.items():
-            t0 = time.perf_counter()
-            f(i + 1)
-            times[name].append(time.perf_counter() - t0)
+    times = interleaved(fns, a.rounds)  # one untimed call each, then the rounds in turn
     steps = a.num_samples * a.len_traj
     per = {k: np.array(v) / steps for k, v in times.items()}  # seconds per candidate-step
     for k in parts:
@@ -300,6 +288,7 @@ def main(argv=None):
     print("\n| part, per candidate-step | s, min | median |\n|---|---:|---:|")
     for k in (*parts, *own):
         print(f"| {k} | {per[k].min():.3f} | {statistics.median(per[k]):.3f} |")
+
 
 if __name__ == "__main__":
     main()

@@ -93,6 +93,18 @@ def _inputs(cfg: cdit.CDiTConfig, batch: int, seed: int = 1):
     }
 
 
+def torch_cdit(params: dict, cfg: cdit.CDiTConfig):
+    """experiments/torch_cdit.py's CDiT for cfg, in eval mode, holding our parameters (NWM's names)."""
+    torch = _torch()
+    from experiments.torch_cdit import CDiT
+
+    model = CDiT(input_size=cfg.input_size, patch_size=cfg.patch_size, in_channels=cfg.in_channels,
+                 hidden_size=cfg.hidden_size, depth=cfg.depth, num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio,
+                 context_size=cfg.context_size, learn_sigma=cfg.learn_sigma).eval()
+    model.load_state_dict({k: torch.from_numpy(np.array(v, np.float32)) for k, v in from_params(params, cfg).items()})
+    return model
+
+
 def _timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
@@ -103,13 +115,8 @@ def pair(cfg: cdit.CDiTConfig, batch: int, rounds: int, dot, torch_dtype: str = 
     """Time ours (in cfg.dtype) and torch (float32, or under CPU autocast to bfloat16) interleaved
     on the same weights and inputs; also the jnp.dot rate."""
     torch = _torch()
-    from experiments.torch_cdit import CDiT
-
     params = _random_params(cfg)
-    model = CDiT(input_size=cfg.input_size, patch_size=cfg.patch_size, in_channels=cfg.in_channels,
-                 hidden_size=cfg.hidden_size, depth=cfg.depth, num_heads=cfg.num_heads, mlp_ratio=cfg.mlp_ratio,
-                 context_size=cfg.context_size, learn_sigma=cfg.learn_sigma).eval()
-    model.load_state_dict({k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in from_params(params, cfg).items()})
+    model = torch_cdit(params, cfg)
     io = _inputs(cfg, batch)
     t_args = tuple(torch.from_numpy(io[k]) for k in INPUTS)
     j_args = tuple(jnp.asarray(_nhwc(io[k]) if k.startswith("x") else io[k]) for k in INPUTS)
