@@ -38,8 +38,8 @@ def _toml(value) -> str:
     return json.dumps(value, ensure_ascii=False)  # a JSON string / list / number / bool is valid TOML
 
 
-def prepare(target: str) -> tuple[Path, list[str]]:
-    """Write mutation/TARGET/ -> (its folder, the target's default mutant-name globs)."""
+def prepare(target: str) -> tuple[Path, dict]:
+    """Write mutation/TARGET/ -> (its folder, the target's table: file, tests, functions)."""
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
     targets = project["tool"]["mwmjax"]["mutation"]
     if target not in targets:
@@ -58,19 +58,21 @@ def prepare(target: str) -> tuple[Path, list[str]]:
         link = folder / name
         if not link.is_symlink():
             link.symlink_to(ROOT / name, target_is_directory=True)
-    return folder, list(t.get("functions", []))
+    return folder, t
+
+
+def results(folder: Path, env: dict) -> dict[str, str]:
+    """{mutant name: status} of every mutant of the last run in folder."""
+    out = subprocess.run(["mutmut", "results", "--all", "true"], cwd=folder, env=env, capture_output=True, text=True)
+    pairs = (line.strip().rpartition(": ") for line in out.stdout.splitlines())
+    return {name: status for name, _, status in pairs if name}
 
 
 def tally(folder: Path, env: dict) -> dict:
     """-> {status: count} of the last run in folder, printing the survivors."""
-    out = subprocess.run(["mutmut", "results", "--all", "true"], cwd=folder, env=env, capture_output=True, text=True)
-    counts, survivors = collections.Counter(), []
-    for line in out.stdout.splitlines():
-        name, _, status = line.strip().rpartition(": ")
-        if name:
-            counts[status] += 1
-            if status == "survived":
-                survivors.append(name)
+    statuses = results(folder, env)
+    counts = collections.Counter(statuses.values())
+    survivors = [name for name, status in statuses.items() if status == "survived"]
     killed, total = counts["killed"], sum(counts.values()) - counts["not checked"] - counts["skipped"]
     print(json.dumps(dict(counts), sort_keys=True))
     if total:
@@ -104,9 +106,7 @@ def apply_edit(text: str, old: str, new: str) -> str:
 def recheck(folder: Path, target: dict, env: dict, workers: int = 2) -> dict:
     """Apply each survivor of the last run to a fresh copy of the package and run the target's
     tests as they are now (mutmut itself would not use tests added since its run): {name: status}."""
-    survivors = [line.rpartition(": ")[0].strip() for line in
-                 subprocess.run(["mutmut", "results"], cwd=folder, env=env, capture_output=True, text=True).stdout.splitlines()
-                 if line.strip().endswith(": survived")]
+    survivors = [name for name, status in results(folder, env).items() if status == "survived"]
 
     def one(name):
         try:
@@ -141,18 +141,17 @@ def main(argv=None) -> int:
     ap.add_argument("--recheck", action="store_true",
                     help="apply each survivor of the last run to a copy of the package and run the current tests")
     a = ap.parse_args(argv)
-    folder, functions = prepare(a.target)
+    folder, target = prepare(a.target)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the mutated copy must be what tests import
     # One persistent compile cache per target, shared by its mutants: a mutant changes the traced
     # program of its own function only (a new cache key), so everything else it compiles loads.
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(folder / "jax-cache"))
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
     if a.recheck:
-        project = tomllib.loads((ROOT / "pyproject.toml").read_text())
-        recheck(folder, project["tool"]["mwmjax"]["mutation"][a.target], env)
+        recheck(folder, target, env)
         return 0
     if not a.results:
-        rc = subprocess.run(["mutmut", "run", *(a.mutants or functions)], cwd=folder, env=env).returncode
+        rc = subprocess.run(["mutmut", "run", *(a.mutants or target.get("functions", []))], cwd=folder, env=env).returncode
         if rc:
             return rc
     tally(folder, env)
