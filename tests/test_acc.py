@@ -36,6 +36,10 @@ def test_loss_matches_mwm_reference(fixtures):
     np.testing.assert_allclose(np.asarray(mse), d["mse"], rtol=1e-4)
 
 
+# a CDiT on the tiny VAE fixture's 4×4×4 latents (32×32 images)
+VAE_CDIT = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
+
+
 @pytest.fixture(scope="module")
 def tiny():
     cfg = cdit.CDiTConfig(input_size=8, in_channels=3, hidden_size=48, depth=2, num_heads=4, context_size=2)
@@ -111,7 +115,7 @@ def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
     from mwmjax.tokenizer import tokenizer_encode
 
     tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
-    cfg = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
+    cfg = VAE_CDIT
     params = cdit.init(jax.random.PRNGKey(0), cfg)
     params = jax.tree_util.tree_map_with_path(
         lambda p, a: 0.02 * jax.random.normal(jax.random.PRNGKey(len(p)), a.shape) if "final" in str(p) else a, params)
@@ -194,7 +198,7 @@ def test_lpips_clip_vae_clips_with_a_vae_tokenizer(fixtures, monkeypatch):
     """With a VAE tokenizer (the reference's case) lpips_clip "vae" clips like "always"; "never"
     does not."""
     tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
-    cfg = cdit.CDiTConfig(input_size=4, in_channels=4, hidden_size=32, depth=1, num_heads=2, context_size=2)
+    cfg = VAE_CDIT
     params = cdit.init(jax.random.PRNGKey(0), cfg)
     adapters = acc.init_state(jax.random.PRNGKey(1), params, acc.ACCConfig(lora=lora.LoRAConfig(r=4)))["lora"]
     ks = jax.random.split(jax.random.PRNGKey(2), 3)
