@@ -1,5 +1,7 @@
 """Stage II ACC + ICSD: parity with MWM's objective, one compilation for every k, LoRA-only updates."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -116,7 +118,7 @@ def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
 
     tok_params, tok_cfg = vae_tokenizer(fixtures / "vae_tiny")
     cfg = VAE_CDIT
-    params = cdit.init(jax.random.PRNGKey(0), cfg)
+    params = jax.jit(cdit.init, static_argnums=1)(jax.random.PRNGKey(0), cfg)  # compiled: faster than op by op
     params = jax.tree_util.tree_map_with_path(
         lambda p, a: 0.02 * jax.random.normal(jax.random.PRNGKey(len(p)), a.shape) if "final" in str(p) else a, params)
     c = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=0.0))
@@ -127,7 +129,7 @@ def test_acc_step_encodes_images_with_the_frozen_tokenizer(fixtures):
     images = {"obs": jax.random.uniform(ks[0], (1, 2, 32, 32, 3), minval=-1, maxval=1),
               "targets": jax.random.uniform(ks[1], (1, 1, 32, 32, 3), minval=-1, maxval=1),
               "actions": jax.random.normal(ks[2], (1, 1, 3)) * 0.3, "rel_t": jnp.full((1, 1), 1 / 128)}
-    enc = lambda a: tokenizer_encode(tok_params, tok_cfg, a.reshape((-1,) + a.shape[2:])).reshape(a.shape[:2] + (4, 4, 4))
+    enc = jax.jit(lambda a: tokenizer_encode(tok_params, tok_cfg, a.reshape((-1,) + a.shape[2:])).reshape(a.shape[:2] + (4, 4, 4)))
     latents = {"obs_latents": enc(images["obs"]), "target_latents": enc(images["targets"]), "targets": images["targets"],
                "actions": images["actions"], "rel_t": images["rel_t"]}
     key = jax.random.PRNGKey(4)
@@ -299,10 +301,13 @@ def test_reference_subset_and_dropout_per_call(tiny, monkeypatch):
     noise = jax.random.normal(jax.random.PRNGKey(8), (1, 2, 8, 8, 3))
     data = acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"])
 
-    def loss(dropout, key, k):
+    @functools.partial(jax.jit, static_argnums=0)  # compiled: faster than op by op; eager below
+    def rollout(dropout, key, k):
         cc = acc.ACCConfig(loss="l2", lora=lora.LoRAConfig(r=4, dropout=dropout))
-        return float(acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, cc, lc), data,
-                                      jnp.asarray(k), noise, key)[0])
+        return acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, cc, lc), data, k, noise,
+                                key)[0]
+
+    loss = lambda dropout, key, k: float(rollout(dropout, key, jnp.asarray(k)))  # noqa: E731
 
     # without dropout the key is irrelevant; with it two keys give two losses
     assert loss(0.0, None, 3) == loss(0.0, jax.random.PRNGKey(0), 3)

@@ -64,9 +64,13 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
     """`mwm demo --quick --ablations`, every part real but the ablations' ACC training: the sweep
     call is recorded and each of its runs gets its own copy of the Stage I model, scaled by a
     factor of its own (the slow test below trains them). So the grid, the seeds, which variants
-    share runs and the per-seed intervals are checked in the default suite."""
+    share runs and the per-seed intervals are checked in the default suite. Stage I stops at
+    step 8 of the quick config's 30 (the slow test runs them all)."""
+    import dataclasses
+
     import jax
 
+    from mwmjax import demo
     from mwmjax.config import override
     from mwmjax.model import load_model, save_model
     from mwmjax.train import sweep
@@ -88,9 +92,11 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
         return {"runs": runs}
 
     monkeypatch.setattr(sweep, "run_sweep", recorded_sweep)
+    monkeypatch.setattr(demo, "QUICK", dataclasses.replace(QUICK, stage1_steps=8))
     out = tmp_path / "report"
     assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
     _check_quick_report(out, capsys)
+    assert json.loads((out / "train" / "stage1" / "metrics.jsonl").read_text().splitlines()[-1])["step"] == 8
     ((stage, base, grid, seeds),) = calls
     abl_dir = out / "ablations"
     assert stage == "acc" and seeds == QUICK.ablation_seeds and base.acc.steps == QUICK.ablation_steps

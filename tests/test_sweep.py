@@ -7,7 +7,6 @@ over a few steps) and never bitwise; a resumed sweep runs the identical program 
 """
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -223,7 +222,7 @@ def test_cli_sweep_with_two_groups(tmp_path, capsys):
 
 SHARDED = r"""
 import os, sys, json
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
 import jax, numpy as np
 from pathlib import Path
 from mwmjax.config import override
@@ -255,8 +254,7 @@ print("ok")
 
 @pytest.mark.long
 def test_sweep_sharded_over_runs_and_data(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True,
                        timeout=900)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
 

@@ -1,7 +1,6 @@
 """The training runner: exact resume, refused checkpoints, data parallelism, both stages end to end."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -149,7 +148,7 @@ def test_cli_train(tmp_path, capsys):
 
 SHARDED = r"""
 import os, sys, json
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
 import jax, numpy as np
 from mwmjax.config import override
 from mwmjax.train import loop
@@ -170,8 +169,7 @@ print("ok")
 
 @pytest.mark.long
 def test_data_parallel_step_equals_single_device(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True, env=env,
+    r = subprocess.run([sys.executable, "-c", SHARDED, str(TINY), str(tmp_path)], capture_output=True, text=True,
                        timeout=600)
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
 
