@@ -23,10 +23,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
 # Most of the suite's time is XLA compiling hundreds of small programs that then run once or a few
 # times. LLVM's optimisation level 1 (XLA's CPU default is 2) compiles them faster and, as
-# measured, runs the suite's heaviest programs no slower: the default suite took 11.5 min with
-# the default level and OPT_MEASURED with level 1 (docs/testing.md). The programs, XLA's own passes
-# and their float semantics are the same; only LLVM's machine-code optimisation is lighter.
-# Subprocesses inherit it. Test at XLA's default with XLA_FLAGS=--xla_backend_optimization_level=2.
+# measured, runs the suite's heaviest programs no slower: on 2 cores the default suite took 11.5 min
+# at level 2 and 9.8 min at level 1 (docs/testing.md). The programs and XLA's own passes are the
+# same; LLVM optimises the machine code less (where it fuses multiply-adds differently, results may
+# differ in the last bits). Subprocesses inherit it. Test at XLA's default with
+# XLA_FLAGS=--xla_backend_optimization_level=2.
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=1").strip()
 
