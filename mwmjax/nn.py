@@ -152,14 +152,24 @@ def modulate(x, shift, scale):
     return x * (1 + scale[:, None, :]) + shift[:, None, :]
 
 
-def dot_product_attention(q, k, v) -> jax.Array:
+# On the CPU, attention runs over groups of (batch · head) rows whose float32 logits fit in about
+# this many bytes (about the L2 caches of two cores): written whole, a batch's logits go out to
+# memory and back, and at CDiT-S/2 sizes that, not the arithmetic, set the pace. Measured on 2
+# cores: the same numbers, ×1.4–1.65 faster in bf16, ×1.0–1.07 in float32 at batch 1–8
+# (docs/benchmarks.md).
+CPU_ATTENTION_CHUNK_BYTES = 4 << 20
+
+
+def dot_product_attention(q, k, v, chunk_bytes: int | None = None) -> jax.Array:
     """softmax(q·kᵀ/√d)·v; q: (B, T, heads, d), k/v: (B, S, heads, d) -> (B, T, heads, d), softmax in float32.
 
     Heads stay on the third axis, so callers split and merge them with reshapes. On a GPU this is
     `jax.nn.dot_product_attention` (cuDNN's fused attention for bf16/f16 where it applies). On the
-    CPU the contractions are written over (B, heads, T, d): in that order XLA fuses q·kᵀ, the
-    softmax and ·v into one kernel, while the einsums of `jax.nn.dot_product_attention` make it
-    transpose the (T, S) probabilities first (a copy as large as the logits).
+    CPU the contractions are written over (B·heads, T, d) rows, in groups whose (T, S) float32
+    logits take at most `chunk_bytes` together (default `CPU_ATTENTION_CHUNK_BYTES`, read at trace
+    time; one row at least), one group after another: in that order XLA fuses q·kᵀ, the softmax
+    and ·v into one kernel whose logits stay in cache (the einsums of
+    `jax.nn.dot_product_attention` make it transpose the probabilities first).
     """
     if jax.default_backend() == "gpu":
         if q.dtype in (jnp.bfloat16, jnp.float16):
@@ -168,10 +178,24 @@ def dot_product_attention(q, k, v) -> jax.Array:
             except (ValueError, NotImplementedError, RuntimeError):  # shapes or a cuDNN it cannot use
                 pass
         return jax.nn.dot_product_attention(q, k, v)
-    q, k, v = (a.transpose(0, 2, 1, 3) for a in (q, k, v))
-    logits = einsum("bhqd,bhkd->bhqk", q * (1.0 / math.sqrt(q.shape[-1])), k, out_dtype=jnp.float32)
-    w = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-    return einsum("bhqk,bhkd->bhqd", w, v).transpose(0, 2, 1, 3)
+    chunk_bytes = CPU_ATTENTION_CHUNK_BYTES if chunk_bytes is None else chunk_bytes
+    b, t, h, _ = q.shape
+    n, s = b * h, k.shape[1]
+    rows = [a.transpose(0, 2, 1, 3).reshape((n,) + a.shape[1:2] + a.shape[3:]) for a in (q, k, v)]
+    group = max(1, min(n, chunk_bytes // (4 * t * s)))
+    while n % group:  # the largest group size that divides the rows
+        group -= 1
+    if group == n:
+        out = _attention_rows(*rows)
+    else:
+        out = jax.lax.map(lambda g: _attention_rows(*g), [a.reshape((n // group, group) + a.shape[1:]) for a in rows])
+    return out.reshape(b, h, t, v.shape[-1]).transpose(0, 2, 1, 3)
+
+
+def _attention_rows(q, k, v) -> jax.Array:
+    """q: (N, T, d), k/v: (N, S, d) -> (N, T, d), softmax in float32."""
+    logits = einsum("nqd,nkd->nqk", q * (1.0 / math.sqrt(q.shape[-1])), k, out_dtype=jnp.float32)
+    return einsum("nqk,nkd->nqd", jax.nn.softmax(logits, axis=-1).astype(v.dtype), v)
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:
