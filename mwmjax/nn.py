@@ -155,8 +155,8 @@ def modulate(x, shift, scale):
 # On the CPU, attention runs over groups of (batch · head) rows whose float32 logits fit in about
 # this many bytes (about the L2 caches of two cores): written whole, a batch's logits go out to
 # memory and back, and at CDiT-S/2 sizes that, not the arithmetic, set the pace. Measured on 2
-# cores (docs/benchmarks.md): the same numbers; CDiT forwards ×1.46–1.61 faster in bf16 and
-# ×1.0–1.07 in float32 at batch 1–8; a CDiT-S/2 gradient ×1.04 in bf16 but ×0.91 in float32.
+# cores (docs/benchmarks.md): the same numbers; CDiT forwards ×1.46–1.61 faster in bf16 (batch 8)
+# and ×1.0–1.07 in float32 (batch 1–8); a CDiT-S/2 gradient ×1.04 in bf16 but ×0.91 in float32.
 CPU_ATTENTION_CHUNK_BYTES = 4 << 20
 
 
