@@ -196,6 +196,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--nwm-repo", type=Path, required=True, help="a checkout of facebookresearch/nwm")
     ap.add_argument("--num-samples", type=int, default=2, help="CEM candidates N (>= 2)")
+    ap.add_argument("--more-samples", type=int, default=8,
+                    help="a larger N at which our planner and NWM's step parts are also timed (0: none)")
     ap.add_argument("--len-traj", type=int, default=8, help="plan steps L")
     ap.add_argument("--rounds", type=int, default=2, help="timed rounds (after one untimed call each)")
     ap.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
@@ -212,24 +214,25 @@ def main(argv=None):
     print("same networks, max relative |torch − ours|: " + ", ".join(f"{k} {v:.1e}" for k, v in err.items()))
 
     rng = np.random.default_rng(0)
-    c = wm.cfg.context_size
+    c, L = wm.cfg.context_size, a.len_traj
     obs = rng.uniform(-1, 1, (1, c, IMAGE, IMAGE, 3)).astype(np.float32)
     goal = rng.uniform(-1, 1, (1, IMAGE, IMAGE, 3)).astype(np.float32)
-    topk = max(2, a.num_samples // 2)  # the refit takes a std
-    cfg = P.CEMConfig(num_samples=a.num_samples, topk=topk, iterations=1, repeats=1, len_traj=a.len_traj,
-                      sampler=SamplerConfig("ddim", 5), final_rollout=False)
     scorer = P.LPIPSScorer(lpips_params)
     encode = jax.jit(lambda p, x: jax.vmap(lambda f: tokenizer_encode(p, wm.tok_cfg, f))(x))  # (E, 4, H, W, 3) -> latents
     ctx = encode(wm.tok_params, jnp.asarray(obs))
+    sizes = [a.num_samples] + ([a.more_samples] if a.more_samples > a.num_samples else [])
     compile_s, planners = {}, {}
-    for dt in a.dtypes:
-        m = wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt))
-        t0 = time.perf_counter()
-        planners[dt] = m, P.Planner(m, cfg, scorer, ctx, jnp.asarray(goal))
-        compile_s[dt] = time.perf_counter() - t0
+    for n in sizes:
+        cfg = P.CEMConfig(num_samples=n, topk=max(2, n // 2), iterations=1, repeats=1, len_traj=L,  # the refit takes a std
+                          sampler=SamplerConfig("ddim", 5), final_rollout=False)
+        for dt in a.dtypes:
+            m = wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt))
+            t0 = time.perf_counter()
+            planners[n, dt] = m, P.Planner(m, cfg, scorer, ctx, jnp.asarray(goal))
+            compile_s[f"{dt} N={n}"] = time.perf_counter() - t0
 
-    def ours(dt):
-        m, planner = planners[dt]
+    def ours(n, dt):
+        m, planner = planners[n, dt]
 
         def run(i):
             ctx = encode(m.tok_params, jnp.asarray(obs))
@@ -237,57 +240,71 @@ def main(argv=None):
         return run
 
     def theirs(i):
+        n = a.num_samples
         with torch.inference_mode():
-            return nwm_plan(models, create_diffusion, _nchw(obs), _nchw(goal), a.num_samples, a.len_traj, topk, i)
+            return nwm_plan(models, create_diffusion, _nchw(obs), _nchw(goal), n, L, max(2, n // 2), i)
 
-    # The parts of one of NWM's prediction steps for the N candidates, and our rollout's CDiT
-    # forwards alone (bench_plan.cdit_calls: a scan of 5 L forwards at N rows).
+    # The parts of one of NWM's prediction steps for n candidates, our rollout's CDiT forwards
+    # alone (bench_plan.cdit_calls: a scan of 5 L forwards at N rows) and the rest of our plan.
     model, ae, _ = models
-    frames = _nchw(np.repeat(obs[0], a.num_samples, axis=0))
-    lat = torch.from_numpy(np.asarray(rng.normal(size=(a.num_samples, 4, 28, 28)), np.float32))
-    cond = lat[:, None].repeat(1, c, 1, 1, 1)
-    y, rel = torch.zeros(a.num_samples, 3), torch.full((a.num_samples,), 1 / 128)
 
-    def nwm_part(fn):
-        def run(i):
-            with torch.inference_mode():
-                return fn()
-        return run
+    def nwm_parts(n):
+        frames = _nchw(np.repeat(obs[0], n, axis=0))
+        lat = torch.from_numpy(np.asarray(rng.normal(size=(n, 4, 28, 28)), np.float32))
+        cond = lat[:, None].repeat(1, c, 1, 1, 1)
+        y, rel = torch.zeros(n, 3), torch.full((n,), 1 / 128)
 
-    parts = {
-        "NWM: VAE-encode the 4 context frames": nwm_part(lambda: ae.encode(frames).latent_dist.sample()),
-        "NWM: 5 CDiT forwards": nwm_part(lambda: [model(lat, torch.full((a.num_samples,), t), y, cond, rel)
-                                                  for t in (999, 799, 599, 399, 199)]),
-        "NWM: VAE-decode the frame": nwm_part(lambda: ae.decode(lat).sample),
-    }
-    ours_cdit = cdit_calls(wm, a.num_samples, 5 * a.len_traj)
-    z = jnp.asarray(np.moveaxis(lat.numpy(), 1, -1))
-    goals = jnp.broadcast_to(jnp.asarray(goal), (a.num_samples,) + goal.shape[1:])
+        def part(fn):
+            def run(i):
+                with torch.inference_mode():
+                    return fn()
+            return run
+        return {
+            f"NWM: VAE-encode the 4 context frames, N={n}": part(lambda: ae.encode(frames).latent_dist.sample()),
+            f"NWM: 5 CDiT forwards, N={n}": part(lambda: [model(lat, torch.full((n,), t), y, cond, rel)
+                                                        for t in (999, 799, 599, 399, 199)]),
+            f"NWM: VAE-decode the frame, N={n}": part(lambda: ae.decode(lat).sample),
+        }
+
+    n0 = a.num_samples
+    z = jnp.asarray(rng.normal(size=(n0, 28, 28, 4)), jnp.float32)
+    goals = jnp.broadcast_to(jnp.asarray(goal), (n0,) + goal.shape[1:])
     score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
-    own = {"ours: its CDiT forwards alone (float32)": ours_cdit,
-           "ours: decode + −LPIPS of the terminal frame (÷ L)": lambda i: score(scorer, z + i, goals)}
-    mine = {f"ours, {dt}": ours(dt) for dt in a.dtypes}
-    fns = {**mine, "NWM": theirs, **parts, **own}
-    times = interleaved(fns, a.rounds)  # one untimed call each, then the rounds in turn
-    steps = a.num_samples * a.len_traj
-    per = {k: np.array(v) / steps for k, v in times.items()}  # seconds per candidate-step
-    for k in parts:
-        per[k] = np.array(times[k]) / a.num_samples  # one step's part, per candidate
-    n = per["NWM"]
+    own = {f"ours: CDiT forwards alone ({dt})": cdit_calls(wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt)), n0, 5 * L)
+           for dt in a.dtypes}
+    own["ours: decode + −LPIPS of the terminal frame (÷ L)"] = lambda i: score(scorer, z + i, goals)
+    own["ours: encode the 4 context images, once a plan (÷ N·L)"] = lambda i: encode(wm.tok_params, jnp.asarray(obs) + 0 * i)
+    mine = {(n, dt): ours(n, dt) for n in sizes for dt in a.dtypes}
+    parts_of = {n: nwm_parts(n) for n in sizes}
+    parts = {k: f for n in sizes for k, f in parts_of[n].items()}
+    fns = {**{f"ours {k}": f for k, f in mine.items()}, "NWM": theirs, **parts, **own}
+    times = {k: np.array(v) for k, v in interleaved(fns, a.rounds).items()}  # one untimed call each, then rounds in turn
+
+    # seconds per candidate-step
+    nwm = times["NWM"] / (n0 * L)
+    nwm_sum = {n: sum(times[k] for k in parts_of[n]) / n for n in sizes}  # one step of n candidates, per candidate
     compiled = ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items())
-    print(f"\nCEM, CDiT-S/2 + SD-VAE {IMAGE}, DDIM 5, {a.num_samples} candidates × {a.len_traj} steps, −LPIPS, "
-          f"{a.rounds} rounds interleaved; torch {torch.__version__} ({torch.get_num_threads()} threads), jax "
-          f"{jax.__version__} on {jax.devices()[0].device_kind}; our compile ({compiled}) not included\n")
-    print("| planner | s per candidate-step, min | median | NWM ÷ ours, min | median |")
-    print("|---|---:|---:|---:|---:|")
-    print(f"| NWM's loop (PyTorch, eager, float32) | {n.min():.3f} | {statistics.median(n):.3f} | | |")
-    for k in mine:
-        o = per[k]
-        print(f"| {k} (`plan.Planner`) | {o.min():.3f} | {statistics.median(o):.3f} | {n.min() / o.min():.1f} | "
-              f"{statistics.median(n) / statistics.median(o):.1f} |")
-    print("\n| part, per candidate-step | s, min | median |\n|---|---:|---:|")
-    for k in (*parts, *own):
-        print(f"| {k} | {per[k].min():.3f} | {statistics.median(per[k]):.3f} |")
+    print(f"\nCEM, CDiT-S/2 + SD-VAE {IMAGE}, DDIM 5, N candidates × {L} steps, −LPIPS, {a.rounds} rounds "
+          f"interleaved; torch {torch.__version__} ({torch.get_num_threads()} threads), jax {jax.__version__} on "
+          f"{jax.devices()[0].device_kind}; our compile ({compiled}) not included\n")
+    print("| planner | N | s per candidate-step, min | median | NWM ÷ ours, min | median |")
+    print("|---|---:|---:|---:|---:|---:|")
+    print(f"| NWM's loop (PyTorch, eager, float32) | {n0} | {nwm.min():.3f} | {statistics.median(nwm):.3f} | | |")
+    for n in sizes:
+        ref, what = (nwm, "loop") if n == n0 else (nwm_sum[n], "step parts")
+        if n != n0:
+            print(f"| NWM's step parts, summed (float32) | {n} | {ref.min():.3f} | {statistics.median(ref):.3f} | | |")
+        for dt in a.dtypes:
+            o = times[f"ours {(n, dt)}"] / (n * L)
+            print(f"| ours, {dt} (`plan.Planner`) vs NWM's {what} | {n} | {o.min():.3f} | {statistics.median(o):.3f} | "
+                  f"{ref.min() / o.min():.1f} | {statistics.median(ref) / statistics.median(o):.1f} |")
+    print(f"\n| part, per candidate-step (N={n0} unless named) | s, min | median |\n|---|---:|---:|")
+    for n in sizes:
+        for k in parts_of[n]:
+            print(f"| {k} | {(times[k] / n).min():.3f} | {statistics.median(times[k] / n):.3f} |")
+    per_own = {k: times[k] / (n0 * L) for k in own}
+    for k, v in per_own.items():
+        print(f"| {k} | {v.min():.3f} | {statistics.median(v):.3f} |")
 
 
 if __name__ == "__main__":

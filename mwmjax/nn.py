@@ -97,21 +97,65 @@ def linear(p: Params, x: jax.Array) -> jax.Array:
     return y
 
 
+# On the CPU a low-precision convolution runs as one bf16 matmul per kernel tap (float32
+# accumulation), over bands of output rows whose float32 accumulator fits in about this many
+# bytes, so the nine partial sums of a 3×3 stay in cache. XLA's own CPU convolution does not
+# reach the bf16 matrix units: on 2 AMX cores it ran the SD-VAE decoder at 224 no faster in bf16
+# than in float32, and this form ×1.9 faster (docs/benchmarks.md).
+CPU_CONV_BAND_BYTES = 2 << 20
+
+
 def conv2d(p: Params, x: jax.Array, stride: int = 1, padding="SAME") -> jax.Array:
     """x: (B, H, W, Cin) -> (B, H', W', Cout). `padding` is "SAME", "VALID", an int (symmetric)
-    or ((top, bottom), (left, right))."""
+    or ((top, bottom), (left, right)). Low-precision x accumulates in float32 and rounds once
+    (`matmul`'s rule)."""
     if isinstance(padding, int):
         padding = ((padding, padding), (padding, padding))
-    y = jax.lax.conv_general_dilated(
-        x,
-        p["kernel"].astype(x.dtype),
-        window_strides=(stride, stride),
-        padding=padding,
-        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-    )
+    w = p["kernel"].astype(x.dtype)
+    if x.dtype not in _LOW_PRECISION:
+        y = jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        return y + p["bias"].astype(x.dtype) if "bias" in p else y
+    if jax.default_backend() == "cpu":
+        y = _conv_taps(x, w, stride, padding)
+    else:
+        y = jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                         preferred_element_type=jnp.float32)
     if "bias" in p:
-        y = y + p["bias"].astype(x.dtype)
-    return y
+        y = y + p["bias"].astype(jnp.float32)
+    return y.astype(x.dtype)
+
+
+def _conv_taps(x, w, stride: int, padding, band_bytes: int | None = None) -> jax.Array:
+    """The convolution as Σ over kernel taps (i, j) of x[rows·s + i, cols·s + j] @ w[i, j],
+    float32 result; output rows in bands of at most `band_bytes` (default `CPU_CONV_BAND_BYTES`)
+    of accumulator, one band after another."""
+    kh, kw, _, cout = w.shape
+    if isinstance(padding, str):
+        padding = jax.lax.padtype_to_pads(x.shape[1:3], (kh, kw), (stride, stride), padding)
+    xp = jnp.pad(x, ((0, 0), tuple(padding[0]), tuple(padding[1]), (0, 0)))
+    b, hp, wp, _ = xp.shape
+    ho, wo = (hp - kh) // stride + 1, (wp - kw) // stride + 1
+
+    def band(rows_in, n_rows):  # rows_in: (B, (n_rows - 1)·s + kh, Wp, Cin) -> (B, n_rows, Wo, Cout)
+        out = None
+        for i in range(kh):
+            for j in range(kw):
+                tap = jax.lax.slice(rows_in, (0, i, j, 0), (b, i + (n_rows - 1) * stride + 1, j + (wo - 1) * stride + 1,
+                                                             rows_in.shape[3]), (1, stride, stride, 1))
+                y = jnp.einsum("bhwc,co->bhwo", tap, w[i, j], preferred_element_type=jnp.float32)
+                out = y if out is None else out + y
+        return out
+
+    budget = CPU_CONV_BAND_BYTES if band_bytes is None else band_bytes
+    rows = max(1, min(ho, budget // (4 * b * wo * cout)))
+    while ho % rows:  # the largest band that divides the output rows
+        rows -= 1
+    if rows == ho:
+        return band(xp[:, : (ho - 1) * stride + kh], ho)
+    span = (rows - 1) * stride + kh
+    starts = jnp.arange(ho // rows) * (rows * stride)
+    out = jax.lax.map(lambda r0: band(jax.lax.dynamic_slice_in_dim(xp, r0, span, axis=1), rows), starts)
+    return jnp.moveaxis(out, 0, 1).reshape(b, ho, wo, cout)
 
 
 def layer_norm(x: jax.Array, eps: float = 1e-6, scale=None, bias=None) -> jax.Array:

@@ -19,6 +19,7 @@ from mwmjax import config, nn, vae
 from mwmjax.errors import MWMError
 
 KINDS = ("vae", "pixel")
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,7 +28,10 @@ class TokenizerConfig:
     folder its weights were loaded from (the default of `load_tokenizer`). A run config may give
     `vae_path` alone: `resolve_tokenizer` reads the architecture from the folder.
     kind "pixel": images are average-pooled by `pool`, rearranged by `space_to_depth` s
-    ((H, W, 3) -> (H/s, W/s, 3s²)) and multiplied by `scale`."""
+    ((H, W, 3) -> (H/s, W/s, 3s²)) and multiplied by `scale`.
+    `dtype` is the dtype of the VAE's convolution and projection operands ("bfloat16": bf16
+    products accumulated in float32; weights, activations, latents and images stay float32); the
+    pixel tokenizer ignores it."""
 
     kind: str = "pixel"
     space_to_depth: int = 1
@@ -35,10 +39,13 @@ class TokenizerConfig:
     scale: float = 1.0
     vae: vae.VAEConfig | None = None
     vae_path: str | None = None
+    dtype: str = "float32"
 
     def __post_init__(self):
         if self.kind not in KINDS:
             raise MWMError(f"tokenizer kind must be one of {KINDS}, got {self.kind!r}")
+        if self.dtype not in DTYPES:
+            raise MWMError(f"tokenizer dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
         if self.kind == "vae" and self.vae is None and not self.vae_path:
             raise MWMError("a 'vae' tokenizer needs its VAE config or vae_path, a diffusers AutoencoderKL folder "
                            "(e.g. sd-vae-ft-ema); build it with vae_tokenizer(path)")
@@ -142,7 +149,7 @@ def tokenizer_encode(tok_params: dict, tok_cfg: TokenizerConfig, images: jax.Arr
     latent_shape(tok_cfg, images.shape[1:3])
     if tok_cfg.kind == "vae":
         v = _vae(tok_cfg)
-        mean, logvar = vae.encode(tok_params, v, images)
+        mean, logvar = vae.encode(tok_params, v, images, DTYPES[tok_cfg.dtype])
         z = mean if key is None else vae.sample_latent(key, mean, logvar)
         if v.shift_factor is not None:
             z = z - v.shift_factor
@@ -158,7 +165,7 @@ def tokenizer_decode(tok_params: dict, tok_cfg: TokenizerConfig, latents: jax.Ar
         z = latents / v.scaling_factor
         if v.shift_factor is not None:
             z = z + v.shift_factor
-        return vae.decode(tok_params, v, z)
+        return vae.decode(tok_params, v, z, DTYPES[tok_cfg.dtype])
     x = depth_to_space(latents / tok_cfg.scale, tok_cfg.space_to_depth)
     if tok_cfg.pool > 1:
         x = jnp.repeat(jnp.repeat(x, tok_cfg.pool, axis=1), tok_cfg.pool, axis=2)

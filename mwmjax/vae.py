@@ -168,32 +168,40 @@ def init_vae(key, cfg: VAEConfig) -> dict:
 
 
 # ---------------------------------------------------------------------------- forward
+# `dt` is the dtype of the convolutions' and projections' operands. Activations, norms and
+# residual sums stay float32 and each product accumulates in float32. On the SD-VAE at 224
+# (random weights, 2 AMX cores) bf16 ran the decoder ×2.1 and the encoder ×1.9 faster, 0.65 % and
+# 0.29 % of the largest output off float32; a bf16 residual stream instead was slower and 1.0 % off.
+def _conv(p, x, dt, **kw):
+    return nn.conv2d(p, x.astype(dt), **kw).astype(jnp.float32)
+
+
 def _gn_silu(p, x, groups):
     return nn.silu(nn.group_norm(p, x, groups, GN_EPS))
 
 
-def _resnet(p: dict, x: jax.Array, groups: int) -> jax.Array:
-    h = nn.conv2d(p["conv1"], _gn_silu(p["norm1"], x, groups), padding=1)
-    h = nn.conv2d(p["conv2"], _gn_silu(p["norm2"], h, groups), padding=1)
+def _resnet(p: dict, x: jax.Array, groups: int, dt) -> jax.Array:
+    h = _conv(p["conv1"], _gn_silu(p["norm1"], x, groups), dt, padding=1)
+    h = _conv(p["conv2"], _gn_silu(p["norm2"], h, groups), dt, padding=1)
     if "conv_shortcut" in p:
-        x = nn.conv2d(p["conv_shortcut"], x, padding=0)
+        x = _conv(p["conv_shortcut"], x, dt, padding=0)
     return x + h
 
 
-def _attention(p: dict, x: jax.Array, groups: int) -> jax.Array:
+def _attention(p: dict, x: jax.Array, groups: int, dt) -> jax.Array:
     """diffusers' VAE mid-block Attention: one head of width C over the H·W tokens, residual."""
     b, h, w, c = x.shape
-    t = nn.group_norm(p["group_norm"], x, groups, GN_EPS).reshape(b, h * w, 1, c)
+    t = nn.group_norm(p["group_norm"], x, groups, GN_EPS).reshape(b, h * w, 1, c).astype(dt)
     q, k, v = (nn.linear(p[n], t) for n in ("to_q", "to_k", "to_v"))
     o = nn.dot_product_attention(q, k, v)[:, :, 0]
-    return x + nn.linear(p["to_out"], o).reshape(b, h, w, c)
+    return x + nn.linear(p["to_out"], o).reshape(b, h, w, c).astype(jnp.float32)
 
 
-def _mid(p: dict, x: jax.Array, groups: int) -> jax.Array:
-    x = _resnet(p["resnets"][0], x, groups)
+def _mid(p: dict, x: jax.Array, groups: int, dt) -> jax.Array:
+    x = _resnet(p["resnets"][0], x, groups, dt)
     if "attention" in p:
-        x = _attention(p["attention"], x, groups)
-    return _resnet(p["resnets"][1], x, groups)
+        x = _attention(p["attention"], x, groups, dt)
+    return _resnet(p["resnets"][1], x, groups, dt)
 
 
 def _check_image(cfg: VAEConfig, images: jax.Array) -> None:
@@ -204,21 +212,22 @@ def _check_image(cfg: VAEConfig, images: jax.Array) -> None:
         )
 
 
-def encode(params: dict, cfg: VAEConfig, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+def encode(params: dict, cfg: VAEConfig, images: jax.Array, dtype=jnp.float32) -> tuple[jax.Array, jax.Array]:
     """images: (B, H, W, 3) in [-1, 1] -> posterior (mean, logvar), each (B, H/f, W/f, latent_channels),
-    unscaled; logvar clipped to [-30, 20] as diffusers' DiagonalGaussianDistribution does."""
+    unscaled, float32; logvar clipped to [-30, 20] as diffusers' DiagonalGaussianDistribution does.
+    `dtype`: the operand dtype of the convolutions and projections (float32 accumulation)."""
     _check_image(cfg, images)
-    p, g = params["encoder"], cfg.norm_num_groups
-    x = nn.conv2d(p["conv_in"], images, padding=1)
+    p, g, dt = params["encoder"], cfg.norm_num_groups, dtype
+    x = _conv(p["conv_in"], images.astype(jnp.float32), dt, padding=1)
     for blk in p["down_blocks"]:
         for r in blk["resnets"]:
-            x = _resnet(r, x, g)
+            x = _resnet(r, x, g, dt)
         if "downsample" in blk:
-            x = nn.conv2d(blk["downsample"], x, stride=2, padding=((0, 1), (0, 1)))
-    x = _mid(p["mid"], x, g)
-    x = nn.conv2d(p["conv_out"], _gn_silu(p["norm_out"], x, g), padding=1)
+            x = _conv(blk["downsample"], x, dt, stride=2, padding=((0, 1), (0, 1)))
+    x = _mid(p["mid"], x, g, dt)
+    x = _conv(p["conv_out"], _gn_silu(p["norm_out"], x, g), dt, padding=1)
     if "quant_conv" in params:
-        x = nn.conv2d(params["quant_conv"], x, padding=0)
+        x = _conv(params["quant_conv"], x, dt, padding=0)
     mean, logvar = jnp.split(x, 2, axis=-1)
     return mean, jnp.clip(logvar, -30.0, 20.0)
 
@@ -229,22 +238,24 @@ def sample_latent(key, mean: jax.Array, logvar: jax.Array) -> jax.Array:
     return mean + jnp.exp(0.5 * logvar) * eps
 
 
-def decode(params: dict, cfg: VAEConfig, latents: jax.Array) -> jax.Array:
-    """latents: (B, h, w, latent_channels), unscaled -> images (B, h·f, w·f, 3), not clipped."""
+def decode(params: dict, cfg: VAEConfig, latents: jax.Array, dtype=jnp.float32) -> jax.Array:
+    """latents: (B, h, w, latent_channels), unscaled -> images (B, h·f, w·f, 3), float32, not
+    clipped. `dtype` as in `encode`."""
     if latents.ndim != 4 or latents.shape[-1] != cfg.latent_channels:
         raise MWMError(f"VAE latents must be (B, h, w, {cfg.latent_channels}); got {latents.shape}")
-    p, g = params["decoder"], cfg.norm_num_groups
-    z = latents
+    p, g, dt = params["decoder"], cfg.norm_num_groups, dtype
+    z = latents.astype(jnp.float32)
     if "post_quant_conv" in params:
-        z = nn.conv2d(params["post_quant_conv"], z, padding=0)
-    x = nn.conv2d(p["conv_in"], z, padding=1)
-    x = _mid(p["mid"], x, g)
+        z = _conv(params["post_quant_conv"], z, dt, padding=0)
+    x = _conv(p["conv_in"], z, dt, padding=1)
+    x = _mid(p["mid"], x, g, dt)
     for blk in p["up_blocks"]:
         for r in blk["resnets"]:
-            x = _resnet(r, x, g)
+            x = _resnet(r, x, g, dt)
         if "upsample" in blk:
-            x = nn.conv2d(blk["upsample"], nn.upsample_nearest2x(x), padding=1)
-    return nn.conv2d(p["conv_out"], _gn_silu(p["norm_out"], x, g), padding=1)
+            # upsample in the operand dtype: the copy it makes is then half the bytes
+            x = _conv(blk["upsample"], nn.upsample_nearest2x(x.astype(dt)), dt, padding=1)
+    return _conv(p["conv_out"], _gn_silu(p["norm_out"], x, g), dt, padding=1)
 
 
 # ---------------------------------------------------------------------------- loading

@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mwmjax import nn
 
@@ -54,3 +56,44 @@ def test_attention_is_the_softmax_of_scaled_scores():
         jaxpr = jax.make_jaxpr(f)(q, k, v)
         scans = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
         assert [e.params["length"] for e in scans] == ([groups] if groups > 1 else []), chunk
+
+
+def _lax_conv(x, w, stride, padding):
+    return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@settings(max_examples=12, deadline=None)
+@given(k=st.sampled_from([1, 3, 5]), stride=st.sampled_from([1, 2, 4]), hw=st.tuples(st.integers(5, 13), st.integers(5, 13)),
+       pad=st.sampled_from(["SAME", "VALID", ((1, 1), (1, 1)), ((0, 1), (0, 1)), ((2, 0), (1, 2))]),
+       band=st.sampled_from([1, 200, None]), seed=st.integers(0, 2**16))
+def test_conv_as_kernel_taps_is_the_convolution_and_its_gradient(k, stride, hw, pad, band, seed):
+    """The low-precision CPU form (a matmul per kernel tap, output rows in bands) computes XLA's
+    convolution, and so does its VJP, for any kernel, stride, padding and band size."""
+    kx, kw, kg = jax.random.split(jax.random.PRNGKey(seed), 3)
+    x, w = jax.random.normal(kx, (2,) + hw + (3,)), jax.random.normal(kw, (k, k, 3, 4))
+    ours = lambda x, w: nn._conv_taps(x, w, stride, pad, band)  # noqa: E731
+    want = _lax_conv(x, w, stride, pad)
+    got, vjp = jax.vjp(ours, x, w)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    g = jax.random.normal(kg, want.shape)
+    for a, b in zip(vjp(g), jax.vjp(lambda x, w: _lax_conv(x, w, stride, pad), x, w)[1](g)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_conv_taps_go_in_bands_that_fit_the_budget():
+    x, w = jnp.ones((2, 12, 6, 3)), jnp.ones((3, 3, 3, 5))
+    row = 4 * 2 * 6 * 5  # bytes of one output row's float32 accumulator, both images
+    for budget, bands in ((1, 12), (row, 12), (5 * row, 3), (12 * row, 1)):  # 5 rows -> 4, the largest divisor of 12
+        jaxpr = jax.make_jaxpr(lambda x, w: nn._conv_taps(x, w, 1, "SAME", budget))(x, w)  # noqa: B023
+        assert [e.params["length"] for e in jaxpr.eqns if e.primitive.name == "scan"] == ([bands] if bands > 1 else [])
+
+
+@pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
+def test_low_precision_conv_rounds_the_float32_convolution_once(dtype):
+    kx, kw, kb = jax.random.split(jax.random.PRNGKey(2), 3)
+    x = jax.random.normal(kx, (2, 14, 14, 64)).astype(dtype)
+    p = {"kernel": jax.random.normal(kw, (3, 3, 64, 8)).astype(dtype).astype(jnp.float32), "bias": jax.random.normal(kb, (8,))}
+    exact = _lax_conv(x.astype(jnp.float32), p["kernel"], 2, ((0, 1), (0, 1))) + p["bias"]
+    out = nn.conv2d(p, x, stride=2, padding=((0, 1), (0, 1)))
+    assert out.dtype == dtype
+    np.testing.assert_allclose(np.asarray(out, np.float32), exact, rtol=2.0 ** -7 if dtype == jnp.bfloat16 else 2.0 ** -10, atol=1e-3)

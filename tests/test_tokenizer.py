@@ -97,9 +97,25 @@ def test_vae_shift_factor_is_inverted(vae_tok, images):
     np.testing.assert_allclose(tk.tokenizer_decode(params, shifted, z), vae.decode(params, cfg.vae, mean), atol=1e-5)
 
 
-@pytest.mark.parametrize("which", ["pixel", "vae"])
+def test_vae_in_bfloat16_is_float32_within_bf16_rounding(vae_tok, images):
+    """dtype "bfloat16" runs the VAE in bf16 (float32 accumulation): float32 latents and images,
+    close to the float32 VAE's, and not the same numbers (the setting takes effect). This tiny
+    untrained VAE amplifies rounding (4 % of the largest pixel; the SD-VAE at 224, under 1 %)."""
+    params, cfg = vae_tok
+    low = dataclasses.replace(cfg, dtype="bfloat16")
+    z, z16 = (jax.jit(tk.tokenizer_encode, static_argnums=1)(params, c, images) for c in (cfg, low))
+    x, x16 = (jax.jit(tk.tokenizer_decode, static_argnums=1)(params, c, z) for c in (cfg, low))
+    assert z16.dtype == x16.dtype == jnp.float32
+    for a, b in ((z16, z), (x16, x)):
+        rel = float(jnp.abs(a - b).max() / jnp.abs(b).max())
+        assert 0 < rel < 0.06, rel
+
+
+@pytest.mark.parametrize("which", ["pixel", "vae", "vae-bf16"])
 def test_config_round_trips_through_json(which, vae_tok):
     cfg = tk.pixel_tokenizer(space_to_depth=2, pool=2, scale=0.7) if which == "pixel" else vae_tok[1]
+    if which == "vae-bf16":
+        cfg = dataclasses.replace(cfg, dtype="bfloat16")
     back = tk.TokenizerConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert back == cfg
     hash(back)
@@ -112,6 +128,8 @@ def test_config_errors():
         tk.TokenizerConfig(kind="vae")
     with pytest.raises(MWMError, match="unknown fields"):
         tk.TokenizerConfig.from_dict({"kind": "pixel", "patch": 2})
+    with pytest.raises(MWMError, match="tokenizer dtype must be one of"):
+        tk.TokenizerConfig(kind="pixel", dtype="bf16")
 
 
 def test_load_tokenizer(vae_tok, fixtures, tmp_path):
