@@ -21,8 +21,11 @@ checks that the three torch networks compute what ours compute on the same weigh
 planner runs the CDiT under `torch.compile` on a GPU; here it runs eagerly on the CPU.
 
 Our side is `plan.Planner` for the same setting, plus encoding the episode's 4 context images once
-(our rollouts stay in latent space). The two are timed interleaved (ours, NWM's, ours, ...), so
-load from other jobs hits both alike; the table gives seconds per candidate-step (plan seconds /
+(our rollouts stay in latent space), with the CDiT and the SD-VAE in each of `--dtypes`. That
+once-a-plan encoding weighs 1/(N·L) per candidate-step: `--more-samples` times our planner again
+at a larger N, beside NWM's prediction step at that N (its three parts, each timed alone; every
+candidate of NWM's re-encodes its own context). The two are timed interleaved (ours, NWM's, ours,
+...), so load from other jobs hits both alike; the table gives seconds per candidate-step (plan seconds /
 (N × L)) and NWM's ÷ ours.
 """
 
@@ -201,7 +204,8 @@ def main(argv=None):
     ap.add_argument("--len-traj", type=int, default=8, help="plan steps L")
     ap.add_argument("--rounds", type=int, default=2, help="timed rounds (after one untimed call each)")
     ap.add_argument("--dtypes", nargs="+", default=["float32"], choices=["float32", "bfloat16"],
-                    help="our CDiT's compute dtypes, one row each (NWM's loop runs float32 on a CPU: its autocast is CUDA's)")
+                    help="compute dtypes of our CDiT and SD-VAE, one row each "
+                         "(NWM's loop runs float32 on a CPU: its autocast is CUDA's)")
     a = ap.parse_args(argv)
     create_diffusion = _nwm_diffusion(a.nwm_repo.resolve())
     torch = _torch()
@@ -218,15 +222,19 @@ def main(argv=None):
     obs = rng.uniform(-1, 1, (1, c, IMAGE, IMAGE, 3)).astype(np.float32)
     goal = rng.uniform(-1, 1, (1, IMAGE, IMAGE, 3)).astype(np.float32)
     scorer = P.LPIPSScorer(lpips_params)
-    encode = jax.jit(lambda p, x: jax.vmap(lambda f: tokenizer_encode(p, wm.tok_cfg, f))(x))  # (E, 4, H, W, 3) -> latents
-    ctx = encode(wm.tok_params, jnp.asarray(obs))
+    # (E, 4, H, W, 3) -> latents
+    encode = jax.jit(lambda p, tc, x: jax.vmap(lambda f: tokenizer_encode(p, tc, f))(x), static_argnums=1)
+    ctx = encode(wm.tok_params, wm.tok_cfg, jnp.asarray(obs))
+
+    def in_dtype(dt):  # the CDiT and the SD-VAE computing in dt
+        return wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt), tok_cfg=dataclasses.replace(wm.tok_cfg, dtype=dt))
     sizes = [a.num_samples] + ([a.more_samples] if a.more_samples > a.num_samples else [])
     compile_s, planners = {}, {}
     for n in sizes:
         cfg = P.CEMConfig(num_samples=n, topk=max(2, n // 2), iterations=1, repeats=1, len_traj=L,  # the refit takes a std
                           sampler=SamplerConfig("ddim", 5), final_rollout=False)
         for dt in a.dtypes:
-            m = wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt))
+            m = in_dtype(dt)
             t0 = time.perf_counter()
             planners[n, dt] = m, P.Planner(m, cfg, scorer, ctx, jnp.asarray(goal))
             compile_s[f"{dt} N={n}"] = time.perf_counter() - t0
@@ -235,7 +243,7 @@ def main(argv=None):
         m, planner = planners[n, dt]
 
         def run(i):
-            ctx = encode(m.tok_params, jnp.asarray(obs))
+            ctx = encode(m.tok_params, m.tok_cfg, jnp.asarray(obs))
             return planner(m, ctx, jnp.asarray(goal), jax.random.PRNGKey(i)).deltas
         return run
 
@@ -269,11 +277,14 @@ def main(argv=None):
     n0 = a.num_samples
     z = jnp.asarray(rng.normal(size=(n0, 28, 28, 4)), jnp.float32)
     goals = jnp.broadcast_to(jnp.asarray(goal), (n0,) + goal.shape[1:])
-    score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
-    own = {f"ours: CDiT forwards alone ({dt})": cdit_calls(wm.replace(cfg=dataclasses.replace(wm.cfg, dtype=dt)), n0, 5 * L)
-           for dt in a.dtypes}
-    own["ours: decode + −LPIPS of the terminal frame (÷ L)"] = lambda i: score(scorer, z + i, goals)
-    own["ours: encode the 4 context images, once a plan (÷ N·L)"] = lambda i: encode(wm.tok_params, jnp.asarray(obs) + 0 * i)
+    score = jax.jit(lambda s, m, z, g: s(z, P.decode_frames(m, z), None, None, s.prepare(g)))
+    own = {}
+    for dt in a.dtypes:
+        m = in_dtype(dt)
+        own[f"ours: CDiT forwards alone ({dt})"] = cdit_calls(m, n0, 5 * L)
+        own[f"ours: decode + −LPIPS of the terminal frame, ÷ L ({dt})"] = lambda i, m=m: score(scorer, m, z + i, goals)
+        own[f"ours: encode the 4 context images once a plan, ÷ N·L ({dt})"] = (
+            lambda i, m=m: encode(m.tok_params, m.tok_cfg, jnp.asarray(obs) + 0 * i))
     mine = {(n, dt): ours(n, dt) for n in sizes for dt in a.dtypes}
     parts_of = {n: nwm_parts(n) for n in sizes}
     parts = {k: f for n in sizes for k, f in parts_of[n].items()}

@@ -78,7 +78,8 @@ def resolve_tokenizer(tok_cfg: TokenizerConfig) -> tuple[dict | None, TokenizerC
     if tok_cfg.kind == "pixel":
         return None, tok_cfg
     if tok_cfg.vae is None:
-        return vae_tokenizer(tok_cfg.vae_path)
+        params, cfg = vae_tokenizer(tok_cfg.vae_path)
+        return params, dataclasses.replace(cfg, dtype=tok_cfg.dtype)
     return load_tokenizer(tok_cfg), tok_cfg
 
 

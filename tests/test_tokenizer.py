@@ -142,6 +142,9 @@ def test_load_tokenizer(vae_tok, fixtures, tmp_path):
         tk.load_tokenizer(other)
     with pytest.raises(MWMError, match="no VAE path"):
         tk.load_tokenizer(dataclasses.replace(cfg, vae_path=None))
+    # a run config naming the folder alone keeps its other settings
+    _, resolved = tk.resolve_tokenizer(tk.TokenizerConfig(kind="vae", vae_path=str(fixtures / "vae_tiny"), dtype="bfloat16"))
+    assert resolved == dataclasses.replace(cfg, dtype="bfloat16")
 
 
 def test_jit_with_static_config(vae_tok, images):
