@@ -97,11 +97,14 @@ def linear(p: Params, x: jax.Array) -> jax.Array:
     return y
 
 
-# On the CPU a low-precision convolution runs as one bf16 matmul per kernel tap (float32
-# accumulation), over bands of output rows whose float32 accumulator fits in about this many
-# bytes, so the nine partial sums of a 3×3 stay in cache. XLA's own CPU convolution does not
-# reach the bf16 matrix units: on 2 AMX cores it ran the SD-VAE decoder at 224 no faster in bf16
-# than in float32, and this form ×1.9 faster (docs/benchmarks.md).
+# On the CPU a low-precision convolution with at least CPU_CONV_TAPS_MIN_CHANNELS input channels
+# runs as one bf16 matmul per kernel tap (float32 accumulation), over bands of output rows whose
+# float32 accumulator fits in about CPU_CONV_BAND_BYTES, so a 3×3's nine partial sums stay in
+# cache. XLA's own CPU convolution does not reach the bf16 matrix units: on 2 AMX cores it ran the
+# SD-VAE decoder at 224 no faster in bf16 than in float32; this form, ×2.1 faster (docs/library.md,
+# the tokenizer's dtype). With fewer channels a tap's matmul is too thin (measured: 128 input
+# channels ×1.1–1.4 faster than XLA, 64 ×0.7, AlexNet's first 11×11 over 3 channels ×0.06).
+CPU_CONV_TAPS_MIN_CHANNELS = 128
 CPU_CONV_BAND_BYTES = 2 << 20
 
 
@@ -115,7 +118,7 @@ def conv2d(p: Params, x: jax.Array, stride: int = 1, padding="SAME") -> jax.Arra
     if x.dtype not in _LOW_PRECISION:
         y = jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
         return y + p["bias"].astype(x.dtype) if "bias" in p else y
-    if jax.default_backend() == "cpu":
+    if jax.default_backend() == "cpu" and x.shape[-1] >= CPU_CONV_TAPS_MIN_CHANNELS:
         y = _conv_taps(x, w, stride, padding)
     else:
         y = jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"),

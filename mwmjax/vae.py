@@ -170,8 +170,8 @@ def init_vae(key, cfg: VAEConfig) -> dict:
 # ---------------------------------------------------------------------------- forward
 # `dt` is the dtype of the convolutions' and projections' operands. Activations, norms and
 # residual sums stay float32 and each product accumulates in float32. On the SD-VAE at 224
-# (random weights, 2 AMX cores) bf16 ran the decoder ×2.1 and the encoder ×1.9 faster, 0.65 % and
-# 0.29 % of the largest output off float32; a bf16 residual stream instead was slower and 1.0 % off.
+# (random weights, 2 AMX cores) bf16 ran the decoder ×2.1 and the encoder ×1.7 faster, 0.83 % and
+# 0.43 % of the largest output off float32; a bf16 residual stream instead was slower and further off.
 def _conv(p, x, dt, **kw):
     return nn.conv2d(p, x.astype(dt), **kw).astype(jnp.float32)
 

@@ -88,12 +88,18 @@ def test_conv_taps_go_in_bands_that_fit_the_budget():
         assert [e.params["length"] for e in jaxpr.eqns if e.primitive.name == "scan"] == ([bands] if bands > 1 else [])
 
 
+@pytest.mark.parametrize("cin", [16, nn.CPU_CONV_TAPS_MIN_CHANNELS])
 @pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
-def test_low_precision_conv_rounds_the_float32_convolution_once(dtype):
+def test_low_precision_conv_rounds_the_float32_convolution_once(dtype, cin):
+    """Both CPU routes (XLA's convolution under CPU_CONV_TAPS_MIN_CHANNELS input channels, the
+    per-tap matmuls from there) give the float32 convolution, rounded once."""
     kx, kw, kb = jax.random.split(jax.random.PRNGKey(2), 3)
-    x = jax.random.normal(kx, (2, 14, 14, 64)).astype(dtype)
-    p = {"kernel": jax.random.normal(kw, (3, 3, 64, 8)).astype(dtype).astype(jnp.float32), "bias": jax.random.normal(kb, (8,))}
+    x = jax.random.normal(kx, (2, 14, 14, cin)).astype(dtype)
+    p = {"kernel": jax.random.normal(kw, (3, 3, cin, 8)).astype(dtype).astype(jnp.float32), "bias": jax.random.normal(kb, (8,))}
     exact = _lax_conv(x.astype(jnp.float32), p["kernel"], 2, ((0, 1), (0, 1))) + p["bias"]
-    out = nn.conv2d(p, x, stride=2, padding=((0, 1), (0, 1)))
+    f = lambda x: nn.conv2d(p, x, stride=2, padding=((0, 1), (0, 1)))  # noqa: E731
+    out = f(x)
     assert out.dtype == dtype
     np.testing.assert_allclose(np.asarray(out, np.float32), exact, rtol=2.0 ** -7 if dtype == jnp.bfloat16 else 2.0 ** -10, atol=1e-3)
+    convs = [e for e in jax.make_jaxpr(f)(x).eqns if e.primitive.name == "conv_general_dilated"]
+    assert len(convs) == (cin < nn.CPU_CONV_TAPS_MIN_CHANNELS)
