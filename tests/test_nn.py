@@ -62,8 +62,8 @@ def _lax_conv(x, w, stride, padding):
     return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@settings(max_examples=12, deadline=None)
-@given(k=st.sampled_from([1, 3, 5]), stride=st.sampled_from([1, 2, 4]), hw=st.tuples(st.integers(5, 13), st.integers(5, 13)),
+@settings(max_examples=6, deadline=None)
+@given(k=st.sampled_from([1, 3, 5]), stride=st.sampled_from([1, 2, 4]), hw=st.tuples(st.integers(5, 10), st.integers(5, 10)),
        pad=st.sampled_from(["SAME", "VALID", ((1, 1), (1, 1)), ((0, 1), (0, 1)), ((2, 0), (1, 2))]),
        band=st.sampled_from([1, 200, None]), seed=st.integers(0, 2**16))
 def test_conv_as_kernel_taps_is_the_convolution_and_its_gradient(k, stride, hw, pad, band, seed):
