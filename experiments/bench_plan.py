@@ -50,14 +50,15 @@ def small_model() -> WorldModel:
 
 
 def vae_model(preset: str, dtype: str = "float32") -> WorldModel:
-    """A CDiT preset on 28×28×4 latents with the SD-VAE (224×224 images), random weights."""
+    """A CDiT preset on 28×28×4 latents with the SD-VAE (224×224 images), random weights; both
+    compute in `dtype` (`CDiTConfig.dtype`, `TokenizerConfig.dtype`)."""
     from mwmjax import vae
 
     cfg = cdit.CDiTConfig.preset(preset, dtype=dtype)
     params = _random_tree(jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg)), 0)
     vcfg = vae.VAEConfig()
     vparams = _random_tree(jax.eval_shape(lambda: vae.init_vae(jax.random.PRNGKey(0), vcfg)), 1)
-    return WorldModel(params, cfg, vparams, TokenizerConfig(kind="vae", vae=vcfg), "scand")
+    return WorldModel(params, cfg, vparams, TokenizerConfig(kind="vae", vae=vcfg, dtype=dtype), "scand")
 
 
 def random_lpips():
@@ -189,21 +190,21 @@ def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: i
 
 
 # ============================================================================ NWM's setting
-def nwm_setting(samples: int, len_traj: int, rounds: int, chunk: int) -> dict:
+def nwm_setting(samples: int, len_traj: int, rounds: int, chunk: int, dtype: str = "float32") -> dict:
     """CEM with CDiT-S/2 + SD-VAE at 224, DDIM 5, one repeat, one iteration, no final rollout
     (NWM's planner loop scores candidates only): seconds per candidate-step, with the plan's CDiT
     forwards alone and its decode + −LPIPS alone timed in the same rounds."""
-    wm = vae_model("CDiT-S/2")
+    wm = vae_model("CDiT-S/2", dtype)
     cfg = P.CEMConfig(num_samples=samples, topk=2, iterations=1, repeats=1, len_traj=len_traj, sampler=SamplerConfig("ddim", 5),
                       chunk=chunk, final_rollout=False)
     ctx, goal = inputs(wm, 1)
     scorer = P.LPIPSScorer(random_lpips())
     planner = P.Planner(wm, cfg, scorer, ctx, goal)
     z = jnp.zeros((samples,) + ctx.shape[2:], jnp.float32)
-    score = jax.jit(lambda s, z, g: s(z, P.decode_frames(wm, z), None, None, s.prepare(g)))
+    score = jax.jit(lambda s, m, z, g: s(z, P.decode_frames(m, z), None, None, s.prepare(g)))
     t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
                      "cdit": cdit_calls(wm, samples, cfg.sampler.steps * len_traj),
-                     "score": lambda i: score(scorer, z + i, jnp.broadcast_to(goal, (samples,) + goal.shape[1:]))}, rounds)
+                     "score": lambda i: score(scorer, wm, z + i, jnp.broadcast_to(goal, (samples,) + goal.shape[1:]))}, rounds)
     m = {k: float(np.median(v)) for k, v in t.items()}
     steps = samples * len_traj
     return {"compile_s": planner.compile_s, "s_per_plan": m["plan"], "s_per_candidate_step": m["plan"] / steps,
@@ -214,7 +215,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--samplers", nargs="+", default=["ddim5", "ddim25"])
     ap.add_argument("--xl", action="store_true", help="CDiT-XL/2 + SD-VAE shapes (an accelerator is advisable)")
-    ap.add_argument("--dtype", default="float32", help="CDiT compute dtype for --xl (bfloat16 on GPUs)")
+    ap.add_argument("--dtype", default="float32", help="CDiT and SD-VAE compute dtype for --xl and --nwm")
     ap.add_argument("--chunk", type=int, default=0, help="candidates per model call (XL: e.g. 120)")
     ap.add_argument("--episodes", type=int, default=1)
     ap.add_argument("--timing-repeats", type=int, default=3, help="timed rounds (medians are reported)")
@@ -242,11 +243,11 @@ def main():
             print(f"| {name} | {v:.3f} | {note} |", flush=True)
         return
     if a.nwm:
-        r = nwm_setting(a.num_samples, a.len_traj, a.timing_repeats, a.chunk)
+        r = nwm_setting(a.num_samples, a.len_traj, a.timing_repeats, a.chunk, a.dtype)
         print("| setting | candidates × steps | compile s | s per plan | s per candidate-step | of which CDiT alone | "
               "decode + score alone |")
         print("|---|---:|---:|---:|---:|---:|---:|")
-        print(f"| CDiT-S/2 + SD-VAE 224, DDIM 5, −LPIPS | {a.num_samples} × {a.len_traj} | {r['compile_s']:.1f} | "
+        print(f"| CDiT-S/2 + SD-VAE 224, DDIM 5, −LPIPS, {a.dtype} | {a.num_samples} × {a.len_traj} | {r['compile_s']:.1f} | "
               f"{r['s_per_plan']:.2f} | {r['s_per_candidate_step']:.3f} | {r['cdit_per_candidate_step']:.3f} | "
               f"{r['score_per_candidate_step']:.3f} |")
         print("\nNWM's planner loop beside this, in one process on the same weights: experiments/bench_nwm_plan.py")

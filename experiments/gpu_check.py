@@ -110,7 +110,7 @@ def main(argv=None) -> list[tuple]:
             wm = WorldModel(bench_plan._random_tree(tree, 0), model, {}, pixel_tokenizer(space_to_depth=2), "scand")
             rows.append(plan(wm, f"{name}, 32×32 px", 4, 2, 2, 0))
         else:
-            rows.append(plan(bench_plan.xl_model(a.dtype), "CDiT-XL/2 + SD-VAE 224", 120, 3, 8, a.chunk))
+            rows.append(plan(bench_plan.vae_model("CDiT-XL/2", a.dtype), "CDiT-XL/2 + SD-VAE 224", 120, 3, 8, a.chunk))
     print("| check | setting | result | compile s |")
     print("|---|---|---|---:|")
     for r in rows:
