@@ -62,7 +62,7 @@ def _lax_conv(x, w, stride, padding):
     return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@settings(max_examples=6, deadline=None)
+@settings(max_examples=8, deadline=None)
 @given(k=st.sampled_from([1, 3, 5]), stride=st.sampled_from([1, 2, 4]), hw=st.tuples(st.integers(5, 10), st.integers(5, 10)),
        pad=st.sampled_from(["SAME", "VALID", ((1, 1), (1, 1)), ((0, 1), (0, 1)), ((2, 0), (1, 2))]),
        band=st.sampled_from([1, 200, None]), seed=st.integers(0, 2**16))
@@ -71,12 +71,17 @@ def test_conv_as_kernel_taps_is_the_convolution_and_its_gradient(k, stride, hw, 
     convolution, and so does its VJP, for any kernel, stride, padding and band size."""
     kx, kw, kg = jax.random.split(jax.random.PRNGKey(seed), 3)
     x, w = jax.random.normal(kx, (2,) + hw + (3,)), jax.random.normal(kw, (k, k, 3, 4))
-    ours = lambda x, w: nn._conv_taps(x, w, stride, pad, band)  # noqa: E731
-    want = _lax_conv(x, w, stride, pad)
-    got, vjp = jax.vjp(ours, x, w)
+
+    @jax.jit  # one compilation: op by op the taps and bands take seconds to dispatch
+    def both(x, w, g):
+        (a, va), (b, vb) = (jax.vjp(f, x, w) for f in (lambda x, w: nn._conv_taps(x, w, stride, pad, band),
+                                                         lambda x, w: _lax_conv(x, w, stride, pad)))
+        return (a, *va(g)), (b, *vb(g))
+
+    g = jax.random.normal(kg, jax.eval_shape(lambda: _lax_conv(x, w, stride, pad)).shape)
+    (got, *grads), (want, *want_grads) = both(x, w, g)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
-    g = jax.random.normal(kg, want.shape)
-    for a, b in zip(vjp(g), jax.vjp(lambda x, w: _lax_conv(x, w, stride, pad), x, w)[1](g)):
+    for a, b in zip(grads, want_grads):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
