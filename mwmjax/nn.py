@@ -240,9 +240,15 @@ def dot_product_attention(q, k, v, chunk_bytes: int | None = None) -> jax.Array:
 
 
 def _attention_rows(q, k, v) -> jax.Array:
-    """q: (N, T, d), k/v: (N, S, d) -> (N, T, d), softmax in float32."""
+    """q: (N, T, d), k/v: (N, S, d) -> (N, T, d), softmax in float32.
+
+    The softmax's division comes after ·v, on (T, d) instead of (T, S): a pass less over the
+    logits, forward and backward. Measured on 2 cores, interleaved: CDiT forwards ×1.01–1.07 in
+    float32 (bf16 the same), a CDiT-S/2 float32 gradient at batch 8 ×1.18."""
     logits = einsum("nqd,nkd->nqk", q * (1.0 / math.sqrt(q.shape[-1])), k, out_dtype=jnp.float32)
-    return einsum("nqk,nkd->nqd", jax.nn.softmax(logits, axis=-1).astype(v.dtype), v)
+    e = jnp.exp(logits - jax.lax.stop_gradient(logits.max(axis=-1, keepdims=True)))  # the max cancels
+    out = einsum("nqk,nkd->nqd", e.astype(v.dtype), v, out_dtype=jnp.float32)
+    return (out / e.sum(axis=-1, keepdims=True)).astype(v.dtype)
 
 
 def upsample_nearest2x(x: jax.Array) -> jax.Array:

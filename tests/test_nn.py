@@ -58,6 +58,19 @@ def test_attention_is_the_softmax_of_scaled_scores():
         assert [e.params["length"] for e in scans] == ([groups] if groups > 1 else []), chunk
 
 
+def test_attention_gradient_is_xlas():
+    """The CPU form (grouped rows, the softmax's division after ·v) has the VJP of
+    `jax.nn.dot_product_attention`'s own XLA implementation, group by group or whole."""
+    kq, kk, kv, kg = jax.random.split(jax.random.PRNGKey(3), 4)
+    q, k, v = (3 * jax.random.normal(key, (2, n, 3, 8)) for key, n in ((kq, 5), (kk, 9), (kv, 9)))
+    g = jax.random.normal(kg, q.shape)
+    want = jax.vjp(lambda q, k, v: jax.nn.dot_product_attention(q, k, v, implementation="xla"), q, k, v)[1](g)
+    for chunk in (1, 10**9):
+        got = jax.vjp(lambda q, k, v: nn.dot_product_attention(q, k, v, chunk_bytes=chunk), q, k, v)[1](g)  # noqa: B023
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def _lax_conv(x, w, stride, padding):
     return jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
