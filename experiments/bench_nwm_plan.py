@@ -284,7 +284,7 @@ def main(argv=None):
         own[f"ours: CDiT forwards alone ({dt})"] = cdit_calls(m, n0, 5 * L)
         own[f"ours: decode + −LPIPS of the terminal frame, ÷ L ({dt})"] = lambda i, m=m: score(scorer, m, z + i, goals)
         own[f"ours: encode the 4 context images once a plan, ÷ N·L ({dt})"] = (
-            lambda i, m=m: encode(m.tok_params, m.tok_cfg, jnp.asarray(obs) + 0 * i))
+            lambda i, m=m: encode(m.tok_params, m.tok_cfg, jnp.asarray(obs)))
     mine = {(n, dt): ours(n, dt) for n in sizes for dt in a.dtypes}
     parts_of = {n: nwm_parts(n) for n in sizes}
     parts = {k: f for n in sizes for k, f in parts_of[n].items()}

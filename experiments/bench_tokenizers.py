@@ -107,9 +107,8 @@ def main(argv=None):
                 a = jax.random.uniform(k1, (b, size, size, 3), jnp.float32, -1, 1)
                 c = jax.random.uniform(k2, (b, size, size, 3), jnp.float32, -1, 1)
                 for dt in dtypes:
-                    cast = lambda x, dt=dt: x.astype(dt)  # noqa: E731
-                    fwd = jax.jit(lambda p, a, b, cfg=cfg, cast=cast: L.lpips(p, cfg, cast(a), cast(b)))
-                    grad = jax.jit(jax.grad(lambda a, p, b, cfg=cfg, cast=cast: jnp.sum(L.lpips(p, cfg, cast(a), cast(b)))))
+                    fwd = jax.jit(lambda p, a, b, cfg=cfg, dt=dt: L.lpips(p, cfg, a.astype(dt), b.astype(dt)))
+                    grad = jax.jit(jax.grad(lambda a, p, b, cfg=cfg, dt=dt: jnp.sum(L.lpips(p, cfg, a.astype(dt), b.astype(dt)))))
                     rows.append((f"LPIPS-{net}", src, dt, b, *timed(fwd, params, a, c, repeats=args.repeats)))
                     rows.append((f"LPIPS-{net} + grad", src, dt, b,
                                  *timed(lambda p, a, c, grad=grad: grad(a, p, c), params, a, c, repeats=args.repeats)))

@@ -29,7 +29,6 @@ PRESETS = {
     "CDiT-B/2": dict(depth=12, hidden_size=768, num_heads=12, patch_size=2),
     "CDiT-S/2": dict(depth=12, hidden_size=384, num_heads=6, patch_size=2),
 }
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 FREQ_DIM = 256  # width of the sinusoidal scalar embedding
 
 
@@ -47,8 +46,8 @@ class CDiTConfig:
     dtype: str = "float32"  # compute dtype; parameters stay float32
 
     def __post_init__(self):
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"CDiTConfig.dtype must be one of {sorted(_DTYPES)}, got {self.dtype!r}")
+        if self.dtype not in nn.COMPUTE_DTYPES:
+            raise ValueError(f"CDiTConfig.dtype must be one of {sorted(nn.COMPUTE_DTYPES)}, got {self.dtype!r}")
         if self.input_size % self.patch_size:
             raise ValueError(f"input_size {self.input_size} is not a multiple of patch_size {self.patch_size}")
         if self.hidden_size % self.num_heads:
@@ -86,7 +85,7 @@ class CDiTConfig:
 
     @property
     def compute_dtype(self):
-        return _DTYPES[self.dtype]
+        return nn.COMPUTE_DTYPES[self.dtype]
 
     def to_dict(self) -> dict:
         return config.to_dict(self)

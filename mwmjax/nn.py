@@ -57,6 +57,7 @@ def conv_init(key, kh: int, kw: int, cin: int, cout: int) -> Params:
 
 # ---------------------------------------------------------------------------- layers
 _LOW_PRECISION = (jnp.bfloat16, jnp.float16)
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}  # a config's names
 
 
 def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -114,17 +115,14 @@ def conv2d(p: Params, x: jax.Array, stride: int = 1, padding="SAME") -> jax.Arra
     (`matmul`'s rule)."""
     if isinstance(padding, int):
         padding = ((padding, padding), (padding, padding))
-    w = p["kernel"].astype(x.dtype)
-    if x.dtype not in _LOW_PRECISION:
-        y = jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        return y + p["bias"].astype(x.dtype) if "bias" in p else y
-    if jax.default_backend() == "cpu" and x.shape[-1] >= CPU_CONV_TAPS_MIN_CHANNELS:
+    w, low = p["kernel"].astype(x.dtype), x.dtype in _LOW_PRECISION
+    if low and jax.default_backend() == "cpu" and x.shape[-1] >= CPU_CONV_TAPS_MIN_CHANNELS:
         y = _conv_taps(x, w, stride, padding)
     else:
         y = jax.lax.conv_general_dilated(x, w, (stride, stride), padding, dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                         preferred_element_type=jnp.float32)
+                                         preferred_element_type=jnp.float32 if low else None)
     if "bias" in p:
-        y = y + p["bias"].astype(jnp.float32)
+        y = y + p["bias"].astype(y.dtype)
     return y.astype(x.dtype)
 
 

@@ -19,7 +19,6 @@ from mwmjax import config, nn, vae
 from mwmjax.errors import MWMError
 
 KINDS = ("vae", "pixel")
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,8 +43,8 @@ class TokenizerConfig:
     def __post_init__(self):
         if self.kind not in KINDS:
             raise MWMError(f"tokenizer kind must be one of {KINDS}, got {self.kind!r}")
-        if self.dtype not in DTYPES:
-            raise MWMError(f"tokenizer dtype must be one of {sorted(DTYPES)}, got {self.dtype!r}")
+        if self.dtype not in nn.COMPUTE_DTYPES:
+            raise MWMError(f"tokenizer dtype must be one of {sorted(nn.COMPUTE_DTYPES)}, got {self.dtype!r}")
         if self.kind == "vae" and self.vae is None and not self.vae_path:
             raise MWMError("a 'vae' tokenizer needs its VAE config or vae_path, a diffusers AutoencoderKL folder "
                            "(e.g. sd-vae-ft-ema); build it with vae_tokenizer(path)")
@@ -150,7 +149,7 @@ def tokenizer_encode(tok_params: dict, tok_cfg: TokenizerConfig, images: jax.Arr
     latent_shape(tok_cfg, images.shape[1:3])
     if tok_cfg.kind == "vae":
         v = _vae(tok_cfg)
-        mean, logvar = vae.encode(tok_params, v, images, DTYPES[tok_cfg.dtype])
+        mean, logvar = vae.encode(tok_params, v, images, nn.COMPUTE_DTYPES[tok_cfg.dtype])
         z = mean if key is None else vae.sample_latent(key, mean, logvar)
         if v.shift_factor is not None:
             z = z - v.shift_factor
@@ -166,7 +165,7 @@ def tokenizer_decode(tok_params: dict, tok_cfg: TokenizerConfig, latents: jax.Ar
         z = latents / v.scaling_factor
         if v.shift_factor is not None:
             z = z + v.shift_factor
-        return vae.decode(tok_params, v, z, DTYPES[tok_cfg.dtype])
+        return vae.decode(tok_params, v, z, nn.COMPUTE_DTYPES[tok_cfg.dtype])
     x = depth_to_space(latents / tok_cfg.scale, tok_cfg.space_to_depth)
     if tok_cfg.pool > 1:
         x = jnp.repeat(jnp.repeat(x, tok_cfg.pool, axis=1), tok_cfg.pool, axis=2)
