@@ -25,7 +25,9 @@ import numpy as np
 from mwmjax import cdit
 from mwmjax import plan as P
 from mwmjax.model import SamplerConfig, WorldModel, load_model
-from mwmjax.serve import PlanService, ServeConfig, Server
+from mwmjax.serve.config import ServeConfig
+from mwmjax.serve.server import Server
+from mwmjax.serve.service import PlanService
 from mwmjax.tokenizer import pixel_tokenizer
 
 DEMO_MODEL = "mwmjax/assets/demo/stage1.safetensors"

@@ -66,7 +66,8 @@ def plan_service():
     service tests (test_serve*.py), which start Servers of their own on it; a test that
     replaces one of its methods restores it."""
     from mwmjax import plan as P
-    from mwmjax.serve import PlanService, ServeConfig
+    from mwmjax.serve.config import ServeConfig
+    from mwmjax.serve.service import PlanService
 
     from models import SERVE_CEM, tiny_model
 

@@ -66,7 +66,7 @@ def test_every_option_has_help_and_shows_its_default():
 def test_defaults_shown_are_the_libraries():
     from mwmjax.evaluate import NavConfig, RolloutEvalConfig
     from mwmjax.plan import ROBOT_CEM, CEMConfig
-    from mwmjax.serve import ServeConfig
+    from mwmjax.serve.config import ServeConfig
 
     helps = {(cmd, a.option_strings[0]): text for cmd, a, text, _ in options() if a.option_strings}
     cases = {("mwm eval plan", "--num-samples"): CEMConfig().num_samples,

@@ -20,7 +20,10 @@ import numpy as np
 import pytest
 
 from mwmjax import plan as P
-from mwmjax.serve import PlanService, ServeConfig, Server, encode_jpeg
+from mwmjax.serve.config import ServeConfig
+from mwmjax.serve.parsing import encode_jpeg
+from mwmjax.serve.server import Server
+from mwmjax.serve.service import PlanService
 
 from models import SERVE_CEM
 

@@ -25,7 +25,9 @@ from mwmjax import plan as P
 from mwmjax.cli import main
 from mwmjax.errors import MWMError
 from mwmjax.model import load_model, nonfinite_count, save_model
-from mwmjax.serve import PlanService, ServeConfig, Server, check_host, is_loopback
+from mwmjax.serve.config import ServeConfig
+from mwmjax.serve.server import Server, check_host, is_loopback
+from mwmjax.serve.service import PlanService
 
 from models import SERVE_CEM, tiny_model
 

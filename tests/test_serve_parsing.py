@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mwmjax.serve import (
+from mwmjax.serve.config import ServeConfig
+from mwmjax.serve.parsing import (
     RequestError,
     RequestParser,
-    ServeConfig,
     _image_bytes,
     _int,
     _json_field,

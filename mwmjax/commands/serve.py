@@ -1,5 +1,5 @@
 """`mwm serve`: the planning / ranking / rollout HTTP service (mwmjax.serve) for a robot, batching
-the requests that arrive together. Options left out take `serve.ServeConfig`'s defaults and the
+the requests that arrive together. Options left out take `ServeConfig`'s defaults (mwmjax.serve.config) and the
 paper's on-robot CEM setting (`plan.ROBOT_CEM`)."""
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ def register(sub):
     p.add_argument("--port", type=int, help="TCP port to listen on (0: any free port)")
     p.add_argument("--rollout-steps", type=int, help="longest action list /rollout accepts (compiled for it)")
     mb = p.add_argument("--max-body-mb", type=float, help="largest request body in MiB")
-    mb.shown_default = O.FieldDefault("mwmjax.serve:ServeConfig", "max_body_bytes", lambda b: b / 2**20)
+    mb.shown_default = O.FieldDefault("mwmjax.serve.config:ServeConfig", "max_body_bytes", lambda b: b / 2**20)
     p.add_argument("--queue-size", type=int, help="requests waiting beyond which /plan and /rollout answer 503")
     p.add_argument("--batch-window-ms", type=float,
                    help="how long to wait for more /plan or /rank requests to batch with the first (0: no wait)")
@@ -41,13 +41,15 @@ def register(sub):
                                    "which keeps it out of the process list)")
     p.add_argument("--insecure", action="store_true", help="allow a --host other machines can reach without a token")
     add_cem_args(p, "robot")
-    O.link_defaults(p, "mwmjax.serve:ServeConfig", SERVE_OPTIONS)
+    O.link_defaults(p, "mwmjax.serve.config:ServeConfig", SERVE_OPTIONS)
     p.set_defaults(func=run)
 
 
 def run(a) -> int:
     from mwmjax.plan import LPIPSScorer
-    from mwmjax.serve import PlanService, ServeConfig, Server, check_host
+    from mwmjax.serve.config import ServeConfig
+    from mwmjax.serve.server import Server, check_host
+    from mwmjax.serve.service import PlanService
 
     kw = O.given(a, SERVE_OPTIONS)
     if a.max_body_mb is not None:
