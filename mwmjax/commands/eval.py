@@ -241,7 +241,7 @@ def run_rollout(a) -> int:
     params, cfg, src = load_lpips(a)
     inception = None
     if a.inception_weights:
-        from mwmjax.metrics import load_inception
+        from mwmjax.inception import load_inception
 
         inception = load_inception(a.inception_weights)
     wm = load_model(a)

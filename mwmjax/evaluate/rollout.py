@@ -33,6 +33,7 @@ from mwmjax.evaluate import common
 from mwmjax.evaluate.common import batches, block, encode_jit, lpips_fn, markdown_table, select_rows, slug, summary
 from mwmjax.evaluate.figures import PAD, rollout_strip, rollout_video_frames, stack, titled, write_mp4, write_png
 from mwmjax.files import write_json, write_text
+from mwmjax.inception import FID_WEIGHTS_NAME, fid_from_images, fid_unavailable
 from mwmjax.model import SamplerConfig, WorldModel
 
 HORIZONS_S = (1, 2, 4, 8, 16)
@@ -217,12 +218,12 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
         for hi, (h, f) in enumerate(zip(run["horizons"], run["frames"])):
             entry = _entry(f, a, hi, lp is not None)
             if inception is not None:
-                entry["fid"] = M.fid_from_images(np.concatenate(a["pred_u8"][hi]).astype(np.float32) / 127.5 - 1,
-                                                 np.concatenate(a["true_u8"][hi]).astype(np.float32) / 127.5 - 1,
-                                                 params=inception)
+                entry["fid"] = fid_from_images(np.concatenate(a["pred_u8"][hi]).astype(np.float32) / 127.5 - 1,
+                                               np.concatenate(a["true_u8"][hi]).astype(np.float32) / 127.5 - 1,
+                                               params=inception)
             else:
-                entry["fid"] = M.fid_unavailable("no Inception weights: pass --inception-weights PATH (pytorch-fid's "
-                                                 f"{M.FID_WEIGHTS_NAME})")
+                entry["fid"] = fid_unavailable("no Inception weights: pass --inception-weights PATH (pytorch-fid's "
+                                               f"{FID_WEIGHTS_NAME})")
             per_h[f"{h:g}s"] = entry
         steady = a["ms"]  # compiled ahead of time: no call includes compilation
         results["runs"][run["name"]] = {"sampler": run["sampler"].name, "mode": run["mode"], "fps": run["fps"],
@@ -428,7 +429,7 @@ def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *
                          "compile_s": None,
                          "horizons": {f"{h:g}s": _entry(f, bacc, hi, lp is not None) for hi, (h, f) in enumerate(base_h)}}
                  for bname, bacc in base_acc.items()}
-    no_fid = M.fid_unavailable("eval_rollout_models does not compute FID; score one model with eval_rollout for it")
+    no_fid = fid_unavailable("eval_rollout_models does not compute FID; score one model with eval_rollout for it")
     out = []
     for model_name, a in zip(names, accs):
         res: dict = {"protocol": "rollout", "model": model_name, "dataset": spec.name, "num_samples": int(len(rows)),
