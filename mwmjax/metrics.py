@@ -130,21 +130,6 @@ def success_rate(final_pos, goal_pos, radius: float) -> float:
     return float(np.mean(d <= radius))
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson score interval of a success rate (z = 1.96: 95 %)."""
-    if n <= 0:
-        raise MWMError("wilson_interval needs n >= 1 episodes")
-    if not 0 <= successes <= n:
-        raise MWMError(f"successes must be in [0, n={n}], got {successes}")
-    phat = successes / n
-    denom = 1.0 + z * z / n
-    centre = (phat + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n))
-    lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact bounds, free of round-off
-    hi = 1.0 if successes == n else min(1.0, centre + half)
-    return lo, hi
-
-
 # ============================================================================ image metrics
 # 8-bit frames cannot be compared more finely than their quantisation step q = 1/255 (of the data
 # range): uniform rounding error has MSE q²/12, i.e. PSNR 10·log10(12·255²) ≈ 58.9 dB. Capping

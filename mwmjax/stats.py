@@ -1,5 +1,5 @@
-"""Paired comparisons: the mean per-sample difference of two methods with a confidence interval,
-and the verdict a claim gets from it.
+"""Confidence intervals, and the verdict a claim gets from a paired comparison: the mean
+per-sample difference of two methods with its interval.
 
 Every row of an evaluation is scored on the same samples with the same noise, so two rows are
 compared by their per-sample differences d_i = a_i − b_i, never by whether two separate intervals
@@ -7,8 +7,10 @@ overlap (which throws away the pairing and is far less powerful).
 
 - `t_quantile(level, dof)`: the two-sided Student-t critical value, exact for integer degrees of
   freedom (Abramowitz & Stegun 26.7.3/26.7.4 closed forms, inverted by bisection); host NumPy.
-- `paired_ci(a, b)`: mean(a − b), its 95 % interval by the paired t-interval (default) or a
-  seeded percentile bootstrap, and n.
+- `mean_ci(values)`: the mean and its t-interval mean ± t·s/√n (over seeds, samples, pairs).
+- `wilson(successes, n)`: the Wilson score interval of a success rate.
+- `paired_ci(a, b)`: mean(a − b), its 95 % interval by the paired t-interval (`mean_ci` of the
+  differences, default) or a seeded percentile bootstrap, and n.
 - `verdict(ci, lower_is_better)`: "holds" when the whole interval says a is better than b,
   "does not hold" when the whole interval says it is worse, "inconclusive" when it contains 0.
 """
@@ -64,6 +66,37 @@ def t_quantile(level: float, dof: int) -> float:
     return 0.5 * (lo + hi)
 
 
+def mean_ci(values, level: float = 0.95) -> dict:
+    """Mean of values (n,) and its `level` Student-t interval mean ± t·s/√n, s the sample
+    standard deviation (ddof 1). Returns {"mean", "ci95": [lo, hi], "n", "se": s/√n}; with
+    n = 1 there is no spread to estimate, and ci95 and se are None."""
+    v = np.asarray(values, np.float64).reshape(-1)
+    n = int(v.size)
+    if n < 1:
+        raise MWMError("mean_ci needs at least one value")
+    mean = float(v.mean())
+    if n == 1:
+        return {"mean": mean, "ci95": None, "n": 1, "se": None}
+    se = float(v.std(ddof=1) / math.sqrt(n))
+    half = t_quantile(level, n - 1) * se
+    return {"mean": mean, "ci95": [mean - half, mean + half], "n": n, "se": se}
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate successes / n (z = 1.96: 95 %)."""
+    if n <= 0:
+        raise MWMError("wilson needs n >= 1 episodes")
+    if not 0 <= successes <= n:
+        raise MWMError(f"successes must be in [0, n={n}], got {successes}")
+    phat = successes / n
+    denom = 1.0 + z * z / n
+    centre = (phat + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(phat * (1 - phat) / n + z * z / (4 * n * n))
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact bounds, free of round-off
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi
+
+
 def paired_ci(a, b, *, level: float = 0.95, method: str = "t", resamples: int = 10_000, seed: int = 0) -> dict:
     """Mean of the paired differences a − b and its confidence interval.
 
@@ -81,16 +114,14 @@ def paired_ci(a, b, *, level: float = 0.95, method: str = "t", resamples: int = 
         raise MWMError(f"paired_ci needs at least 2 paired samples, got {n}")
     if not np.all(np.isfinite(d)):
         raise MWMError("paired_ci: the samples contain NaN or infinite values")
-    mean = float(d.mean())
-    se = float(d.std(ddof=1) / math.sqrt(n))
+    m = mean_ci(d, level)
     if method == "t":
-        half = t_quantile(level, n - 1) * se
-        lo, hi = mean - half, mean + half
+        lo, hi = m["ci95"]
     else:
         rng = np.random.default_rng(seed)
         means = d[rng.integers(0, n, size=(resamples, n))].mean(axis=1)
         lo, hi = (float(q) for q in np.quantile(means, [(1 - level) / 2, (1 + level) / 2]))
-    return {"diff": mean, "ci95": [float(lo), float(hi)], "n": n, "se": se, "method": method}
+    return {"diff": m["mean"], "ci95": [float(lo), float(hi)], "n": n, "se": m["se"], "method": method}
 
 
 def verdict(ci: dict, lower_is_better: bool = True) -> str:

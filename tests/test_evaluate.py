@@ -14,6 +14,7 @@ import pytest
 from mwmjax import evaluate as E
 from mwmjax import metrics as M
 from mwmjax import plan as P
+from mwmjax import stats
 from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.errors import MWMError
@@ -222,7 +223,7 @@ def test_eval_nav_open_and_closed_loop(wm, tmp_path):
         ne = np.linalg.norm(final[:, :2] - goals[:, :2], axis=-1)
         np.testing.assert_allclose(m["ne_per_episode"], ne, rtol=1e-6)
         assert m["successes"] == int(np.sum(ne <= 0.6)) and m["success_rate"] == m["successes"] / 2
-        assert m["success_ci95"] == pytest.approx(list(M.wilson_interval(m["successes"], 2)))
+        assert m["success_ci95"] == pytest.approx(list(stats.wilson(m["successes"], 2)))
         assert m["ms_per_plan_call"] > 0 and all(c in (0, 1, 2, 3, 4) for c in m["collisions"])
     files = {p.name for p in tmp_path.iterdir()}
     assert {"nav.json", "nav.md", "nav_map_0.png", "nav_candidates_0.png"} <= files

@@ -93,29 +93,12 @@ def test_trajectory_errors_name_the_problem():
 
 
 # ============================================================================ navigation
-def test_success_rate_navigation_error_and_wilson():
+def test_success_rate_navigation_error():
     final = np.array([[0.0, 0.0], [3.0, 4.0], [1.0, 0.0], [0.0, 2.5]])
     goal = np.zeros((4, 2))
     np.testing.assert_allclose(M.navigation_error(final, goal), [0, 5, 1, 2.5])
     assert M.success_rate(final, goal, 1.0) == 0.5  # the radius is inclusive
     assert M.success_rate(final, goal, 10.0) == 1.0
-    lo, hi = M.wilson_interval(8, 10)
-    assert (lo, hi) == pytest.approx((0.4902, 0.9433), abs=1e-4)  # textbook value for 8/10
-    assert M.wilson_interval(0, 5)[0] == 0.0 and M.wilson_interval(5, 5)[1] == pytest.approx(1.0)
-    with pytest.raises(MWMError):
-        M.wilson_interval(1, 0)
-    with pytest.raises(MWMError):
-        M.wilson_interval(6, 5)
-
-
-@settings(max_examples=50, deadline=None)
-@given(st.integers(1, 500).flatmap(lambda n: st.tuples(st.integers(0, n), st.just(n))))
-def test_wilson_contains_the_rate_and_narrows(sn):
-    s, n = sn
-    lo, hi = M.wilson_interval(s, n)
-    assert 0.0 <= lo <= s / n <= hi <= 1.0
-    lo4, hi4 = M.wilson_interval(4 * s, 4 * n)
-    assert hi4 - lo4 < hi - lo
 
 
 # ============================================================================ image metrics

@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mwmjax.errors import MWMError
-from mwmjax.stats import paired_ci, t_quantile, verdict
+from mwmjax.stats import mean_ci, paired_ci, t_quantile, verdict, wilson
 
 # Two-sided 95 % critical values of Student's t from printed tables (e.g. NIST/SEMATECH e-Handbook).
 T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 30: 2.0422725, 63: 1.9983405}
@@ -119,3 +119,35 @@ def test_bad_input_is_refused_by_name():
     for dof in (0, 2.5):
         with pytest.raises(MWMError, match="dof"):
             t_quantile(0.95, dof)
+
+
+def test_wilson_textbook_values_and_bad_counts():
+    lo, hi = wilson(8, 10)
+    assert (lo, hi) == pytest.approx((0.4902, 0.9433), abs=1e-4)  # textbook value for 8/10
+    assert wilson(0, 5)[0] == 0.0 and wilson(5, 5)[1] == pytest.approx(1.0)
+    with pytest.raises(MWMError):
+        wilson(1, 0)
+    with pytest.raises(MWMError):
+        wilson(6, 5)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(1, 500).flatmap(lambda n: st.tuples(st.integers(0, n), st.just(n))))
+def test_wilson_contains_the_rate_and_narrows(sn):
+    s, n = sn
+    lo, hi = wilson(s, n)
+    assert 0.0 <= lo <= s / n <= hi <= 1.0
+    lo4, hi4 = wilson(4 * s, 4 * n)
+    assert hi4 - lo4 < hi - lo
+
+
+def test_mean_ci_is_mean_plus_minus_t_s_over_root_n():
+    m = mean_ci([1.0, 2.0, 4.0])
+    half = T_TABLE[2] * np.std([1.0, 2.0, 4.0], ddof=1) / math.sqrt(3)
+    assert m["mean"] == pytest.approx(7 / 3) and m["n"] == 3
+    np.testing.assert_allclose(m["ci95"], [7 / 3 - half, 7 / 3 + half], rtol=1e-7)
+    assert mean_ci([5.0]) == {"mean": 5.0, "ci95": None, "n": 1, "se": None}  # one value has no spread
+    d = paired_ci([1.0, 3.0, 2.0, 5.0], [0.5, 1.0, 1.5, 1.0])
+    assert d["ci95"] == mean_ci([0.5, 2.0, 0.5, 4.0])["ci95"]
+    with pytest.raises(MWMError, match="at least one"):
+        mean_ci([])

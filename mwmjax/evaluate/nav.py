@@ -14,6 +14,7 @@ import numpy as np
 
 from mwmjax import metrics as M
 from mwmjax import plan as P
+from mwmjax import stats
 from mwmjax.data.transforms import from_uint8
 from mwmjax.errors import MWMError
 from mwmjax.evaluate.common import encode_jit, markdown_table, summary, timed
@@ -150,7 +151,7 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
         hits = np.concatenate(collided, 1)
         ne = M.navigation_error(path[:, -1, :2], ep["goal"][:, :2])
         succ = int(np.sum(ne <= nav.success_radius))
-        lo, hi = M.wilson_interval(succ, e)
+        lo, hi = stats.wilson(succ, e)
         steady = plan_s
         results["modes"][mode] = {
             "success_rate": succ / e, "success_ci95": [lo, hi], "successes": succ,

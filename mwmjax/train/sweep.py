@@ -41,7 +41,6 @@ import collections
 import dataclasses
 import itertools
 import json
-import math
 import time
 from pathlib import Path
 from typing import Any
@@ -54,7 +53,7 @@ from mwmjax import config, distributed
 from mwmjax.data import BatchIterator
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
-from mwmjax.stats import t_quantile
+from mwmjax.stats import mean_ci
 from mwmjax.train import acc, checkpoint, guard, loop, parallel, stage1
 from mwmjax.train.config import RunConfig, load_config
 from mwmjax.train.sinks import read_jsonl
@@ -313,14 +312,9 @@ def seed_table(runs: list[dict], level: float = 0.95) -> list[dict]:
         n = len(members)
         metrics = {}
         for name in (m for m in (members[0]["final"] if members else {}) if m not in NOT_TABLED):
-            v = np.array([r["final"][name] for r in members], np.float64)
-            mean = float(v.mean())
-            if n > 1:
-                half = t_quantile(level, n - 1) * float(v.std(ddof=1)) / math.sqrt(n)
-                ci = [mean - half, mean + half]
-            else:
-                ci = None
-            metrics[name] = {"mean": mean, "ci95": ci, "values": v.tolist()}
+            v = [float(r["final"][name]) for r in members]
+            m = mean_ci(v, level)
+            metrics[name] = {"mean": m["mean"], "ci95": m["ci95"], "values": v}
         table.append({"overrides": everyone[0]["overrides"], "n": n, "seeds": [r["seed"] for r in members],
                       "diverged": [r["seed"] for r in everyone if "diverged" in r], "metrics": metrics})
     return table
