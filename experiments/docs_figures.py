@@ -2,7 +2,7 @@
 
     python experiments/docs_figures.py [--out runs/docs_figures] [--only demo|world64]
 
-- demo: `mwm demo`'s MWM · DDIM 5 row (`demo.evaluate_row` with `DemoSettings()`: 256 held-out
+- demo: `mwm demo`'s MWM · DDIM 5 row (`demo.run.evaluate_row` with `DemoSettings()`: 256 held-out
   rollouts, 6 planning episodes, 32 navigation episodes), so its figures show the samples and
   episodes of the demo's report -> docs/demo_rollout.png, docs/demo_nav_map.png,
   docs/demo_cem_candidates.png (navigation episode 1's first plan).
@@ -22,8 +22,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mwmjax import demo  # noqa: E402
 from mwmjax import evaluate as E  # noqa: E402
+from mwmjax.demo.run import DemoSettings, evaluate_row, shipped_models  # noqa: E402
 from mwmjax.sim.world import WorldConfig, make_world  # noqa: E402
 from mwmjax.train.config import dataset  # noqa: E402
 
@@ -31,21 +31,21 @@ DOCS = ROOT / "docs"
 
 
 def demo_figures(out: Path) -> None:
-    st = demo.DemoSettings()
+    st = DemoSettings()
     s1cfg, acc_cfg = st.configs()
-    models = demo.shipped_models()
+    models = shipped_models()
     test_ds, _ = dataset(s1cfg, "test", num_traj=st.test_traj)
     world = make_world(s1cfg.data.sim.world, WorldConfig())
-    demo.evaluate_row(models["MWM"], "ddim5", test_ds, world, acc_cfg.lpips.load(), st, acc_cfg.cem, out,
-                      navigate=True, model_name="MWM")
+    evaluate_row(models["MWM"], "ddim5", test_ds, world, acc_cfg.lpips.load(), st, acc_cfg.cem, out,
+             navigate=True, model_name="MWM")
     for src, dst in (("rollout_ddim_5_rollout_1fps.png", "demo_rollout.png"), ("nav_map_0.png", "demo_nav_map.png"),
                      ("nav_candidates_0.png", "demo_cem_candidates.png")):
         shutil.copyfile(out / src, DOCS / dst)
 
 
 def world64_figures(out: Path) -> None:
-    s1cfg, _ = demo.DemoSettings().configs()
-    wm = demo.shipped_models()["Stage I"]
+    s1cfg, _ = DemoSettings().configs()
+    wm = shipped_models()["Stage I"]
     test_ds, _ = dataset(s1cfg, "test")
     cfg = E.RolloutEvalConfig(samplers=("ddim25",), modes=("rollout",), rollout_fps=(1,), horizons_s=(1, 2, 4, 8, 16),
                               num_future=64, batch_size=16, max_samples=64, strips=3, context="pixel",

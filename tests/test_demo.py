@@ -5,8 +5,10 @@ from pathlib import Path
 
 import pytest
 
+from mwmjax import shipped
 from mwmjax.cli import main
-from mwmjax.demo import ABLATIONS, COPY, MEAN, QUICK, ROWS, check_finite
+from mwmjax.demo.claims import COPY, MEAN
+from mwmjax.demo.run import ABLATIONS, QUICK, ROWS, check_finite
 
 
 def _check_quick_report(out: Path, capsys) -> dict:
@@ -70,8 +72,8 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
 
     import jax
 
-    from mwmjax import demo
     from mwmjax.config import override
+    from mwmjax.demo import run as demo_run
     from mwmjax.model import load_model, save_model
     from mwmjax.train import sweep
 
@@ -92,7 +94,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
         return {"runs": runs}
 
     monkeypatch.setattr(sweep, "run_sweep", recorded_sweep)
-    monkeypatch.setattr(demo, "QUICK", dataclasses.replace(QUICK, stage1_steps=8))
+    monkeypatch.setattr(demo_run, "QUICK", dataclasses.replace(QUICK, stage1_steps=8))
     out = tmp_path / "report"
     assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
     _check_quick_report(out, capsys)
@@ -134,11 +136,11 @@ def test_retrain_chain_passes_each_stage_the_one_before(tmp_path, monkeypatch):
     latent caches move into the run folder."""
     import dataclasses
 
-    from mwmjax import demo
+    from mwmjax.demo import run as demo_run
     from mwmjax.train import loop
 
     calls = []
-    toy = str(Path(demo.__file__).parent / "assets" / "demo" / "stage1.safetensors")
+    toy = str(shipped.ASSETS / "demo" / "stage1.safetensors")
 
     def record(kind):
         def run(cfg, run_dir, *, max_steps=None, progress=True):
@@ -148,9 +150,9 @@ def test_retrain_chain_passes_each_stage_the_one_before(tmp_path, monkeypatch):
 
     for kind in ("vae", "stage1", "acc"):
         monkeypatch.setattr(loop, f"run_{kind}", record(kind))
-    st = dataclasses.replace(demo.DemoSettings(), stage1_steps=7, acc_steps=3)
+    st = dataclasses.replace(demo_run.DemoSettings(), stage1_steps=7, acc_steps=3)
     out = tmp_path / "train"
-    m = demo.train_models(out, st, progress=False, log=lambda *a: None)
+    m = demo_run.train_models(out, st, progress=False, log=lambda *a: None)
     (k1, v1, d1, n1), (k2, v2, d2, n2), (k3, s1, d3, n3), (k4, ac, d4, n4) = calls
     assert (k1, k2, k3, k4) == ("vae", "vae", "stage1", "acc") and (n1, n2, n3, n4) == (None, 1200, 7, 3)
     assert v1.vae.init is None and v2.vae.init == str(d1 / "vae") and v2.vae.lpips_weight > 0  # world64_vae
@@ -171,7 +173,8 @@ def test_retrain_trains_the_tokenizer_then_stage1_and_acc_on_it(tmp_path):
     import numpy as np
     import yaml
 
-    from mwmjax import checkpoints, demo, vae
+    from mwmjax import checkpoints, vae
+    from mwmjax.demo import run as demo_run
 
     fx = Path(__file__).parent / "fixtures"
     lp = {"net": "alex", "path": str(fx / "alexnet_features_random.pth"), "lin_path": str(fx / "lpips_alex_lin_v0.1.pth")}
@@ -187,12 +190,12 @@ def test_retrain_trains_the_tokenizer_then_stage1_and_acc_on_it(tmp_path):
         paths[-1].write_text(yaml.safe_dump({**phase, "vae": v}))
     lp_set = "lpips={net: alex, path: " + lp["path"] + ", lin_path: " + lp["lin_path"] + "}"
     st = dataclasses.replace(
-        demo.QUICK, vae_configs=tuple(map(str, paths)), vae_steps=(None, 1),
-        overrides=demo.QUICK.overrides + (
+        demo_run.QUICK, vae_configs=tuple(map(str, paths)), vae_steps=(None, 1),
+        overrides=demo_run.QUICK.overrides + (
             "model={input_size: 4, patch_size: 2, in_channels: 4, hidden_size: 32, depth: 1, num_heads: 2, context_size: 4}",
             "tokenizer.vae_path=not-this-one", "tokenizer.kind=vae", "data.latents=not-this-one.npz", "train.steps=3", "acc.steps=1",
             lp_set))
-    m = demo.train_models(tmp_path / "train", st, progress=False, log=lambda *a: None)
+    m = demo_run.train_models(tmp_path / "train", st, progress=False, log=lambda *a: None)
     vae1 = m["_runs"]["vae1"]
     meta = checkpoints.load_tree(Path(vae1).parent / "checkpoint.safetensors")[1]
     assert meta["step"] == 1 and meta["config"]["vae"]["init"] == m["_runs"]["vae0"]  # phase 2 from phase 1

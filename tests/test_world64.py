@@ -10,8 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import demo
 from mwmjax.data.samples import Stage1Samples
+from mwmjax.demo.run import shipped_models
 from mwmjax.model import SamplerConfig, load_model
 from mwmjax.train.config import dataset, load_config
 
@@ -22,7 +22,7 @@ CONFIG = ROOT / "mwmjax" / "configs" / "world64_stage1.yaml"
 
 @pytest.fixture(scope="module")
 def shipped():
-    return demo.shipped_models()
+    return shipped_models()
 
 
 def test_the_demo_models_are_stage1_and_stage1_with_its_adapter(shipped):

@@ -14,7 +14,7 @@ def register(sub):
 
 
 def run(args) -> int:
-    from mwmjax.demo import run_demo
+    from mwmjax.demo.run import run_demo
 
     res = run_demo(args.out, quick=args.quick, retrain=args.retrain, ablations=args.ablations, progress=not args.no_progress)
     print(f"report: {args.out}/report.md ({res['seconds']:.0f} s)")

@@ -1,18 +1,6 @@
-"""`mwm demo`: the paper's comparison in miniature, in the built-in world, on a CPU.
-
-Three model rows, all measured in this run on held-out trajectories of the built-in world:
-  Stage I, DDIM 25 · Stage I, DDIM 5 (the NWM-style baseline) · Stage I + ACC + ICSD, DDIM 5 (MWM)
-beside the copy-last-frame and mean-frame baselines on the same samples, with rollout LPIPS and
-PSNR at 1, 2 and 4 s (NWM's 1-fps rollout protocol), open- and closed-loop image-goal navigation
-with the chosen actions executed by the simulated robot (SR with a Wilson interval, NE,
-collisions), planning ATE/RPE (NWM's Table III protocol on the held-out split) and milliseconds
-per plan. Every claim is a paired difference with a 95 % t-interval (`claims`).
-
-Models: by default the 64x64 latent world model shipped in `mwmjax/assets/world64/` (Stage I and
-its ACC + ICSD adapter, trained by this project's own pipeline from `mwmjax/configs/world64_*.yaml`;
-the manifest beside them holds the commands); `retrain=True` rebuilds them from nothing (tokenizer,
-Stage I, ACC); `quick=True` runs the whole pipeline at toy size on the pixel tokenizer.
-"""
+"""`run_demo`: the demo's models (the shipped world64 checkpoints, retrained, or the toy-size
+pipeline), every row evaluated on the same held-out samples, the ablations as one sweep, and
+report.md, metrics.json and the figures written into one folder."""
 
 from __future__ import annotations
 
@@ -29,6 +17,8 @@ from mwmjax import config, shipped, stats
 from mwmjax import evaluate as E
 from mwmjax import plan as P
 from mwmjax.config import override, with_value
+from mwmjax.demo.claims import COPY, MEAN, claims
+from mwmjax.demo.report import FIGURES, report_markdown
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
 from mwmjax.model import SamplerConfig, WorldModel, load_model
@@ -193,139 +183,6 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     return row
 
 
-def _fmt(v, nd=3):
-    return "—" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
-
-
-# "no worse" is a non-inferiority claim: it holds when the whole 95 % interval of MWM − baseline
-# lies below this LPIPS margin (about a tenth of the copy-last-frame error at 1 s in the built-in world).
-NONINFERIORITY_MARGIN = 0.01
-COPY = "Copy last frame"
-MEAN = "Mean frame"
-B5, B25, M5 = "Stage I · DDIM 5", "Stage I · DDIM 25", "MWM · DDIM 5"
-
-
-def decide(a, b, *, lower_is_better: bool = True, kind: str = "better", margin: float = 0.0) -> dict:
-    """The verdict on "a beats b" (kind "better") or "a is no worse than b" (kind "no worse",
-    lower is better, within `margin`) from the paired per-sample values a, b (n,).
-    Returns {"verdict", "diff": mean(a − b), "ci95": [lo, hi], "n"}."""
-    d = stats.paired_ci(a, b)
-    if kind == "better":
-        v = stats.verdict(d, lower_is_better)
-    elif kind == "no worse":
-        lo, hi = d["ci95"]
-        v = "holds" if hi < margin else ("does not hold" if lo > margin else "inconclusive")
-    else:
-        raise MWMError(f"claim kind must be 'better' or 'no worse', got {kind!r}")
-    return {"verdict": v, "diff": d["diff"], "ci95": d["ci95"], "n": d["n"]}
-
-
-def claims(rows: dict) -> list[dict]:
-    """The paper's claims, decided on this run's per-sample numbers (no tuning, reported as found).
-
-    Every comparison is paired: both rows were scored on the same held-out samples (rollouts) or
-    episodes (navigation) with the same noise, and a claim holds only when the 95 % t-interval of
-    the mean per-sample difference excludes zero in its favour (`decide`)."""
-    out = []
-
-    def add(text, a, b, **kw):
-        out.append({"claim": text, **decide(a, b, **kw)})
-
-    hs = [h for h in ("1s", "4s") if h in rows[B25]["lpips_values"]]
-    for name in (B25, M5):
-        for h in hs:
-            add(f"{name} predicts better than copying the last frame at {h[:-1]} s (LPIPS)",
-                rows[name]["lpips_values"][h], rows[COPY]["lpips_values"][h])
-            add(f"{name} predicts better than copying the last frame at {h[:-1]} s (PSNR)",
-                rows[name]["psnr_values"][h], rows[COPY]["psnr_values"][h], lower_is_better=False)
-    # the few-step gap and what post-training does to it, where rollouts compound (after 1 s)
-    far = sorted((h for h in rows[M5]["lpips_values"] if float(h[:-1]) > 1
-                  and all(h in rows[n]["lpips_values"] for n in (B5, B25))), key=lambda h: float(h[:-1]))
-    for h in far:
-        add(f"the few-step gap: Stage I is better with 25 DDIM steps than with 5 at {h[:-1]} s (LPIPS)",
-            rows[B25]["lpips_values"][h], rows[B5]["lpips_values"][h])
-        add(f"post-training improves {h[:-1]}-s rollout LPIPS at 5 DDIM steps",
-            rows[M5]["lpips_values"][h], rows[B5]["lpips_values"][h])
-        add(f"5-step MWM is at least as good as the 25-step baseline at {h[:-1]} s "
-            f"(LPIPS, margin {NONINFERIORITY_MARGIN})",
-            rows[M5]["lpips_values"][h], rows[B25]["lpips_values"][h], kind="no worse", margin=NONINFERIORITY_MARGIN)
-    if "ms_per_plan" in rows[M5] and "ms_per_plan" in rows[B25]:
-        ratio = rows[B25]["ms_per_plan"] / rows[M5]["ms_per_plan"]
-        out.append({"claim": "5-step MWM plans at least 4x faster than the 25-step baseline",
-                    "verdict": "holds" if ratio >= 4.0 else "does not hold",
-                    "mwm": rows[M5]["ms_per_plan"], "baseline": rows[B25]["ms_per_plan"], "ratio": ratio})
-    if "open" in rows[M5] and "open" in rows[B5]:
-        for mode in ("open", "closed"):
-            add(f"planning success follows ({mode} loop): MWM succeeds more often than Stage I DDIM 5",
-                rows[M5][mode]["success_values"], rows[B5][mode]["success_values"], lower_is_better=False)
-    return out
-
-
-def report_markdown(res: dict) -> str:
-    rows = res["rows"]
-    hs = [f"{h}s" for h in res["settings"]["horizons"]]
-    head = (["model (sampler)"] + [f"LPIPS@{h[:-1]}" for h in hs] + [f"PSNR@{h[:-1]}" for h in hs]
-            + ["loop", "SR [95% CI]", "NE (m)", "coll./ep", "ATE", "RPE", "ms per plan (planning eval)"])
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for name, r in rows.items():
-        quality = [_fmt(r["lpips"].get(h)) for h in hs] + [_fmt(r["psnr"].get(h), 2) for h in hs]
-        if "open" not in r:  # a baseline (rollouts only), or a row planned but not navigated
-            plan = [_fmt(r["ate"]), _fmt(r["rpe"]), f"{r['ms_per_plan']:.0f}"] if "ate" in r else ["—"] * 3
-            lines.append("| " + " | ".join([name] + quality + ["—"] * 4 + plan) + " |")
-            continue
-        for mode in ("open", "closed"):
-            m = r[mode]
-            first = mode == "open"
-            lines.append("| " + " | ".join([name if first else ""] + (quality if first else [""] * len(quality)) + [
-                mode, f"{m['sr']:.2f} [{m['ci'][0]:.2f}, {m['ci'][1]:.2f}]", _fmt(m["ne"]), _fmt(m["collisions"], 2),
-                _fmt(r["ate"]) if first else "", _fmt(r["rpe"]) if first else "",
-                f"{r['ms_per_plan']:.0f}" if first else ""]) + " |")
-    st, cem = res["settings"], res["cem"]
-    text = [f"# mwm demo — {res['mode']}\n",
-            f"Built-in world (seed {res['world_seed']}), held-out episodes: rollouts on {st['rollout_samples']} "
-            f"test trajectories (operator seeds disjoint from training), planning on {st['plan_samples']} test "
-            f"samples, navigation on {st['nav_episodes']} episodes (seed {st['seed'] + 1}); CEM {cem['num_samples']} "
-            f"samples × {cem['repeats']} repeat(s), {cem['iterations']} iteration(s), top-{cem['topk']}, "
-            f"{cem['len_traj']} steps, "
-            f"scored by −LPIPS (pretrained AlexNet) to the goal image; success within {st['success_radius']} m; "
-            f"closed loop replans every {st['replan_every']} steps. LPIPS and PSNR at t seconds of NWM's 1-fps "
-            f"rollout (one model step per second, 4 frames at 4 Hz). Total time {res['seconds']:.0f} s on {res['device']}.\n",
-            "\n".join(lines), "\n\n## The paper's claims, as measured here\n",
-            "Each claim compares two rows on the same samples: the mean per-sample difference (first row "
-            "named minus the second) with its paired 95 % t-interval and the number of pairs n. It holds "
-            "when the interval excludes zero in its favour, does not hold when it excludes zero against "
-            "it, and is inconclusive otherwise.\n"]
-    for c in res["claims"]:
-        if "ratio" in c:
-            detail = f"MWM {c['mwm']:.4g} vs baseline {c['baseline']:.4g} ms (×{c['ratio']:.1f})"
-        else:
-            detail = f"difference {c['diff']:+.4f} [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}], n = {c['n']}"
-        text.append(f"- **{c['verdict']}**: {c['claim']} — {detail}")
-    if res.get("ablations"):
-        text.append("\n## Ablations (rollout LPIPS, DDIM 5, same held-out trajectories)\n")
-        text.append("Each variant is post-trained with several seeds (one `mwm sweep`); a cell is the mean over "
-                    "seeds [95 % t-interval over seeds]. Variants equal to the base ACC config share its runs.\n")
-        text.append("| variant | seeds | " + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |")
-        text.append("|---|---|" + "---|" * len(hs))
-        for name, a in res["ablations"].items():
-            cell = lambda h, a=a: _fmt(a["lpips"].get(h)) + (  # noqa: E731
-                f" [{_fmt(a['ci95'][h][0])}, {_fmt(a['ci95'][h][1])}]" if a["ci95"] and h in a["ci95"] else "")
-            text.append(f"| {name} | {a['seeds']} | " + " | ".join(cell(h) for h in hs) + " |")
-    text.append("\n## Figures\n")
-    for f in res["figures"]:
-        caption = res.get("captions", {}).get(f, f)
-        text.append(f"![{caption}]({f})\n\n*{caption}*\n")
-    text.append(f"\nModels: {res['models']}.\n")
-    return "\n".join(text) + "\n"
-
-
-# the figures of each row the report shows, and what each shows
-FIGURES = {"rollout_*.png": "the first held-out rollouts, truth / model / copy-last-frame rows with each tile's LPIPS",
-           "nav_map_0.png": "navigation episode 1 from above, open and closed loop, with the outcome",
-           "nav_candidates_0.png": "CEM candidates of navigation episode 1's first plan, with their scores",
-           "plan_candidates_0.png": "CEM candidates of the first planning-evaluation episode, with their scores"}
-
-
 # name -> the ACC settings it changes (the demo's ACC config otherwise; "scratch": a fresh CDiT)
 ABLATIONS = {"ACC loss L2 (latent)": {"acc.loss": "l2"}, "ACC loss L1 (latent)": {"acc.loss": "l1"},
              "ACC loss LPIPS": {"acc.loss": "lpips"}, "context x̂0 (MWM code)": {"acc.context_state": "x0"},
@@ -377,16 +234,9 @@ def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettin
         i = point_of[name]
         per_seed = lpips_of[1 + i * k: 1 + (i + 1) * k]
         res[name] = {"lpips": {h: float(np.mean([s[h] for s in per_seed])) for h in per_seed[0]},
-                     "ci95": {h: _seed_interval([s[h] for s in per_seed]) for h in per_seed[0]} if k > 1 else None,
+                     "ci95": {h: stats.mean_ci([s[h] for s in per_seed])["ci95"] for h in per_seed[0]} if k > 1 else None,
                      "seeds": k, "runs": [r["name"] for r in runs[i * k:(i + 1) * k]]}
     return res
-
-
-def _seed_interval(values) -> list[float]:
-    """Mean ± t·sd/√n over seeds (95 %)."""
-    v = np.asarray(values, np.float64)
-    half = stats.t_quantile(0.95, len(v) - 1) * float(v.std(ddof=1)) / math.sqrt(len(v))
-    return [float(v.mean() - half), float(v.mean() + half)]
 
 
 def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = False, ablations: bool = False,
@@ -460,4 +310,3 @@ def check_finite(res: dict) -> list[str]:
 
     walk(res, "")
     return bad
-
