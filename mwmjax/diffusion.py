@@ -214,8 +214,8 @@ def ddim_step(s: Schedule, model_output, x_t, i, eta: float = 0.0, noise=None):
 
 # ---------------------------------------------------------------------------- samplers
 def normal(key, shape) -> jax.Array:
-    """jax.random.normal drawn flat and reshaped: the same values, but XLA:CPU compiles the
-    flat draw ~10x faster than a 4-D one."""
+    """jax.random.normal drawn flat and reshaped: the same values, and XLA:CPU compiles a flat
+    draw faster than a 4-D one."""
     return jax.random.normal(key, (math.prod(shape),), jnp.float32).reshape(shape)
 
 

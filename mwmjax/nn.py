@@ -260,8 +260,8 @@ def _attention_rows(q, k, v) -> jax.Array:
     """q: (N, T, d), k/v: (N, S, d) -> (N, T, d), softmax in float32.
 
     The softmax's division comes after ·v, on (T, d) instead of (T, S): a pass less over the
-    logits, forward and backward. Measured on 2 cores, interleaved: CDiT forwards ×1.01–1.07 in
-    float32 (bf16 the same), a CDiT-S/2 float32 gradient at batch 8 ×1.18."""
+    logits, forward and backward, since T·d is smaller than T·S whenever the keys outnumber the
+    head width (timings: docs/benchmarks.md, "The softmax's division after ·v")."""
     logits = einsum("nqd,nkd->nqk", q * (1.0 / math.sqrt(q.shape[-1])), k, out_dtype=jnp.float32)
     e = jnp.exp(logits - jax.lax.stop_gradient(logits.max(axis=-1, keepdims=True)))  # the max cancels
     out = einsum("nqk,nkd->nqd", e.astype(v.dtype), v, out_dtype=jnp.float32)

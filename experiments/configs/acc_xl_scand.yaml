@@ -1,5 +1,6 @@
 # Stage II as in the paper: ACC + ICSD on the frozen CDiT-XL/2, LoRA r 64 α 16 dropout 0.1 on every
-# adaLN modulation, 1.5k steps, lr 2e-4, batch 2, 8-frame self-rollouts, grad clip 10, DDIM 5 subset.
+# adaLN modulation, 1.5k steps, lr 2e-4, batch 2, 8-frame self-rollouts, grad clip 10, trained for
+# DDIM 5 (ICSD's state), truncated over the default subset {100, …, 900} (acc.subset: reference).
 stage: acc
 seed: 0
 model: {preset: CDiT-XL/2, context_size: 4, dtype: bfloat16}

@@ -8,10 +8,10 @@ the other metadata entries and every tensor's name, dtype, shape and bytes; `loa
 (and so `load_tree`, world models, training checkpoints, adapters) checks it unless
 `verify=False`, so a bit flip or an overwritten block anywhere in the file is an MWMError, not
 silently different weights. Files without the entry (written before it existed, or by other
-tools) load unchecked, without a warning. CRC-32 rather than sha256: several times faster on a CPU
-without SHA instructions (as the development machine's); `python experiments/bench_checkpoints.py
---tree-mb 50` measured it at 22-38 ms for a 48 MiB file (1.3-2.2 GB/s on 2 shared cores), whose
-load_tree took 0.09-0.19 s. It detects accidents, not tampering: anyone can rewrite it.
+tools) load unchecked, without a warning. CRC-32 rather than sha256: on a CPU without SHA
+instructions it is much the cheaper, a fraction of the cost of reading the file (timings:
+docs/benchmarks.md, "Checkpoint reading"). It detects accidents, not tampering: anyone can
+rewrite it.
 """
 
 from __future__ import annotations

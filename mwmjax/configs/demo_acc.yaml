@@ -1,5 +1,6 @@
 # Stage II of `mwm demo`: ACC + ICSD post-training (LoRA on every adaLN modulation) of the demo's
-# Stage I model, 5-step DDIM training subset, LPIPS loss, 8-frame rollouts in a 16-frame window.
+# Stage I model, trained for 5-step DDIM (ICSD's state) and truncated over the default subset
+# {100, …, 900} (acc.subset: reference), LPIPS loss, 8-frame rollouts in a 16-frame window.
 stage: acc
 seed: 1
 init: {world_model: runs/demo/stage1/model.safetensors}

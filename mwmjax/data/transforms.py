@@ -97,7 +97,7 @@ def encode_image(rgb: np.ndarray, ext: str = ".png", quality: int = 95) -> bytes
 def preprocess_bgr(img_bgr: np.ndarray, image_size=224) -> np.ndarray:
     """img_bgr: (H0, W0, 3) uint8 BGR (OpenCV's order) → (H, W, 3) float32 RGB in [-1, 1]."""
     small = np.ascontiguousarray(resize(center_crop(img_bgr), image_size))
-    return cv2.LUT(cv2.cvtColor(small, cv2.COLOR_BGR2RGB), _TO_UNIT)  # 20x faster than numpy indexing
+    return cv2.LUT(cv2.cvtColor(small, cv2.COLOR_BGR2RGB), _TO_UNIT)  # one C pass of the 256-entry table over the bytes
 
 
 def preprocess(img_rgb: np.ndarray, image_size=224) -> np.ndarray:
