@@ -6,7 +6,7 @@ the transformer blocks are stacked along a leading `depth` axis and run under `l
 
 Parameter tree (h = hidden, N = tokens per frame, L = Linear {"kernel": (in, out), "bias"}):
     pos_embed (ctx+1, N, h) · x_embedder L(p·p·C, h) · t_embedder/time_embedder {fc1 L(256,h), fc2 L(h,h)}
-    y_embedder {x_emb, y_emb, angle_emb} · final_layer {adaLN_modulation L(h,2h), linear L(h, p·p·C_out)}
+    y_embedder {x_emb, y_emb, angle_emb} · [ctx_noise_embedder {fc1, fc2}, only with cfg.context_noise] · final_layer {adaLN_modulation L(h,2h), linear L(h, p·p·C_out)}
     blocks (leaves stacked (depth, ...)): attn {qkv, proj} · cttn {in_proj, bias_k (h,), bias_v (h,), out_proj}
         · adaLN_modulation L(h, 11h) · mlp {fc1, fc2}
 """
@@ -30,6 +30,7 @@ PRESETS = {
     "CDiT-S/2": dict(depth=12, hidden_size=384, num_heads=6, patch_size=2),
 }
 FREQ_DIM = 256  # width of the sinusoidal scalar embedding
+NOISE_LEVEL_SCALE = 1000.0  # context-noise std -> the scalar embedded (a std of 1 reads like step 1000)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +45,11 @@ class CDiTConfig:
     context_size: int = 4
     learn_sigma: bool = True
     dtype: str = "float32"  # compute dtype; parameters stay float32
+    # Context-noise conditioning (GameNGen's augmentation, not in NWM): the model also embeds the
+    # standard deviation of Gaussian noise added to its context latents, so training can corrupt the
+    # context the way its own rollouts will, and inference can say how clean its context is.
+    context_noise: bool = False
+    context_noise_infer: float = 0.0  # the level WorldModel conditions on at inference (its context is its own output)
 
     def __post_init__(self):
         if self.dtype not in nn.COMPUTE_DTYPES:
@@ -52,6 +58,9 @@ class CDiTConfig:
             raise ValueError(f"input_size {self.input_size} is not a multiple of patch_size {self.patch_size}")
         if self.hidden_size % self.num_heads:
             raise ValueError(f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}")
+        if self.context_noise_infer < 0 or (self.context_noise_infer and not self.context_noise):
+            raise MWMError(f"model.context_noise_infer={self.context_noise_infer} needs model.context_noise: true "
+                           "and a level >= 0")
 
     @staticmethod
     def preset(name: str, **overrides) -> CDiTConfig:
@@ -146,6 +155,7 @@ def init(key: jax.Array, cfg: CDiTConfig) -> dict:
             "y_emb": _embedder_init(jax.random.fold_in(ks[5], 1), h // 3),
             "angle_emb": _embedder_init(jax.random.fold_in(ks[5], 2), h - 2 * (h // 3)),
         },
+        **({"ctx_noise_embedder": _embedder_init(jax.random.fold_in(ks[5], 3), h)} if cfg.context_noise else {}),
         "blocks": blocks,
         "final_layer": {
             "adaLN_modulation": nn.linear_init(ks[6], h, 2 * h, init="zeros"),
@@ -228,12 +238,13 @@ def block_apply(p: dict, cfg: CDiTConfig, x: jax.Array, c: jax.Array, x_cond_ln:
     return x + gate_mlp[:, None] * hmlp
 
 
-def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t) -> jax.Array:
+def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t, ctx_noise=None) -> jax.Array:
     """The CDiT forward pass.
 
     x: (B, H, W, C) noisy target latent · t: (B,) original-schedule diffusion step ·
     y: (B, 3) action (dx, dy, dyaw), normalised · x_cond: (B, ctx, H, W, C) context latents ·
-    rel_t: (B,) relative time. Returns (B, H, W, C_out) float32 (ε then the variance value v).
+    rel_t: (B,) relative time · ctx_noise: (B,) the standard deviation of the noise in x_cond
+    (only with cfg.context_noise; None: 0). Returns (B, H, W, C_out) float32 (ε then the variance value v).
     """
     dt = cfg.compute_dtype
     b, ctx = x_cond.shape[:2]
@@ -256,6 +267,12 @@ def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t) -> jax.Array:
             axis=-1,
         )
     )
+    if cfg.context_noise:
+        level = jnp.zeros((b,), jnp.float32) if ctx_noise is None else jnp.broadcast_to(ctx_noise, (b,))
+        # Scaled as the diffusion step is, so the level's sinusoid spans the same frequencies.
+        c = c + _embed_scalar(params["ctx_noise_embedder"], NOISE_LEVEL_SCALE * level, dt)
+    elif ctx_noise is not None:
+        raise MWMError("ctx_noise given to a model built without context_noise (model.context_noise: false)")
 
     cond_ln = nn.layer_norm(cond)
 

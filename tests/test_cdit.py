@@ -127,3 +127,31 @@ def test_loading_does_not_import_torch(fixtures):
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_context_noise_conditioning_adds_one_embedding_and_nothing_else(model, io):
+    """A context-noise model is the NWM model plus one scalar embedding added to the conditioning:
+    with that embedding's output zeroed it reproduces the NWM forward exactly, whatever the level;
+    with it live, the level changes the output and an omitted level means 0."""
+    import dataclasses
+
+    params, cfg = model
+    ncfg = dataclasses.replace(cfg, context_noise=True)
+    extra = cdit.init(jax.random.PRNGKey(3), ncfg)["ctx_noise_embedder"]
+    args = (nhwc(io["x"]), io["t"], io["y"], nhwc(io["x_cond"]), io["rel_t"])
+    b = args[0].shape[0]
+    f = jax.jit(cdit.apply, static_argnums=1)
+    dead = {**params, "ctx_noise_embedder": {"fc1": extra["fc1"],
+                                             "fc2": {k: jnp.zeros_like(v) for k, v in extra["fc2"].items()}}}
+    for level in (0.0, 0.5):
+        np.testing.assert_allclose(np.asarray(f(dead, ncfg, *args, jnp.full((b,), level))), nhwc(io["out"]),
+                                   rtol=1e-4, atol=1e-5)
+    live = {**params, "ctx_noise_embedder": extra}
+    none, zero, half = (np.asarray(f(live, ncfg, *args, lv)) for lv in (None, jnp.zeros((b,)), jnp.full((b,), 0.5)))
+    np.testing.assert_array_equal(none, zero)
+    assert np.abs(half - zero).max() > 1e-3
+    with pytest.raises(MWMError, match="context_noise"):
+        cdit.apply(params, cfg, *args, jnp.zeros((b,)))
+    with pytest.raises(MWMError, match="context_noise_infer"):
+        dataclasses.replace(cfg, context_noise_infer=0.1)
+    assert "ctx_noise_embedder" not in cdit.init(jax.random.PRNGKey(0), cfg)
