@@ -6,7 +6,8 @@ the transformer blocks are stacked along a leading `depth` axis and run under `l
 
 Parameter tree (h = hidden, N = tokens per frame, L = Linear {"kernel": (in, out), "bias"}):
     pos_embed (ctx+1, N, h) · x_embedder L(p·p·C, h) · t_embedder/time_embedder {fc1 L(256,h), fc2 L(h,h)}
-    y_embedder {x_emb, y_emb, angle_emb} · [ctx_noise_embedder {fc1, fc2}, only with cfg.context_noise] · final_layer {adaLN_modulation L(h,2h), linear L(h, p·p·C_out)}
+    y_embedder {x_emb, y_emb, angle_emb} · final_layer {adaLN_modulation L(h,2h), linear L(h, p·p·C_out)}
+    [ctx_noise_embedder {fc1 L(256,h), fc2 L(h,h)}, only with cfg.context_noise]
     blocks (leaves stacked (depth, ...)): attn {qkv, proj} · cttn {in_proj, bias_k (h,), bias_v (h,), out_proj}
         · adaLN_modulation L(h, 11h) · mlp {fc1, fc2}
 """
