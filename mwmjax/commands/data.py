@@ -12,6 +12,7 @@ DATA_SUBCOMMANDS = [
     "data_tools.ingest",
     "data_tools.synth",
     "mwmjax.commands.data_check",
+    "mwmjax.commands.data_stats",
 ]
 
 
