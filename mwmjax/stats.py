@@ -11,6 +11,12 @@ overlap (which throws away the pairing and is far less powerful).
   seeded percentile bootstrap, and n.
 - `verdict(ci, lower_is_better)`: "holds" when the whole interval says a is better than b,
   "does not hold" when the whole interval says it is worse, "inconclusive" when it contains 0.
+- `t_test_p(ci)`: the two-sided p-value of the paired t-test behind a t-interval.
+- `mcnemar(a, b)`: the exact McNemar test for paired 0/1 outcomes (success of two planners on
+  the same episodes): only the discordant pairs carry information, and under "no difference" each
+  falls either way with probability 1/2, so the p-value is an exact binomial tail.
+- `holm(p)`: Holm's step-down adjustment of a family of p-values (controls the chance of any false
+  claim in the family at α, with no assumption on how the tests depend on each other).
 """
 
 from __future__ import annotations
@@ -102,3 +108,46 @@ def verdict(ci: dict, lower_is_better: bool = True) -> str:
     lo, hi = ci["ci95"]
     better, worse = (hi < 0, lo > 0) if lower_is_better else (lo > 0, hi < 0)
     return "holds" if better else ("does not hold" if worse else "inconclusive")
+
+
+def t_test_p(ci: dict) -> float:
+    """Two-sided p-value of "mean difference = 0" for a `paired_ci(..., method="t")` result."""
+    if ci.get("method") != "t":
+        raise MWMError("t_test_p needs a paired_ci result of method 't'")
+    n, mean, se = ci["n"], ci["diff"], ci["se"]
+    if se == 0.0:  # every difference equal: certain unless they are all 0
+        return 0.0 if mean != 0.0 else 1.0
+    return float(1.0 - _t_central_prob(abs(mean) / se, n - 1))
+
+
+def mcnemar(a, b) -> dict:
+    """Exact two-sided McNemar test of paired 0/1 outcomes a, b (n,) (1 = success).
+
+    Returns {"a_only": #(a=1, b=0), "b_only": #(a=0, b=1), "n", "diff": mean(a − b), "p"}:
+    p = min(1, 2·P(X <= min(a_only, b_only))) for X ~ Binomial(a_only + b_only, 1/2); 1 with no discordant pair."""
+    a, b = np.asarray(a).reshape(-1), np.asarray(b).reshape(-1)
+    if a.shape != b.shape or a.size == 0:
+        raise MWMError(f"mcnemar needs two equally long, non-empty outcome vectors, got {a.shape} and {b.shape}")
+    if not (np.isin(a, (0, 1)).all() and np.isin(b, (0, 1)).all()):
+        raise MWMError("mcnemar needs 0/1 (or boolean) outcomes")
+    a, b = a.astype(int), b.astype(int)
+    a_only, b_only = int(np.sum((a == 1) & (b == 0))), int(np.sum((a == 0) & (b == 1)))
+    m, k = a_only + b_only, min(a_only, b_only)
+    tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0**m  # exact in float64 for m <= 1000
+    return {"a_only": a_only, "b_only": b_only, "n": int(a.size), "diff": float(np.mean(a - b)),
+            "p": 1.0 if m == 0 else float(min(1.0, 2.0 * tail))}
+
+
+def holm(pvalues) -> list[float]:
+    """Holm-adjusted p-values, in the order given: the i-th smallest p times (m − i + 1), made
+    non-decreasing in that order and capped at 1. A claim holds at family-wise level α when its
+    adjusted p is below α."""
+    p = np.asarray(pvalues, np.float64).reshape(-1)
+    if p.size and (not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1):
+        raise MWMError(f"holm needs p-values in [0, 1], got {p.tolist()}")
+    order = np.argsort(p, kind="stable")
+    m = p.size
+    adjusted = np.minimum(1.0, np.maximum.accumulate(p[order] * (m - np.arange(m))))
+    out = np.empty(m)
+    out[order] = adjusted
+    return out.tolist()

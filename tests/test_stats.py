@@ -119,3 +119,68 @@ def test_bad_input_is_refused_by_name():
     for dof in (0, 2.5):
         with pytest.raises(MWMError, match="dof"):
             t_quantile(0.95, dof)
+
+
+def test_t_test_p_matches_the_t_table():
+    from mwmjax.stats import t_test_p
+
+    # t = 2.228 at 10 dof is the two-sided 5 % point of the t table; t = 3.169 the 1 % point
+    for t, p in ((2.228, 0.05), (3.169, 0.01)):
+        assert t_test_p({"method": "t", "n": 11, "diff": t * 0.5, "se": 0.5}) == pytest.approx(p, abs=2e-4)
+    assert t_test_p({"method": "t", "n": 5, "diff": 0.3, "se": 0.0}) == 0.0
+    assert t_test_p({"method": "t", "n": 5, "diff": 0.0, "se": 0.0}) == 1.0
+    r = paired_ci([2, 4, 6, 8, 10], [1, 2, 2, 6, 4])
+    assert (t_test_p(r) < 0.05) == (r["ci95"][0] > 0)  # the test and the interval agree
+    with pytest.raises(MWMError, match="method 't'"):
+        t_test_p({**r, "method": "bootstrap"})
+
+
+def test_mcnemar_exact_on_known_tables():
+    from mwmjax.stats import mcnemar
+
+    # 4 or 5 discordant pairs all one way: the smallest p an exact test can give is 2 / 2**m
+    assert mcnemar([1, 1, 1, 1, 0, 1], [0, 0, 0, 0, 0, 1])["p"] == pytest.approx(0.125)
+    r = mcnemar([1] * 5 + [0] * 3, [0] * 5 + [0] * 3)
+    assert (r["a_only"], r["b_only"], r["n"], r["p"]) == (5, 0, 8, pytest.approx(0.0625))
+    # 3 against 11 discordant: 2·(1 + 14 + 91 + 364) / 2**14
+    a = [1] * 3 + [0] * 11 + [1] * 6 + [0] * 4
+    b = [0] * 3 + [1] * 11 + [1] * 6 + [0] * 4
+    r = mcnemar(a, b)
+    assert (r["a_only"], r["b_only"]) == (3, 11) and r["p"] == pytest.approx(940 / 16384)
+    assert r["diff"] == pytest.approx(-8 / 24)
+    assert mcnemar([1, 0], [1, 0])["p"] == 1.0 and mcnemar([1, 0, 1], [0, 1, 1])["p"] == 1.0
+    with pytest.raises(MWMError, match="0/1"):
+        mcnemar([0.5, 1], [1, 1])
+    with pytest.raises(MWMError, match="equally long"):
+        mcnemar([1, 0], [1])
+
+
+@given(st.lists(st.integers(0, 1), min_size=1, max_size=40), st.integers(0, 2**31 - 1))
+def test_mcnemar_is_symmetric_and_a_probability(a, seed):
+    from mwmjax.stats import mcnemar
+
+    b = np.random.default_rng(seed).integers(0, 2, len(a))
+    r, s = mcnemar(a, b), mcnemar(b, a)
+    assert r["p"] == s["p"] and 0.0 < r["p"] <= 1.0 and (r["a_only"], r["b_only"]) == (s["b_only"], s["a_only"])
+
+
+def test_holm_on_a_known_family():
+    from mwmjax.stats import holm
+
+    # sorted 0.005·4 = 0.02, 0.01·3 = 0.03, 0.03·2 = 0.06, 0.04·1 = 0.04 -> raised to 0.06
+    assert holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert holm([0.5, 0.9]) == pytest.approx([1.0, 1.0]) and holm([0.02]) == [0.02] and holm([]) == []
+    with pytest.raises(MWMError, match=r"\[0, 1\]"):
+        holm([0.1, 1.5])
+
+
+@given(st.lists(st.floats(0, 1), min_size=1, max_size=12))
+def test_holm_never_lowers_a_p_value_and_keeps_their_order(ps):
+    from mwmjax.stats import holm
+
+    adj = holm(ps)
+    assert all(q >= p - 1e-15 and q <= 1.0 for p, q in zip(ps, adj))
+    for i in range(len(ps)):
+        for j in range(len(ps)):
+            if ps[i] < ps[j]:
+                assert adj[i] <= adj[j] + 1e-15
