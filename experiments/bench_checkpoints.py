@@ -77,10 +77,10 @@ def child(path: str, mode: str) -> None:
     """Run one load and print {seconds, bytes, rss_before, rss_after} as JSON."""
     import zipfile
 
-    from mwmjax.checkpoints import flatten_state_dict, load_torch, torch_load
+    from mwmjax.checkpoints import flatten_state_dict, load_torch, torch_storage
 
     if mode.endswith("-nomadvise"):
-        torch_load._Container.release = lambda self, off, n: None
+        torch_storage.Container.release = lambda self, off, n: None
     before = reset_peak_rss()
     t0 = time.perf_counter()
     if mode == "ema-noverify":

@@ -36,8 +36,8 @@ from mwmjax.checkpoints import (
     save_safetensors,
     save_torch_like,
     save_tree,
-    torch_load,
     torch_save,
+    torch_storage,
 )
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_write
@@ -163,7 +163,7 @@ def test_non_contiguous_views_share_one_storage(tmp_path, legacy):
 
 def test_chunked_copy(tmp_path, monkeypatch):
     """Large contiguous tensors are copied out of the map in chunks; the chunk seams must not show."""
-    monkeypatch.setattr(torch_load, "_CHUNK_BYTES", 28)  # 7 float32 per chunk, not a divisor of anything below
+    monkeypatch.setattr(torch_storage, "_CHUNK_BYTES", 28)  # 7 float32 per chunk, not a divisor of anything below
     base = np.random.default_rng(0).standard_normal(101).astype(np.float32)
     p = tmp_path / "chunks.pth"
     save_torch_like(p, {"v": StorageView(base, offset=5, shape=(8, 12), stride=(12, 1)), "b": BF16.type(1.5) * np.ones(50, BF16)}, byteorder="big")
@@ -277,8 +277,8 @@ def test_select_reads_only_the_selected_storages(tmp_path, monkeypatch):
     p = tmp_path / "train.pth.tar"
     save_torch_like(p, ckpt)
     touched = []
-    orig = torch_load._ZipContainer.locate
-    monkeypatch.setattr(torch_load._ZipContainer, "locate", lambda self, s: (touched.append(s.key), orig(self, s))[1])
+    orig = torch_storage.ZipContainer.locate
+    monkeypatch.setattr(torch_storage.ZipContainer, "locate", lambda self, s: (touched.append(s.key), orig(self, s))[1])
     ema = load_torch(p, select="ema")
     assert list(ema) == list(ckpt["ema"]) and all(same(ema[k], ckpt["ema"][k]) for k in ema)
     assert touched == ["3", "4", "5"]  # model is 0-2, ema 3-5, opt 6-8

@@ -18,8 +18,10 @@ CLI = ("mwmjax.cli", "mwmjax.commands")
 LAYERS = [
     ("foundations", ["mwmjax", "mwmjax.errors", "mwmjax.config", "mwmjax.files", "mwmjax.cache", "mwmjax.shipped"]),
     ("maths, data and the world", ["mwmjax.nn", "mwmjax.diffusion", "mwmjax.optim", "mwmjax.data",
-                                   "mwmjax.checkpoints.torch_load", "mwmjax.checkpoints.torch_save",
-                                   "mwmjax.checkpoints.tensors", "mwmjax.checkpoints.numpy_pickle", "mwmjax.sim"]),
+                                   "mwmjax.checkpoints.torch_format", "mwmjax.checkpoints.torch_storage",
+                                   "mwmjax.checkpoints.unpickling", "mwmjax.checkpoints.torch_load",
+                                   "mwmjax.checkpoints.torch_save", "mwmjax.checkpoints.tensors",
+                                   "mwmjax.checkpoints.numpy_pickle", "mwmjax.sim"]),
     ("models", ["mwmjax.cdit", "mwmjax.vae", "mwmjax.lpips", "mwmjax.tokenizer", "mwmjax.lora", "mwmjax.model",
                 "mwmjax.checkpoints"]),
     ("training, planning, evaluation", ["mwmjax.train", "mwmjax.plan", "mwmjax.evaluate", "mwmjax.metrics",

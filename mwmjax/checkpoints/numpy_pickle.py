@@ -21,7 +21,8 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
-from mwmjax.checkpoints.torch_load import _LEGACY_MAGIC, _SAFE_BUILTINS, PICKLE_ERRORS, _py3_name, check_memo_indices
+from mwmjax.checkpoints.torch_format import LEGACY_MAGIC
+from mwmjax.checkpoints.unpickling import PICKLE_ERRORS, SAFE_BUILTINS, check_memo_indices, py3_name
 from mwmjax.errors import MWMError, damaged
 
 _ML_DTYPES = ("bfloat16", "float8_e4m3fn", "float8_e5m2", "float8_e4m3fnuz", "float8_e5m2fnuz")
@@ -126,7 +127,7 @@ def _numpy_globals() -> dict[tuple, Any]:
         allowed[(f"{mod}.numeric", "_frombuffer")] = _frombuffer
     for name in _ML_DTYPES:
         allowed[("ml_dtypes", name)] = getattr(ml_dtypes, name)
-    allowed.update(_SAFE_BUILTINS)
+    allowed.update(SAFE_BUILTINS)
     return allowed
 
 
@@ -136,7 +137,7 @@ class _NumpyUnpickler(pickle.Unpickler):
         self.label, self.allowed = label, _numpy_globals()
 
     def find_class(self, module, name):
-        module, name = _py3_name(module, name)
+        module, name = py3_name(module, name)
         if (module, name) in self.allowed:
             return self.allowed[(module, name)]
         raise MWMError(f"{self.label}: refusing to unpickle {module}.{name}: only numpy arrays and plain containers are allowed")
@@ -182,6 +183,6 @@ def load_numpy_pickle(path):
         raise MWMError(f"{path}: cannot read ({e.strerror or e})") from None
     except PICKLE_ERRORS as e:  # a truncated or damaged pickle (_Bad included), or not a pickle at all
         raise damaged(path, f"corrupt numpy pickle: {type(e).__name__}: {str(e):.200}") from None
-    if type(obj) is int and obj == _LEGACY_MAGIC:
+    if type(obj) is int and obj == LEGACY_MAGIC:
         raise MWMError(f"{path}: refusing a torch.save file (legacy format) as a numpy pickle; use load_torch")
     return obj

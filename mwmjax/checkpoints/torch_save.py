@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mwmjax.checkpoints.torch_load import (
-    _LEGACY_MAGIC,
-    _LEGACY_PROTOCOL,
-    _STORAGE_DTYPES,
-    _TORCH_DTYPES,
-    _contiguous_strides,
+from mwmjax.checkpoints.torch_format import (
+    LEGACY_MAGIC,
+    LEGACY_PROTOCOL,
+    STORAGE_DTYPES,
+    TORCH_DTYPES,
+    contiguous_strides,
 )
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_write
@@ -67,7 +67,7 @@ _UNTYPED_DTYPES = {"uint16", "uint32", "uint64", "float8_e4m3fn", "float8_e5m2",
 
 
 def _storage_name(dtype: np.dtype) -> str | None:
-    for name, d in _STORAGE_DTYPES.items():
+    for name, d in STORAGE_DTYPES.items():
         if d == dtype and name != "UntypedStorage":
             return name
     return None
@@ -99,10 +99,10 @@ class _TorchPickler(pickle._Pickler):  # the pure-Python pickler lets a marker w
 
     def reducer_override(self, obj):
         if isinstance(obj, np.ndarray):
-            if obj.dtype.name not in _TORCH_DTYPES and _storage_name(obj.dtype) is None:
+            if obj.dtype.name not in TORCH_DTYPES and _storage_name(obj.dtype) is None:
                 raise MWMError(f"save_torch_like: dtype {obj.dtype} has no torch equivalent")
             st = self._storage_for(obj)
-            return self._rebuild(st, 0, obj.shape, _contiguous_strides(obj.shape), obj.dtype)
+            return self._rebuild(st, 0, obj.shape, contiguous_strides(obj.shape), obj.dtype)
         if isinstance(obj, StorageView):
             st = self._storage_for(obj.base)
             return self._rebuild(st, obj.offset, obj.shape, obj.stride, obj.base.dtype)
@@ -123,7 +123,7 @@ class _TorchPickler(pickle._Pickler):  # the pure-Python pickler lets a marker w
 
 
 def _storage_bytes(data: np.ndarray, byteorder: str) -> np.ndarray:
-    """data as uint8 bytes in `byteorder` (the inverse of _file_dtype)."""
+    """data as uint8 bytes in `byteorder` (the inverse of how `torch_storage` reads them)."""
     if byteorder != sys.byteorder and data.dtype.itemsize > 1:
         order = "<" if byteorder == "little" else ">"
         if data.dtype.type.__module__ == "numpy":
@@ -157,9 +157,9 @@ def save_torch_like(path, obj, *, legacy: bool = False, location: str = "cpu",
 
 
 def _write_legacy(tmp: Path, pkl: bytes, storages: list) -> None:
-    sys_info = {"protocol_version": _LEGACY_PROTOCOL, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 4}}
+    sys_info = {"protocol_version": LEGACY_PROTOCOL, "little_endian": True, "type_sizes": {"short": 2, "int": 4, "long": 4}}
     with open(tmp, "wb") as f:
-        for header in (_LEGACY_MAGIC, _LEGACY_PROTOCOL, sys_info):
+        for header in (LEGACY_MAGIC, LEGACY_PROTOCOL, sys_info):
             f.write(pickle.dumps(header, protocol=2))
         f.write(pkl)
         f.write(pickle.dumps([s.key for s in storages], protocol=2))
