@@ -18,8 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mwmjax.data import ArrayDataset, BatchIterator, NWMFolderDataset, Stage1Samples, load_dataset_spec
+from mwmjax.data import ArrayDataset, BatchIterator, NWMFolderDataset, Stage1Samples
 from mwmjax.data import transforms as T
+from mwmjax.dataset_spec import load_dataset_spec
 
 
 def synthetic_frame(rng, h=480, w=640) -> np.ndarray:

@@ -21,7 +21,7 @@ import numpy as np
 
 from mwmjax import cdit, config
 from mwmjax import diffusion as D
-from mwmjax.data.nwm_format import DatasetSpec, load_dataset_spec
+from mwmjax.dataset_spec import DatasetSpec, load_dataset_spec
 from mwmjax.errors import MWMError, damaged
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 

@@ -23,13 +23,11 @@ from mwmjax.data.loader import BatchIterator
 from mwmjax.data.nwm_format import (
     ArrayDataset,
     BadFrameError,
-    DatasetSpec,
     NWMFolderDataset,
     TrajectoryDataset,
-    builtin_specs,
-    load_dataset_spec,
 )
 from mwmjax.data.samples import AccSamples, PlanningSamples, RolloutSamples, Stage1Samples
+from mwmjax.dataset_spec import DatasetSpec, builtin_specs, load_dataset_spec
 from mwmjax.errors import MWMError
 
 SIM = load_dataset_spec("sim")

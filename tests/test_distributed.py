@@ -104,7 +104,8 @@ def test_each_process_builds_its_rows_of_the_batches_one_process_builds():
     """Two processes' iterators, each building its half of every batch, give the batches of one
     iterator; an iterator that skips a batch ends in the state of one that built it."""
     from mwmjax.data import BatchIterator, Stage1Samples
-    from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
+    from mwmjax.data.nwm_format import ArrayDataset
+    from mwmjax.dataset_spec import load_dataset_spec
     from mwmjax.sim.synth import synth_arrays
     from mwmjax.sim.world import WorldConfig
 

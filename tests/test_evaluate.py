@@ -14,8 +14,9 @@ import pytest
 from mwmjax import evaluate as E
 from mwmjax import metrics as M
 from mwmjax import plan as P
-from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
+from mwmjax.data.nwm_format import ArrayDataset
 from mwmjax.data.samples import PlanningSamples
+from mwmjax.dataset_spec import load_dataset_spec
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig
 from mwmjax.model import SamplerConfig, save_model

@@ -16,7 +16,8 @@ CLI = ("mwmjax.cli", "mwmjax.commands")
 
 # Lowest first. A module is placed by its longest matching prefix.
 LAYERS = [
-    ("foundations", ["mwmjax", "mwmjax.errors", "mwmjax.config", "mwmjax.files", "mwmjax.cache", "mwmjax.shipped"]),
+    ("foundations", ["mwmjax", "mwmjax.errors", "mwmjax.config", "mwmjax.files", "mwmjax.cache", "mwmjax.shipped",
+                     "mwmjax.dataset_spec"]),
     ("maths, data and the world", ["mwmjax.nn", "mwmjax.diffusion", "mwmjax.optim", "mwmjax.data",
                                    "mwmjax.checkpoints.torch_format", "mwmjax.checkpoints.torch_storage",
                                    "mwmjax.checkpoints.unpickling", "mwmjax.checkpoints.torch_load",

@@ -208,7 +208,7 @@ def samplers(text):
 @value_type("DATASET")
 def dataset_spec(text):
     """A dataset spec name (datasets.yaml) or YAML file -> DatasetSpec."""
-    from mwmjax.data.nwm_format import load_dataset_spec
+    from mwmjax.dataset_spec import load_dataset_spec
 
     return load_dataset_spec(text)
 

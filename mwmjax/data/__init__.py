@@ -1,14 +1,12 @@
-"""NWM-format data: dataset specs and folders, action maths, image transform, sample builders
+"""NWM-format data: dataset folders, action maths, image transform, sample builders
 and the batch iterator."""
 
 from mwmjax.data.loader import BatchIterator
 from mwmjax.data.nwm_format import (
     ArrayDataset,
     BadFrameError,
-    DatasetSpec,
     NWMFolderDataset,
     TrajectoryDataset,
-    load_dataset_spec,
 )
 from mwmjax.data.samples import AccSamples, FrameSamples, PlanningSamples, RolloutSamples, Stage1Samples
 
@@ -17,12 +15,10 @@ __all__ = [
     "ArrayDataset",
     "BadFrameError",
     "BatchIterator",
-    "DatasetSpec",
     "FrameSamples",
     "NWMFolderDataset",
     "PlanningSamples",
     "RolloutSamples",
     "Stage1Samples",
     "TrajectoryDataset",
-    "load_dataset_spec",
 ]

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from mwmjax.data.actions import get_delta, normalize_actions, relative_poses, step_actions
-from mwmjax.data.nwm_format import DatasetSpec, check_on_bad, report_bad, traj_name
+from mwmjax.data.nwm_format import check_on_bad, report_bad, traj_name
+from mwmjax.dataset_spec import DatasetSpec
 from mwmjax.errors import MWMError
 
 REL_T_SCALE = 128.0  # NWM's fixed relative-time divisor

@@ -29,8 +29,9 @@ from pathlib import Path
 
 from mwmjax import config
 from mwmjax.cdit import CDiTConfig
-from mwmjax.data import ArrayDataset, NWMFolderDataset, load_dataset_spec
-from mwmjax.data.nwm_format import ON_BAD, DatasetSpec
+from mwmjax.data import ArrayDataset, NWMFolderDataset
+from mwmjax.data.nwm_format import ON_BAD
+from mwmjax.dataset_spec import DatasetSpec, load_dataset_spec
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSWeights
 from mwmjax.plan import CEMConfig

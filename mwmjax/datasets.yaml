@@ -1,4 +1,4 @@
-# Per-dataset settings of the NWM-format datasets (read by mwmjax.data.load_dataset_spec).
+# Per-dataset settings of the NWM-format datasets (read by mwmjax.dataset_spec.load_dataset_spec).
 #
 # metric_waypoint_spacing  metres per action unit: action dx, dy = local metres / spacing
 #                          (NWM config/data_config.yaml, the values visualnav-transformer uses)
