@@ -8,29 +8,18 @@ other than MWMError (most often a peer that died)."""
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 import traceback
 
 from mwmjax import __version__, distributed
+from mwmjax.commands import data, demo, export, model, plot, serve, sweep, train, version, weights
+from mwmjax.commands import eval as evaluate  # `eval` would shadow the builtin
 from mwmjax.commands.options import Parser
 from mwmjax.errors import MWMError
 
 # Sub-command modules, in the order `mwm --help` lists them.
-COMMAND_MODULES = [
-    "mwmjax.commands.version",
-    "mwmjax.commands.data",
-    "mwmjax.commands.weights",
-    "mwmjax.commands.train",
-    "mwmjax.commands.sweep",
-    "mwmjax.commands.plot",
-    "mwmjax.commands.demo",
-    "mwmjax.commands.eval",
-    "mwmjax.commands.serve",
-    "mwmjax.commands.export",
-    "mwmjax.commands.model",
-]
+COMMAND_MODULES = [version, data, weights, train, sweep, plot, demo, evaluate, serve, export, model]
 
 
 def build_parser() -> Parser:
@@ -42,8 +31,8 @@ def build_parser() -> Parser:
     parser.add_argument("--no-compile-cache", action="store_true",
                         help="do not keep compiled programs in $MWM_HOME/jax (also: MWM_COMPILE_CACHE=0)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).register(sub)
+    for module in COMMAND_MODULES:
+        module.register(sub)
     return parser
 
 

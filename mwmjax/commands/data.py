@@ -4,15 +4,12 @@ exposes `register(data_sub)` (adds its parser to the `mwm data` sub-parsers and 
 
 from __future__ import annotations
 
-import importlib
+from data_tools import ingest, synth
+from mwmjax.commands import data_check
 
 # Modules providing `mwm data <sub-command>`, in the order `mwm data --help` lists them.
-# To add one (e.g. `mwm data synth`), append its module path here: "data_tools.synth".
-DATA_SUBCOMMANDS = [
-    "data_tools.ingest",
-    "data_tools.synth",
-    "mwmjax.commands.data_check",
-]
+# To add one (e.g. `mwm data merge`), import its module above and append it here.
+DATA_SUBCOMMANDS = [ingest, synth, data_check]
 
 
 def register(sub):
@@ -20,5 +17,5 @@ def register(sub):
                        description="Dataset tools: ingest robot logs, synthesise recordings in the built-in world, "
                                    "check a dataset.")
     data_sub = p.add_subparsers(dest="data_command", metavar="ACTION", required=True)
-    for name in DATA_SUBCOMMANDS:
-        importlib.import_module(name).register(data_sub)
+    for module in DATA_SUBCOMMANDS:
+        module.register(data_sub)
