@@ -45,7 +45,7 @@ import numpy as np
 
 from mwmjax import lpips as L
 from mwmjax import plan as P
-from mwmjax import vae
+from mwmjax.checkpoints import diffusers
 from mwmjax.model import SamplerConfig
 from mwmjax.tokenizer import tokenizer_decode, tokenizer_encode
 
@@ -128,9 +128,9 @@ def torch_models(wm, lpips_params):
     from diffusers.models import AutoencoderKL
 
     vcfg = wm.tok_cfg.vae
-    kw = {k: v for k, v in vae.diffusers_config(vcfg, IMAGE).items() if not k.startswith("_")}
+    kw = {k: v for k, v in diffusers.diffusers_config(vcfg, IMAGE).items() if not k.startswith("_")}
     ae = AutoencoderKL(**kw).eval()
-    ae.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in vae.to_diffusers_state_dict(wm.tok_params, vcfg).items()})
+    ae.load_state_dict({k: torch.from_numpy(np.array(v)) for k, v in diffusers.to_diffusers_state_dict(wm.tok_params).items()})
     return torch_cdit(wm.params, wm.cfg), ae, torch_lpips(lpips_params)
 
 

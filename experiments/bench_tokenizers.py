@@ -25,6 +25,7 @@ import numpy as np
 
 from mwmjax import lpips as L
 from mwmjax import vae, weights
+from mwmjax.checkpoints import diffusers
 
 
 def random_like(tree_shapes, seed=0):
@@ -77,7 +78,7 @@ def main(argv=None):
 
     if "vae" in parts:
         if args.vae:
-            vparams, vcfg = vae.load_vae(args.vae)
+            vparams, vcfg = diffusers.load_vae(args.vae)
             src = args.vae
         else:
             vcfg = vae.VAEConfig()

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -53,11 +52,9 @@ class CDiTConfig:
         if self.hidden_size % self.num_heads:
             raise ValueError(f"hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}")
 
-    @staticmethod
-    def preset(name: str, **overrides) -> CDiTConfig:
-        if name not in PRESETS:
-            raise ValueError(f"unknown CDiT preset {name!r}; choose one of {sorted(PRESETS)}")
-        return CDiTConfig(**{**PRESETS[name], **overrides})
+    @classmethod
+    def preset(cls, name: str, **overrides) -> CDiTConfig:
+        return cls(**cls.expand({"preset": name, **overrides}))
 
     @classmethod
     def expand(cls, d: dict) -> dict:
@@ -267,10 +264,6 @@ def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t) -> jax.Array:
     shift, scale = jnp.split(nn.linear(fl["adaLN_modulation"], nn.silu(c)), 2, axis=-1)
     out = nn.linear(fl["linear"], nn.modulate(nn.layer_norm(tok), shift, scale))
     return unpatchify(out, p, cfg.out_channels).astype(jnp.float32)
-
-
-def num_params(params: Any) -> int:
-    return sum(int(a.size) for a in jax.tree_util.tree_leaves(params))
 
 
 def forward_flops(cfg: CDiTConfig, batch: int = 1) -> float:

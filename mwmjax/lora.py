@@ -5,15 +5,13 @@ path of the target Linear in the parameter tree (stacked block Linears carry the
 axis). `inject` puts the adapters into a copy of the base tree for `nn.linear` to apply unmerged
 (the form training differentiates); `merge` folds them into the base kernels for inference.
 Targets are peft `target_modules` matched against NWM's torch module names, so an adapter saved
-by peft on NWM's CDiT loads here and ours loads in peft.
+by peft on NWM's CDiT loads here and ours loads in peft (`mwmjax.checkpoints.peft`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -21,11 +19,7 @@ import numpy as np
 
 from mwmjax import config
 from mwmjax.checkpoints.nwm import linear_module_names
-from mwmjax.checkpoints.tensors import load_safetensors, save_safetensors
-from mwmjax.errors import MWMError, damaged, read_json_object
-from mwmjax.files import atomic_write
-
-PEFT_PREFIX = "base_model.model."
+from mwmjax.errors import MWMError
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +55,8 @@ def _matches(module: str, targets) -> bool:
     return any(module == t or module.endswith("." + t) for t in targets)
 
 
-def _get(tree, path: str):
+def subtree(tree, path: str):
+    """The node at a "."-joined path of a tree ("blocks.adaLN_modulation")."""
     for k in path.split("."):
         tree = tree[k]
     return tree
@@ -79,7 +74,7 @@ def init(key: jax.Array, params: dict, cfg: LoRAConfig) -> dict:
     """peft's init: A kaiming-uniform(a=√5) i.e. U(±1/√in), B zeros."""
     out = {}
     for j, path in enumerate(target_paths(params, cfg)):
-        kern = _get(params, path)["kernel"]
+        kern = subtree(params, path)["kernel"]
         lead, (fan_in, fan_out) = kern.shape[:-2], kern.shape[-2:]
         bound = 1.0 / math.sqrt(fan_in)
         a = jax.random.uniform(jax.random.fold_in(key, j), lead + (fan_in, cfg.r), jnp.float32, -bound, bound)
@@ -119,79 +114,3 @@ def merge(params: dict, lora: dict, cfg: LoRAConfig) -> dict:
     for path, ab in lora.items():
         params = _replace(params, path, lambda lin, ab=ab: {**lin, "kernel": lin["kernel"] + cfg.scale * ab["A"] @ ab["B"]})
     return params
-
-
-# ---------------------------------------------------------------------------- peft format
-def save_peft(directory, lora: dict, cfg: LoRAConfig, params: dict) -> None:
-    """Write peft's `adapter_config.json` + `adapter_model.safetensors` (torch names, (r, in) and
-    (out, r) layouts) into `directory`, atomically per file."""
-    names = linear_module_names(params)
-    tensors = {}
-    for path, ab in lora.items():
-        a, b = np.asarray(ab["A"]), np.asarray(ab["B"])
-        for idx, module in enumerate(names[path]):
-            ai, bi = (a[idx], b[idx]) if a.ndim == 3 else (a, b)
-            tensors[f"{PEFT_PREFIX}{module}.lora_A.weight"] = np.ascontiguousarray(ai.T)
-            tensors[f"{PEFT_PREFIX}{module}.lora_B.weight"] = np.ascontiguousarray(bi.T)
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    config = {
-        "peft_type": "LORA", "r": cfg.r, "lora_alpha": cfg.alpha, "lora_dropout": cfg.dropout,
-        "target_modules": list(cfg.target_modules), "bias": "none", "fan_in_fan_out": False,
-        "init_lora_weights": True, "use_rslora": False, "use_dora": False, "inference_mode": True,
-        "base_model_name_or_path": None, "task_type": None,
-    }
-    with atomic_write(directory / "adapter_config.json") as tmp:
-        Path(tmp).write_text(json.dumps(config, indent=2))
-    save_safetensors(directory / "adapter_model.safetensors", tensors, metadata={"format": "pt"})
-
-
-def _read_adapter_config(cfg_path: Path) -> LoRAConfig:
-    """peft's adapter_config.json -> LoRAConfig; a damaged or foreign file is an MWMError."""
-    pc = read_json_object(cfg_path, "a peft adapter config")
-    if pc.get("peft_type", "LORA") != "LORA" or pc.get("use_dora") or pc.get("use_rslora"):
-        raise MWMError(f"{cfg_path}: only plain LoRA adapters are supported (no DoRA / rsLoRA)")
-    targets = pc.get("target_modules")
-    targets = (targets,) if isinstance(targets, str) else tuple(targets) if isinstance(targets, list) else ()
-    try:
-        return LoRAConfig(r=int(pc["r"]), alpha=float(pc["lora_alpha"]), dropout=float(pc.get("lora_dropout") or 0.0),
-                          target_modules=targets)
-    except (KeyError, TypeError, ValueError, MWMError) as e:  # a missing key, a value of the wrong type
-        raise damaged(cfg_path, f"not a peft LoRA config: {type(e).__name__}: {str(e):.120}") from None
-
-
-def load_peft(directory, params: dict, verify: bool = True) -> tuple[dict, LoRAConfig]:
-    """Read a peft LoRA adapter saved on NWM's CDiT -> (adapters, config). Every adapter is
-    checked against its target's shape; verify: check the weights' checksum when they have one."""
-    directory = Path(directory)
-    cfg_path, w_path = directory / "adapter_config.json", directory / "adapter_model.safetensors"
-    if not cfg_path.exists() or not w_path.exists():
-        raise MWMError(f"{directory} is not a peft adapter folder: need adapter_config.json and adapter_model.safetensors")
-    cfg = _read_adapter_config(cfg_path)
-    targets = cfg.target_modules
-    tensors = load_safetensors(w_path, verify)
-    names = linear_module_names(params)
-    lora, used = {}, set()
-    for path in target_paths(params, cfg):
-        fan_in, fan_out = _get(params, path)["kernel"].shape[-2:]
-        a_list, b_list = [], []
-        for module in names[path]:
-            ka, kb = f"{PEFT_PREFIX}{module}.lora_A.weight", f"{PEFT_PREFIX}{module}.lora_B.weight"
-            if ka not in tensors or kb not in tensors:
-                raise MWMError(f"{w_path}: adapter for {module} is missing ({ka})")
-            if tensors[ka].shape != (cfg.r, fan_in) or tensors[kb].shape != (fan_out, cfg.r):
-                raise MWMError(f"{w_path}: adapter for {module} has A {tensors[ka].shape} and B {tensors[kb].shape}; "
-                               f"rank {cfg.r} ({cfg_path.name}) on a ({fan_out}, {fan_in}) Linear needs "
-                               f"{(cfg.r, fan_in)} and {(fan_out, cfg.r)}")
-            a_list.append(tensors[ka].T)
-            b_list.append(tensors[kb].T)
-            used.update((ka, kb))
-        stacked = _get(params, path)["kernel"].ndim == 3
-        lora[path] = {
-            "A": jnp.asarray(np.stack(a_list) if stacked else a_list[0], jnp.float32),
-            "B": jnp.asarray(np.stack(b_list) if stacked else b_list[0], jnp.float32),
-        }
-    extra = sorted(set(tensors) - used)
-    if extra:
-        raise MWMError(f"{w_path}: unexpected adapter tensors {extra[:4]} for target_modules {list(targets)}")
-    return lora, cfg

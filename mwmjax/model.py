@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import cdit, config
+from mwmjax import cdit, config, nn
 from mwmjax import diffusion as D
 from mwmjax.dataset_spec import DatasetSpec, load_dataset_spec
 from mwmjax.errors import MWMError, damaged
@@ -177,8 +177,9 @@ def load_model(ref, verify: bool = True, adapter=()) -> tuple[WorldModel, dict]:
 def merge_adapter(wm: WorldModel, directory, verify: bool = True) -> WorldModel:
     """wm with the peft LoRA adapter in `directory` folded into its kernels (`lora.merge`)."""
     from mwmjax import lora, shipped
+    from mwmjax.checkpoints.peft import load_peft
 
-    adapters, cfg = lora.load_peft(shipped.check_adapter(directory), wm.params, verify)
+    adapters, cfg = load_peft(shipped.check_adapter(directory), wm.params, verify)
     return wm.replace(params=lora.merge(wm.params, adapters, cfg))
 
 
@@ -236,4 +237,4 @@ def stack_models(wms) -> WorldModel:
 
 def describe(wm: WorldModel) -> str:
     return json.dumps({"cdit": wm.cfg.to_dict(), "tokenizer": wm.tok_cfg.to_dict(), "dataset": wm.dataset,
-                       "params": cdit.num_params(wm.params)})
+                       "params": nn.num_params(wm.params)})

@@ -16,6 +16,11 @@ import jax.numpy as jnp
 Params = dict
 
 
+def num_params(params) -> int:
+    """The number of scalars in a parameter tree (of arrays or `jax.ShapeDtypeStruct`s)."""
+    return sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(params))
+
+
 # ---------------------------------------------------------------------------- initialisers
 def xavier_uniform(key, fan_in: int, fan_out: int, shape=None, dtype=jnp.float32):
     """torch.nn.init.xavier_uniform_ for a weight of `shape` (default (fan_in, fan_out))."""

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from mwmjax import config, nn, vae
+from mwmjax.checkpoints.diffusers import load_vae
 from mwmjax.errors import MWMError
 
 KINDS = ("vae", "pixel")
@@ -67,7 +68,7 @@ def pixel_tokenizer(space_to_depth: int = 1, pool: int = 1, scale: float = 1.0) 
 
 def vae_tokenizer(path: str | Path) -> tuple[dict, TokenizerConfig]:
     """Load a diffusers VAE folder -> (tok_params, tok_cfg)."""
-    params, cfg = vae.load_vae(path)
+    params, cfg = load_vae(path)
     return params, TokenizerConfig(kind="vae", vae=cfg, vae_path=str(Path(path).expanduser().resolve()))
 
 
@@ -96,7 +97,7 @@ def load_tokenizer(tok_cfg: TokenizerConfig, vae_path: str | Path | None = None)
     path = vae_path or tok_cfg.vae_path
     if not path:
         raise MWMError("this model uses the VAE tokenizer but records no VAE path: pass the diffusers VAE folder")
-    params, cfg = vae.load_vae(path)
+    params, cfg = load_vae(path)
     if cfg != _vae(tok_cfg):
         raise MWMError(f"the VAE at {path} is not the one this model was trained with ({cfg} != {tok_cfg.vae})")
     return params

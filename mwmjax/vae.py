@@ -12,28 +12,25 @@ latent scale (0.18215 for SD 1.x, `VAEConfig.scaling_factor`) is applied only by
 
 Parameters are nested dicts mirroring the diffusers names: convs are {"kernel": HWIO, "bias"},
 norms {"scale", "bias"}, the attention projections Linear {"kernel": (in, out), "bias"}.
+`init_vae` is the one description of that tree; `mwmjax.checkpoints.diffusers` reads and writes
+diffusers' folders through it.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
-import math
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mwmjax import config, nn
-from mwmjax.errors import MWMError, read_json_object
+from mwmjax.errors import MWMError
 
 # Stable Diffusion 1.x's latent scale (sd-vae-ft-ema / sd-vae-ft-mse); the default of
 # VAEConfig.scaling_factor and the only literal of it in the package.
 SD_LATENT_SCALE = 0.18215
 
 GN_EPS = 1e-6
-WEIGHT_FILES = ("diffusion_pytorch_model.safetensors", "diffusion_pytorch_model.bin")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -256,258 +253,3 @@ def decode(params: dict, cfg: VAEConfig, latents: jax.Array, dtype=jnp.float32) 
             # upsample in the operand dtype: the copy it makes is then half the bytes
             x = _conv(blk["upsample"], nn.upsample_nearest2x(x.astype(dt)), dt, padding=1)
     return _conv(p["conv_out"], _gn_silu(p["norm_out"], x, g), dt, padding=1)
-
-
-# ---------------------------------------------------------------------------- loading
-def _conv_w(w: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(np.transpose(w, (2, 3, 1, 0)))  # (out, in, kh, kw) -> HWIO
-
-
-def _lin_w(w: np.ndarray) -> np.ndarray:
-    if w.ndim == 4:  # the original LDM checkpoints store the attention projections as 1×1 convs
-        w = w[:, :, 0, 0]
-    return np.ascontiguousarray(w.T)
-
-
-class _Reader:
-    """Pops torch-named arrays from a state dict, so leftovers can be reported as unexpected."""
-
-    def __init__(self, sd: dict, source: str):
-        self.sd = dict(sd)
-        self.source = source
-
-    def pop(self, *names: str) -> np.ndarray:
-        for n in names:
-            if n in self.sd:
-                return np.asarray(self.sd.pop(n), dtype=np.float32)
-        raise MWMError(
-            f"VAE weights {self.source} lack {names[0]!r}: the file does not match its config.json "
-            "(point at the diffusers folder the weights came from)"
-        )
-
-    def conv(self, name: str) -> dict:
-        return {"kernel": _conv_w(self.pop(name + ".weight")), "bias": self.pop(name + ".bias")}
-
-    def norm(self, name: str) -> dict:
-        return {"scale": self.pop(name + ".weight"), "bias": self.pop(name + ".bias")}
-
-    def lin(self, name: str, old: str) -> dict:
-        # diffusers renamed query/key/value/proj_attn to to_q/to_k/to_v/to_out.0 (older uploads,
-        # sd-vae-ft-ema among them, may still carry the old names).
-        return {"kernel": _lin_w(self.pop(name + ".weight", old + ".weight")), "bias": self.pop(name + ".bias", old + ".bias")}
-
-    def resnet(self, name: str) -> dict:
-        p = {k: self.norm(f"{name}.{k}") for k in ("norm1", "norm2")}
-        p.update({k: self.conv(f"{name}.{k}") for k in ("conv1", "conv2")})
-        if f"{name}.conv_shortcut.weight" in self.sd:
-            p["conv_shortcut"] = self.conv(f"{name}.conv_shortcut")
-        return p
-
-    def mid(self, name: str, cfg: VAEConfig) -> dict:
-        p = {"resnets": [self.resnet(f"{name}.resnets.{i}") for i in (0, 1)]}
-        if cfg.mid_block_add_attention:
-            a = f"{name}.attentions.0"
-            p["attention"] = {
-                "group_norm": self.norm(f"{a}.group_norm"),
-                "to_q": self.lin(f"{a}.to_q", f"{a}.query"),
-                "to_k": self.lin(f"{a}.to_k", f"{a}.key"),
-                "to_v": self.lin(f"{a}.to_v", f"{a}.value"),
-                "to_out": self.lin(f"{a}.to_out.0", f"{a}.proj_attn"),
-            }
-        return p
-
-
-def convert_diffusers_state_dict(sd: dict, cfg: VAEConfig, source: str = "state dict") -> dict:
-    """A diffusers AutoencoderKL state dict (torch names and layouts) -> this module's parameter tree.
-
-    Raises MWMError on a missing or unexpected key, or a shape that does not fit `cfg`.
-    """
-    r = _Reader(sd, source)
-    n = len(cfg.block_out_channels)
-    enc = {"conv_in": r.conv("encoder.conv_in"), "down_blocks": []}
-    for i in range(n):
-        blk = {"resnets": [r.resnet(f"encoder.down_blocks.{i}.resnets.{j}") for j in range(cfg.layers_per_block)]}
-        if i < n - 1:
-            blk["downsample"] = r.conv(f"encoder.down_blocks.{i}.downsamplers.0.conv")
-        enc["down_blocks"].append(blk)
-    enc["mid"] = r.mid("encoder.mid_block", cfg)
-    enc["norm_out"] = r.norm("encoder.conv_norm_out")
-    enc["conv_out"] = r.conv("encoder.conv_out")
-    dec = {"conv_in": r.conv("decoder.conv_in"), "mid": r.mid("decoder.mid_block", cfg), "up_blocks": []}
-    for i in range(n):
-        blk = {"resnets": [r.resnet(f"decoder.up_blocks.{i}.resnets.{j}") for j in range(cfg.layers_per_block + 1)]}
-        if i < n - 1:
-            blk["upsample"] = r.conv(f"decoder.up_blocks.{i}.upsamplers.0.conv")
-        dec["up_blocks"].append(blk)
-    dec["norm_out"] = r.norm("decoder.conv_norm_out")
-    dec["conv_out"] = r.conv("decoder.conv_out")
-    params = {"encoder": enc, "decoder": dec}
-    if cfg.use_quant_conv:
-        params["quant_conv"] = r.conv("quant_conv")
-    if cfg.use_post_quant_conv:
-        params["post_quant_conv"] = r.conv("post_quant_conv")
-    if r.sd:
-        extra = sorted(r.sd)
-        raise MWMError(
-            f"VAE weights {source} have {len(extra)} keys its config.json does not explain, e.g. {extra[0]!r}"
-        )
-    _check_shapes(params, cfg, source)
-    return params
-
-
-@functools.lru_cache(maxsize=8)
-def _param_shapes(cfg: VAEConfig) -> dict:
-    """{key path: shape} of `init_vae(cfg)`; tracing it is most of a small VAE's load time."""
-    want = jax.eval_shape(lambda: init_vae(jax.random.PRNGKey(0), cfg))
-    return {path: tuple(w.shape) for path, w in jax.tree_util.tree_flatten_with_path(want)[0]}
-
-
-def _check_shapes(params: dict, cfg: VAEConfig, source: str) -> None:
-    got_flat = jax.tree_util.tree_flatten_with_path(params)[0]
-    want_flat = _param_shapes(cfg)
-    for path, arr in got_flat:
-        w = want_flat.get(path)
-        if w is None or w != tuple(arr.shape):
-            name = jax.tree_util.keystr(path)
-            raise MWMError(
-                f"VAE weights {source}: {name} has shape {arr.shape}, the config.json implies {w}"
-            )
-
-
-def _read_state_dict(path: Path, strict: bool = True) -> dict:
-    from mwmjax import checkpoints
-
-    if path.suffix == ".safetensors":
-        return checkpoints.load_safetensors(path)
-    return checkpoints.flatten_state_dict(checkpoints.load_torch(path, strict=strict))
-
-
-def find_vae_files(dir_or_file: str | Path) -> tuple[Path, Path]:
-    """(config.json, weights file) for a diffusers VAE folder, a full pipeline folder (its `vae/`),
-    or a weights file with config.json beside it."""
-    p = Path(dir_or_file).expanduser()
-    if not p.exists():
-        raise MWMError(f"VAE path {p} does not exist (point at a diffusers AutoencoderKL folder, "
-                       "e.g. a download of stabilityai/sd-vae-ft-ema)")
-    if p.is_dir():
-        if not (p / "config.json").exists() and (p / "vae" / "config.json").exists():
-            p = p / "vae"
-        folder, weights = p, None
-        for name in WEIGHT_FILES:
-            if (p / name).exists():
-                weights = p / name
-                break
-        if weights is None:
-            raise MWMError(f"VAE folder {p} has neither {' nor '.join(WEIGHT_FILES)}")
-    else:
-        folder, weights = p.parent, p
-    config = folder / "config.json"
-    if not config.exists():
-        raise MWMError(f"VAE weights {weights} have no config.json beside them (download the diffusers folder's config.json too)")
-    return config, weights
-
-
-def load_vae(dir_or_file: str | Path, strict: bool = True) -> tuple[dict, VAEConfig]:
-    """Load a diffusers AutoencoderKL (e.g. stabilityai/sd-vae-ft-ema) -> (params, cfg), float32.
-    strict: refuse a `.bin` whose pickle names a global outside `load_torch`'s allow-list."""
-    config, weights = find_vae_files(dir_or_file)
-    d = read_json_object(config, "an AutoencoderKL config.json", label="VAE config ")
-    try:
-        cfg = VAEConfig.from_dict(d)
-    except (ValueError, TypeError) as e:
-        raise MWMError(f"VAE config {config} is not a valid AutoencoderKL config.json: {e}") from None
-    params = convert_diffusers_state_dict(_read_state_dict(weights, strict), cfg, str(weights))
-    return jax.tree_util.tree_map(jnp.asarray, params), cfg
-
-
-def num_params(params: dict) -> int:
-    return int(sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
-
-
-# ---------------------------------------------------------------------------- writing
-def _conv_w_torch(w) -> np.ndarray:
-    return np.ascontiguousarray(np.transpose(np.asarray(w, np.float32), (3, 2, 0, 1)))  # HWIO -> (out, in, kh, kw)
-
-
-def to_diffusers_state_dict(params: dict, cfg: VAEConfig) -> dict[str, np.ndarray]:
-    """This module's parameter tree -> a diffusers AutoencoderKL state dict (current key names, torch
-    layouts): the inverse of `convert_diffusers_state_dict`."""
-    sd: dict[str, np.ndarray] = {}
-
-    def conv(name, p):
-        sd[name + ".weight"], sd[name + ".bias"] = _conv_w_torch(p["kernel"]), np.asarray(p["bias"], np.float32)
-
-    def norm(name, p):
-        sd[name + ".weight"], sd[name + ".bias"] = np.asarray(p["scale"], np.float32), np.asarray(p["bias"], np.float32)
-
-    def lin(name, p):
-        sd[name + ".weight"] = np.ascontiguousarray(np.asarray(p["kernel"], np.float32).T)
-        sd[name + ".bias"] = np.asarray(p["bias"], np.float32)
-
-    def resnet(name, p):
-        for k in ("norm1", "norm2"):
-            norm(f"{name}.{k}", p[k])
-        for k in ("conv1", "conv2", "conv_shortcut"):
-            if k in p:
-                conv(f"{name}.{k}", p[k])
-
-    def mid(name, p):
-        for i in (0, 1):
-            resnet(f"{name}.resnets.{i}", p["resnets"][i])
-        if "attention" in p:
-            a, q = f"{name}.attentions.0", p["attention"]
-            norm(f"{a}.group_norm", q["group_norm"])
-            for k in ("to_q", "to_k", "to_v"):
-                lin(f"{a}.{k}", q[k])
-            lin(f"{a}.to_out.0", q["to_out"])
-
-    enc, dec = params["encoder"], params["decoder"]
-    conv("encoder.conv_in", enc["conv_in"])
-    for i, blk in enumerate(enc["down_blocks"]):
-        for j, r in enumerate(blk["resnets"]):
-            resnet(f"encoder.down_blocks.{i}.resnets.{j}", r)
-        if "downsample" in blk:
-            conv(f"encoder.down_blocks.{i}.downsamplers.0.conv", blk["downsample"])
-    mid("encoder.mid_block", enc["mid"])
-    norm("encoder.conv_norm_out", enc["norm_out"])
-    conv("encoder.conv_out", enc["conv_out"])
-    conv("decoder.conv_in", dec["conv_in"])
-    mid("decoder.mid_block", dec["mid"])
-    for i, blk in enumerate(dec["up_blocks"]):
-        for j, r in enumerate(blk["resnets"]):
-            resnet(f"decoder.up_blocks.{i}.resnets.{j}", r)
-        if "upsample" in blk:
-            conv(f"decoder.up_blocks.{i}.upsamplers.0.conv", blk["upsample"])
-    norm("decoder.conv_norm_out", dec["norm_out"])
-    conv("decoder.conv_out", dec["conv_out"])
-    for k in ("quant_conv", "post_quant_conv"):
-        if k in params:
-            conv(k, params[k])
-    return sd
-
-
-def diffusers_config(cfg: VAEConfig, sample_size: int) -> dict:
-    """The `config.json` diffusers writes for an AutoencoderKL of this architecture."""
-    n = len(cfg.block_out_channels)
-    return {"_class_name": "AutoencoderKL", "_diffusers_version": "0.30.0", "act_fn": "silu",
-            "block_out_channels": list(cfg.block_out_channels), "down_block_types": ["DownEncoderBlock2D"] * n,
-            "force_upcast": True, "in_channels": cfg.in_channels, "latent_channels": cfg.latent_channels,
-            "latents_mean": None, "latents_std": None, "layers_per_block": cfg.layers_per_block,
-            "mid_block_add_attention": cfg.mid_block_add_attention, "norm_num_groups": cfg.norm_num_groups,
-            "out_channels": cfg.out_channels, "sample_size": int(sample_size), "scaling_factor": cfg.scaling_factor,
-            "shift_factor": cfg.shift_factor, "up_block_types": ["UpDecoderBlock2D"] * n,
-            "use_post_quant_conv": cfg.use_post_quant_conv, "use_quant_conv": cfg.use_quant_conv}
-
-
-def save_vae(folder: str | Path, params: dict, cfg: VAEConfig, *, sample_size: int) -> Path:
-    """Write a diffusers AutoencoderKL folder (config.json + diffusion_pytorch_model.safetensors),
-    loadable by `load_vae` here and by diffusers' `AutoencoderKL.from_pretrained` in PyTorch.
-    Each file is written atomically; returns the folder."""
-    from mwmjax import checkpoints
-    from mwmjax.files import write_json
-
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    checkpoints.save_safetensors(folder / WEIGHT_FILES[0], to_diffusers_state_dict(params, cfg), metadata={"format": "pt"})
-    write_json(folder / "config.json", diffusers_config(cfg, sample_size))
-    return folder

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import cdit
+from mwmjax import cdit, nn
 from mwmjax.checkpoints.nwm import from_params, load_nwm, save_nwm
 from mwmjax.errors import MWMError
 
@@ -78,7 +78,7 @@ def test_init_is_identity_gated():
     xc = jax.random.normal(jax.random.PRNGKey(2), (2, 2, 8, 8, 4))
     out = cdit.apply(params, cfg, x, jnp.array([3, 500]), jnp.zeros((2, 3)), xc, jnp.zeros((2,)))
     assert out.shape == (2, 8, 8, 8) and float(jnp.abs(out).max()) == 0.0
-    assert cdit.num_params(params) == sum(int(np.prod(s)) for s in
+    assert nn.num_params(params) == sum(int(np.prod(s)) for s in
                                           __import__("mwmjax.checkpoints.nwm", fromlist=["x"]).expected_keys(cfg).values())
 
 
@@ -86,7 +86,7 @@ def test_presets():
     xl = cdit.CDiTConfig.preset("CDiT-XL/2")
     assert (xl.depth, xl.hidden_size, xl.num_heads, xl.input_size, xl.context_size) == (28, 1152, 16, 28, 4)
     assert cdit.CDiTConfig.preset("CDiT-S/2", context_size=2).context_size == 2
-    with pytest.raises(ValueError, match="preset"):
+    with pytest.raises(MWMError, match="preset"):
         cdit.CDiTConfig.preset("CDiT-H/2")
 
 

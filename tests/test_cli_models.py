@@ -11,6 +11,7 @@ import pytest
 import yaml
 
 from mwmjax import lora, shipped
+from mwmjax.checkpoints import peft
 from mwmjax.cli import build_parser, main
 from mwmjax.commands import eval as eval_cmd
 from mwmjax.errors import MWMError
@@ -52,7 +53,7 @@ def test_world64_mwm_is_stage1_with_its_adapter_merged():
     base, extra = load_model("world64:stage1")
     assert_bit_equal(base, load_model(W64)[0])
     assert extra["step"] == 12000 and "adapters" not in extra
-    adapters, cfg = lora.load_peft(W64_ADAPTER, base.params)  # the merge written out by hand
+    adapters, cfg = peft.load_peft(W64_ADAPTER, base.params)  # the merge written out by hand
     expected = base.replace(params=lora.merge(base.params, adapters, cfg))
     mwm, mwm_extra = load_model("world64:mwm")
     assert_bit_equal(mwm, expected)
@@ -77,7 +78,7 @@ def test_adapters_compose_in_order(tmp_path):
     base, _ = load_model(DEMO)
     by_hand = base
     for d in (DEMO_ADAPTER, ASSETS / "demo" / "acc_l2_adapter"):
-        a, c = lora.load_peft(d, by_hand.params)
+        a, c = peft.load_peft(d, by_hand.params)
         by_hand = by_hand.replace(params=lora.merge(by_hand.params, a, c))
     flag = eval_cmd.load_model(eval_args("--model", "demo:mwm", "--adapter", str(ASSETS / "demo" / "acc_l2_adapter")))
     assert_bit_equal(flag, by_hand)

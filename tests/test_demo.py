@@ -171,7 +171,8 @@ def test_retrain_trains_the_tokenizer_then_stage1_and_acc_on_it(tmp_path):
     import numpy as np
     import yaml
 
-    from mwmjax import checkpoints, demo, vae
+    from mwmjax import checkpoints, demo
+    from mwmjax.checkpoints import diffusers
 
     fx = Path(__file__).parent / "fixtures"
     lp = {"net": "alex", "path": str(fx / "alexnet_features_random.pth"), "lin_path": str(fx / "lpips_alex_lin_v0.1.pth")}
@@ -196,7 +197,7 @@ def test_retrain_trains_the_tokenizer_then_stage1_and_acc_on_it(tmp_path):
     vae1 = m["_runs"]["vae1"]
     meta = checkpoints.load_tree(Path(vae1).parent / "checkpoint.safetensors")[1]
     assert meta["step"] == 1 and meta["config"]["vae"]["init"] == m["_runs"]["vae0"]  # phase 2 from phase 1
-    params, _ = vae.load_vae(vae1)
+    params, _ = diffusers.load_vae(vae1)
     for name in ("Stage I", "MWM"):  # both models carry the tokenizer this run trained
         ours = jax.tree_util.tree_leaves(m[name].tok_params)
         assert len(ours) == len(jax.tree_util.tree_leaves(params))

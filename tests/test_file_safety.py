@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mwmjax import checkpoints, lora
-from mwmjax.checkpoints import load_nwm, load_torch, save_torch_like, torch_save
+from mwmjax import checkpoints
+from mwmjax.checkpoints import load_nwm, load_torch, peft, save_torch_like, torch_save
 from mwmjax.checkpoints.tensors import CHECKSUM_KEY, checksum, load_safetensors, load_tree, save_tree
 from mwmjax.errors import MWMError
 from mwmjax.files import atomic_write
@@ -252,8 +252,8 @@ def test_peft_adapter_shapes_are_checked(tmp_path, fixtures):
     cfg = json.loads((d / "adapter_config.json").read_text())
     (d / "adapter_config.json").write_text(json.dumps({**cfg, "r": 4}))
     with pytest.raises(MWMError, match=r"adapter for blocks\.0\.adaLN_modulation\.1 has A \(8, 96\).*rank 4"):
-        lora.load_peft(d, base)
+        peft.load_peft(d, base)
     for bad in ({**cfg, "r": 0}, {**cfg, "target_modules": [3]}, {**cfg, "lora_dropout": 1.5}, [cfg]):
         (d / "adapter_config.json").write_text(json.dumps(bad))
         with pytest.raises(MWMError, match=r"adapter_config\.json: damaged file"):
-            lora.load_peft(d, base)
+            peft.load_peft(d, base)

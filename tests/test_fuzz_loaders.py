@@ -40,7 +40,8 @@ import ml_dtypes
 import numpy as np
 import pytest
 
-from mwmjax import checkpoints, lora, lpips, vae
+from mwmjax import checkpoints, lpips
+from mwmjax.checkpoints import diffusers, peft
 from mwmjax.errors import MWMError
 from mwmjax.model import load_model
 from mwmjax.train import checkpoint as train_checkpoint
@@ -316,13 +317,13 @@ READERS = [
            lambda d: lpips.load_lpips("alex", d / "alexnet_features_random.pth", d / "lpips_alex_lin_v0.1.pth"),
            (Target("alexnet_features_random.pth", zip_regions), Target("lpips_alex_lin_v0.1.pth", legacy_regions)),
            correct=same_structure),
-    Reader("load_peft (peft's files)", _copy("lora_adapter"), lambda d: lora.load_peft(d / "lora_adapter", _nwm_base()),
+    Reader("load_peft (peft's files)", _copy("lora_adapter"), lambda d: peft.load_peft(d / "lora_adapter", _nwm_base()),
            (Target("lora_adapter/adapter_config.json", kind="json"),
             Target("lora_adapter/adapter_model.safetensors", safetensors_regions)), correct=same_structure),
     Reader("load_peft (shipped adapter)", _copy("acc_adapter", src=ASSETS),
-           lambda d: lora.load_peft(d / "acc_adapter", _wm_base()),
+           lambda d: peft.load_peft(d / "acc_adapter", _wm_base()),
            (Target("acc_adapter/adapter_model.safetensors", safetensors_regions),), correct=identical),
-    Reader("load_vae (diffusers' files)", _copy("vae_tiny"), lambda d: vae.load_vae(d / "vae_tiny"),
+    Reader("load_vae (diffusers' files)", _copy("vae_tiny"), lambda d: diffusers.load_vae(d / "vae_tiny"),
            (Target("vae_tiny/config.json", kind="json"),
             Target("vae_tiny/diffusion_pytorch_model.safetensors", safetensors_regions)), correct=same_structure),
     Reader("load_tree", _tree, lambda d: checkpoints.load_tree(d / "tree.safetensors"),

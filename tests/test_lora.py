@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mwmjax import cdit, lora
+from mwmjax.checkpoints import peft
 from mwmjax.checkpoints.nwm import load_nwm
 from mwmjax.errors import MWMError
 
@@ -27,7 +28,7 @@ def io(fixtures):
 
 def test_peft_adapter_reproduces_lora_io(base, io, fixtures):
     params, cfg = base
-    adapters, lcfg = lora.load_peft(fixtures / "lora_adapter", params)
+    adapters, lcfg = peft.load_peft(fixtures / "lora_adapter", params)
     assert (lcfg.r, lcfg.alpha, lcfg.dropout, lcfg.target_modules) == (8, 16.0, 0.1, ("adaLN_modulation.1",))
     assert sorted(adapters) == ["blocks.adaLN_modulation", "final_layer.adaLN_modulation"]
     want = nhwc(np.load(fixtures / "lora_io.npz")["out"])
@@ -41,9 +42,9 @@ def test_peft_adapter_reproduces_lora_io(base, io, fixtures):
 
 def test_save_load_round_trip(base, fixtures, tmp_path):
     params, _ = base
-    adapters, lcfg = lora.load_peft(fixtures / "lora_adapter", params)
-    lora.save_peft(tmp_path / "adapter", adapters, lcfg, params)
-    back, lcfg2 = lora.load_peft(tmp_path / "adapter", params)
+    adapters, lcfg = peft.load_peft(fixtures / "lora_adapter", params)
+    peft.save_peft(tmp_path / "adapter", adapters, lcfg, params)
+    back, lcfg2 = peft.load_peft(tmp_path / "adapter", params)
     assert lcfg2 == lcfg
     for k in adapters:
         np.testing.assert_array_equal(np.asarray(back[k]["A"]), np.asarray(adapters[k]["A"]))
@@ -68,7 +69,7 @@ def test_init_is_peft_like_and_identity(base, io):
 
 def test_dropout_only_with_key(base, io, fixtures):
     params, cfg = base
-    adapters, lcfg = lora.load_peft(fixtures / "lora_adapter", params)
+    adapters, lcfg = peft.load_peft(fixtures / "lora_adapter", params)
     det = cdit.apply(lora.inject(params, adapters, lcfg), cfg, *io)
     d1 = cdit.apply(lora.inject(params, adapters, lcfg, jax.random.PRNGKey(1)), cfg, *io)
     d1b = cdit.apply(lora.inject(params, adapters, lcfg, jax.random.PRNGKey(1)), cfg, *io)
@@ -82,4 +83,4 @@ def test_bad_targets_and_folder(base, tmp_path):
     with pytest.raises(MWMError, match="match no Linear"):
         lora.init(jax.random.PRNGKey(0), params, lora.LoRAConfig(target_modules=("nonexistent",)))
     with pytest.raises(MWMError, match="adapter_config.json"):
-        lora.load_peft(tmp_path, params)
+        peft.load_peft(tmp_path, params)

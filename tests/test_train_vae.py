@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mwmjax import vae
+from mwmjax.checkpoints import diffusers
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, init_lpips
 from mwmjax.train import vae as TV
@@ -88,7 +89,7 @@ def test_run_vae_end_to_end_writes_a_diffusers_folder_load_vae_reads(tmp_path):
                     "fit_frames": 16, "eval_frames": 8}}
     out = loop.run_vae(base, tmp_path / "a", progress=False)
     folder = Path(out["model"])
-    params, cfg = vae.load_vae(folder)
+    params, cfg = diffusers.load_vae(folder)
     assert cfg.block_out_channels == (8, 8) and cfg.shift_factor is not None and cfg.scaling_factor > 0
     assert (tmp_path / "a" / "samples" / "step_000004.png").exists()
     ev = out["eval"]

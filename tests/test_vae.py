@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file, save_file
 
-from mwmjax import checkpoints, vae
+from mwmjax import checkpoints, nn, vae
+from mwmjax.checkpoints import diffusers
 from mwmjax.errors import MWMError
 
 
@@ -19,7 +20,7 @@ def nhwc(x):
 
 @pytest.fixture(scope="module")
 def tiny(fixtures):
-    return vae.load_vae(fixtures / "vae_tiny")
+    return diffusers.load_vae(fixtures / "vae_tiny")
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +81,7 @@ def test_init_matches_loaded_structure(fixtures, tiny):
     shapes = lambda t: jax.tree_util.tree_map(lambda x: x.shape, t)  # noqa: E731
     assert shapes(rand) == shapes(params)
     sd = load_file(str(fixtures / "vae_tiny" / "diffusion_pytorch_model.safetensors"))
-    assert vae.num_params(params) == sum(v.size for v in sd.values())
+    assert nn.num_params(params) == sum(v.size for v in sd.values())
 
 
 def _copy_tiny(fixtures, tmp_path, rename=None, drop=None):
@@ -107,7 +108,7 @@ def test_loads_deprecated_attention_names(fixtures, tmp_path, tiny):
     params, _ = tiny
     d = _copy_tiny(fixtures, tmp_path, rename=_old_attention_names)
     assert any(".query." in k for k in load_file(str(d / "diffusion_pytorch_model.safetensors")))
-    old, _ = vae.load_vae(d)
+    old, _ = diffusers.load_vae(d)
     jax.tree_util.tree_map(np.testing.assert_array_equal, old, params)
 
 
@@ -116,7 +117,7 @@ def test_load_from_pipeline_folder_and_weights_file(fixtures, tmp_path, tiny):
     pipe = tmp_path / "pipe"
     shutil.copytree(fixtures / "vae_tiny", pipe / "vae")
     for p in (pipe, pipe / "vae" / "diffusion_pytorch_model.safetensors"):
-        got, _ = vae.load_vae(p)
+        got, _ = diffusers.load_vae(p)
         jax.tree_util.tree_map(np.testing.assert_array_equal, got, params)
 
 
@@ -128,20 +129,20 @@ def test_loads_torch_bin_weights(fixtures, tmp_path, tiny):
     shutil.copy(fixtures / "vae_tiny" / "config.json", d / "config.json")
     sd = load_file(str(fixtures / "vae_tiny" / "diffusion_pytorch_model.safetensors"))
     checkpoints.save_torch_like(d / "diffusion_pytorch_model.bin", sd)
-    got, _ = vae.load_vae(d)
+    got, _ = diffusers.load_vae(d)
     jax.tree_util.tree_map(np.testing.assert_array_equal, got, params)
 
 
 def test_missing_key_is_named(fixtures, tmp_path):
     d = _copy_tiny(fixtures, tmp_path, drop="decoder.conv_out.bias")
     with pytest.raises(MWMError, match="decoder.conv_out.bias"):
-        vae.load_vae(d)
+        diffusers.load_vae(d)
 
 
 def test_unexpected_key_is_named(fixtures, tmp_path):
     d = _copy_tiny(fixtures, tmp_path, rename=lambda k: k.replace("encoder.conv_in.", "encoder.conv_first."))
     with pytest.raises(MWMError, match="conv_in|conv_first"):
-        vae.load_vae(d)
+        diffusers.load_vae(d)
 
 
 def test_config_that_does_not_fit_the_weights(fixtures, tmp_path):
@@ -150,18 +151,18 @@ def test_config_that_does_not_fit_the_weights(fixtures, tmp_path):
     cfg["block_out_channels"] = [32, 32, 64, 128]
     (d / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(MWMError, match="shape"):
-        vae.load_vae(d)
+        diffusers.load_vae(d)
 
 
 def test_missing_files(tmp_path):
     with pytest.raises(MWMError, match="does not exist"):
-        vae.load_vae(tmp_path / "nope")
+        diffusers.load_vae(tmp_path / "nope")
     with pytest.raises(MWMError, match="diffusion_pytorch_model"):
-        vae.load_vae(tmp_path)
+        diffusers.load_vae(tmp_path)
     w = tmp_path / "w.safetensors"
     w.write_bytes(b"")
     with pytest.raises(MWMError, match="config.json"):
-        vae.load_vae(w)
+        diffusers.load_vae(w)
 
 
 def test_bad_input_shape(tiny):
@@ -183,7 +184,7 @@ def test_save_vae_writes_what_diffusers_wrote(fixtures, tiny, tmp_path):
     """Our diffusers writer reproduces the fixture folder diffusers itself wrote: every key, layout
     and value, and the config fields that define the computation; it loads back to the same model."""
     params, cfg = tiny
-    out = vae.save_vae(tmp_path / "vae", params, cfg, sample_size=32)
+    out = diffusers.save_vae(tmp_path / "vae", params, cfg, sample_size=32)
     want = load_file(str(fixtures / "vae_tiny" / "diffusion_pytorch_model.safetensors"))
     got = load_file(str(out / "diffusion_pytorch_model.safetensors"))
     assert sorted(got) == sorted(want)
@@ -193,7 +194,7 @@ def test_save_vae_writes_what_diffusers_wrote(fixtures, tiny, tmp_path):
     new_cfg = json.loads((out / "config.json").read_text())
     assert {k: v for k, v in new_cfg.items() if k != "_diffusers_version"} == \
         {k: v for k, v in ref_cfg.items() if k != "_diffusers_version"}
-    p2, cfg2 = vae.load_vae(out)
+    p2, cfg2 = diffusers.load_vae(out)
     assert cfg2 == cfg
     x = jnp.linspace(-1, 1, 2 * 32 * 32 * 3).reshape(2, 32, 32, 3)
     np.testing.assert_array_equal(np.asarray(vae.decode(p2, cfg2, vae.encode(p2, cfg2, x)[0])),

@@ -60,7 +60,7 @@ def run_merge(a) -> int:
 def model_info(ref) -> dict:
     """What `mwm model info` prints for a resolved ModelRef: the base file's contents and
     checksum, and each adapter's settings and checksum (checked to fit the base)."""
-    from mwmjax import cdit, config
+    from mwmjax import config, nn
     from mwmjax.errors import read_json_object
     from mwmjax.model import load_model, merge_adapter
     from mwmjax.weights import sha256_file
@@ -77,8 +77,8 @@ def model_info(ref) -> dict:
     return {
         "model": ref.text, "file": str(ref.base), "bytes": ref.base.stat().st_size, "sha256": sha256_file(ref.base),
         "adapters": adapters,
-        "architecture": {"cdit": wm.cfg.to_dict(), "parameters": cdit.num_params(wm.params)},
-        "tokenizer": {**wm.tok_cfg.to_dict(), "parameters": cdit.num_params(wm.tok_params or {})},
+        "architecture": {"cdit": wm.cfg.to_dict(), "parameters": nn.num_params(wm.params)},
+        "tokenizer": {**wm.tok_cfg.to_dict(), "parameters": nn.num_params(wm.tok_params or {})},
         "dataset_spec": config.to_dict(wm.spec),
         "training": {"stage": extra.get("stage"), "step": extra.get("step"), "config": extra.get("config"),
                      "merged_adapters": extra.get("adapters", [])},

@@ -35,7 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import cdit, config, distributed, lora
+from mwmjax import cdit, config, distributed
+from mwmjax.checkpoints.peft import save_peft
 from mwmjax.compilation import CompileTimer
 from mwmjax.data import AccSamples, BatchIterator, FrameSamples, Stage1Samples
 from mwmjax.data.latents import RENAME, cached_latents, encode_dataset, latent_batch
@@ -454,7 +455,7 @@ def acc_trainable(cfg: RunConfig) -> Trainable:
     def finish(run_cfg, state, run_dir, step):
         ra = run_cfg.acc
         adapters = jax.device_get(state["lora"])
-        lora.save_peft(Path(run_dir) / "adapter", adapters, ra.lora, base.params)
+        save_peft(Path(run_dir) / "adapter", adapters, ra.lora, base.params)
         merged = base.replace(params=jax.device_get(acc.merged_params(base.params, adapters, ra)))
         path = Path(run_dir) / "model.safetensors"
         save_model(path, merged, extra={"stage": "acc", "step": step, "config": config.to_dict(run_cfg)})
@@ -504,6 +505,7 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     (load it with `tokenizer: {kind: vae, vae_path: run_dir/vae}`). Held-out reconstruction
     PSNR and LPIPS go to `run_dir/vae_eval.json`."""
     from mwmjax import vae as V
+    from mwmjax.checkpoints import diffusers
     from mwmjax.train import vae as TV
 
     if eval_fn is not None:
@@ -517,7 +519,7 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     v = cfg.vae
     arch = v.arch
     if v.init:
-        init_params, arch = V.load_vae(v.init)
+        init_params, arch = diffusers.load_vae(v.init)
     ds, _ = dataset(cfg, "train")
     size = ds.frames(0, np.array([0])).shape[1]
     if size % arch.downsample_factor or (v.crop or size) % arch.downsample_factor:
@@ -540,7 +542,7 @@ def run_vae(cfg, run_dir, *, resume: bool = False, max_steps: int | None = None,
     params = jax.device_get(state["params"])
     shift, scale = TV.fit_latent_stats(params, arch, _frames(ds, v.fit_frames, cfg.seed))
     arch = dataclasses.replace(arch, shift_factor=shift, scaling_factor=scale)
-    folder = V.save_vae(run_dir / "vae", params, arch, sample_size=size)
+    folder = diffusers.save_vae(run_dir / "vae", params, arch, sample_size=size)
     test, _ = dataset(cfg, "test")
     ev = TV.reconstruction_metrics(params, arch, _frames(test, v.eval_frames, cfg.seed + 1), lpips_params, lpips_cfg)
     write_json(run_dir / "vae_eval.json", {"step": step, "split": "test", **ev})
