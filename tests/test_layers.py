@@ -122,7 +122,8 @@ def size_problems(paths: dict[str, int], allowed: set[str], limit: int = MAX_LIN
     """paths: {file: line count} -> a complaint for each file over `limit` and not `allowed`, and
     for each `allowed` file that is not over it."""
     bad = [f"{f}: {n} lines, more than {limit}; split it by job" for f, n in paths.items() if n > limit and f not in allowed]
-    return bad + [f"{f} is listed in TOO_LONG_UNTIL_SPLIT but has {paths.get(f, 0)} lines: take it off the list"
+    return bad + [f"{f} is listed in TOO_LONG_UNTIL_SPLIT but "
+                  + (f"has {paths[f]} lines" if f in paths else "no longer exists") + ": take it off the list"
                   for f in sorted(allowed) if paths.get(f, 0) <= limit]
 
 
@@ -254,7 +255,8 @@ def test_checker_finds_a_cycle_and_an_upward_import(tmp_path):
 def test_checker_finds_long_modules_private_uses_and_dynamic_imports(tmp_path):
     assert size_problems({"a.py": 601, "b.py": 600}, set()) == ["a.py: 601 lines, more than 600; split it by job"]
     assert size_problems({"a.py": 601}, {"a.py"}) == []
-    assert "take it off the list" in size_problems({"a.py": 12}, {"a.py"})[0]
+    assert "has 12 lines: take it off the list" in size_problems({"a.py": 12}, {"a.py"})[0]
+    assert "no longer exists" in size_problems({}, {"a.py"})[0]
     f = tmp_path / "m.py"
     f.write_text("from mwmjax.plan import _cem_core, CEMConfig\nfrom mwmjax import __version__, plan as P\n"
                  "import mwmjax.cdit as C\nP._cem_jit(C._self_attention, P.__doc__, P.cem_plan)\nimport os\nos._exit\n")
