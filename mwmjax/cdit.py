@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -63,11 +62,9 @@ class CDiTConfig:
             raise MWMError(f"model.context_noise_infer={self.context_noise_infer} needs model.context_noise: true "
                            "and a level >= 0")
 
-    @staticmethod
-    def preset(name: str, **overrides) -> CDiTConfig:
-        if name not in PRESETS:
-            raise ValueError(f"unknown CDiT preset {name!r}; choose one of {sorted(PRESETS)}")
-        return CDiTConfig(**{**PRESETS[name], **overrides})
+    @classmethod
+    def preset(cls, name: str, **overrides) -> CDiTConfig:
+        return cls(**cls.expand({"preset": name, **overrides}))
 
     @classmethod
     def expand(cls, d: dict) -> dict:
@@ -285,10 +282,6 @@ def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t, ctx_noise=None)
     shift, scale = jnp.split(nn.linear(fl["adaLN_modulation"], nn.silu(c)), 2, axis=-1)
     out = nn.linear(fl["linear"], nn.modulate(nn.layer_norm(tok), shift, scale))
     return unpatchify(out, p, cfg.out_channels).astype(jnp.float32)
-
-
-def num_params(params: Any) -> int:
-    return sum(int(a.size) for a in jax.tree_util.tree_leaves(params))
 
 
 def forward_flops(cfg: CDiTConfig, batch: int = 1) -> float:
