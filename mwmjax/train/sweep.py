@@ -37,7 +37,6 @@ process 0 writes every output. The CLI is `mwm sweep stage1|acc --config CFG --g
 
 from __future__ import annotations
 
-import collections
 import dataclasses
 import itertools
 import json
@@ -51,6 +50,7 @@ import numpy as np
 import yaml
 
 from mwmjax import config, distributed
+from mwmjax.compilation import TraceCounter
 from mwmjax.data import BatchIterator
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
@@ -62,7 +62,6 @@ from mwmjax.train.sinks import read_jsonl
 # stage -> (its Trainable builder, its traced settings)
 STAGES = {"stage1": (loop.stage1_trainable, stage1.Stage1Hypers), "acc": (loop.acc_trainable, acc.ACCHypers)}
 NOT_TABLED = ("step", "steps_per_s", "lr", "k", "skipped")  # bookkeeping, not results
-TRACE_COUNT: collections.Counter = collections.Counter()  # stacked-step traces (= compilations)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,7 +157,6 @@ def stacked_step(update, setup, donate: bool = True):
         return update(state, batch, key, shared, setup, hypers)
 
     def step(states, batches, keys, hypers, shared):
-        TRACE_COUNT["step"] += 1
         return jax.vmap(one, in_axes=(0, 0, 0, 0, None))(states, batches, keys, hypers, shared)
 
     return jax.jit(step, donate_argnums=(0,) if donate else ())
@@ -371,11 +369,11 @@ def run_sweep(stage: str, base, grid: dict[str, list] | list[dict], seeds: int, 
     groups = group_runs(stage, runs)
     if devices is None:
         devices = base.train.devices if stage == "stage1" else base.acc.devices
-    traces = TRACE_COUNT["step"]
     diverged: dict[str, dict] = {}
-    for gi, members in enumerate(groups):
-        diverged |= _train_group(stage, [runs[i] for i in members], out, gi, resume=resume, max_steps=max_steps,
-                                 devices=devices, progress=progress)
+    with TraceCounter() as traces:  # of the stacked step (`stacked_step`): one per compilation
+        for gi, members in enumerate(groups):
+            diverged |= _train_group(stage, [runs[i] for i in members], out, gi, resume=resume, max_steps=max_steps,
+                                     devices=devices, progress=progress)
 
     def entry(r: SweepRun, gi: int) -> dict:
         run_dir = out / "runs" / r.name
@@ -392,7 +390,7 @@ def run_sweep(stage: str, base, grid: dict[str, list] | list[dict], seeds: int, 
     summary = {"stage": stage, "grid": {k: list(v) for k, v in grid.items()} if isinstance(grid, dict) else points(grid),
                "seeds": [base.seed + s for s in range(seeds)], "base_config": config.to_dict(base),
                "runs": entries, "groups": [{"runs": [runs[i].name for i in members]} for members in groups],
-               "compiles": TRACE_COUNT["step"] - traces, "table": seed_table(entries)}
+               "compiles": traces["step"], "table": seed_table(entries)}
     write_json(out / "sweep.json", summary)
     write_text(out / "sweep.md", sweep_markdown(summary))
     return distributed.from_process0(summary)
