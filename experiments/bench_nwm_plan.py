@@ -20,7 +20,7 @@ network, written out below (the lpips package needs torchvision). Before timing,
 checks that the three torch networks compute what ours compute on the same weights. NWM's
 planner runs the CDiT under `torch.compile` on a GPU; here it runs eagerly on the CPU.
 
-Our side is `plan.Planner` for the same setting, plus encoding the episode's 4 context images once
+Our side is `planning.cem.Planner` for the same setting, plus encoding the episode's 4 context images once
 (our rollouts stay in latent space), with the CDiT and the SD-VAE in each of `--dtypes`. That
 once-a-plan encoding weighs 1/(N·L) per candidate-step: `--more-samples` times our planner again
 at a larger N, beside NWM's prediction step at that N (its three parts, each timed alone; every
@@ -44,9 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import lpips as L
-from mwmjax import plan as P
 from mwmjax import vae
 from mwmjax.model import SamplerConfig
+from mwmjax.planning.cem import CEMConfig, Planner
+from mwmjax.planning.rollout import decode_frames
+from mwmjax.planning.scorers import LPIPSScorer
 from mwmjax.tokenizer import tokenizer_decode, tokenizer_encode
 
 # `python experiments/bench_nwm_plan.py` puts experiments/ on sys.path, not the repository root
@@ -221,7 +223,7 @@ def main(argv=None):
     c, L = wm.cfg.context_size, a.len_traj
     obs = rng.uniform(-1, 1, (1, c, IMAGE, IMAGE, 3)).astype(np.float32)
     goal = rng.uniform(-1, 1, (1, IMAGE, IMAGE, 3)).astype(np.float32)
-    scorer = P.LPIPSScorer(lpips_params)
+    scorer = LPIPSScorer(lpips_params)
     # (E, 4, H, W, 3) -> latents
     encode = jax.jit(lambda p, tc, x: jax.vmap(lambda f: tokenizer_encode(p, tc, f))(x), static_argnums=1)
     ctx = encode(wm.tok_params, wm.tok_cfg, jnp.asarray(obs))
@@ -231,12 +233,12 @@ def main(argv=None):
     sizes = [a.num_samples] + ([a.more_samples] if a.more_samples > a.num_samples else [])
     compile_s, planners = {}, {}
     for n in sizes:
-        cfg = P.CEMConfig(num_samples=n, topk=max(2, n // 2), iterations=1, repeats=1, len_traj=L,  # the refit takes a std
-                          sampler=SamplerConfig("ddim", 5), final_rollout=False)
+        cfg = CEMConfig(num_samples=n, topk=max(2, n // 2), iterations=1, repeats=1, len_traj=L,  # the refit takes a std
+                        sampler=SamplerConfig("ddim", 5), final_rollout=False)
         for dt in a.dtypes:
             m = in_dtype(dt)
             t0 = time.perf_counter()
-            planners[n, dt] = m, P.Planner(m, cfg, scorer, ctx, jnp.asarray(goal))
+            planners[n, dt] = m, Planner(m, cfg, scorer, ctx, jnp.asarray(goal))
             compile_s[f"{dt} N={n}"] = time.perf_counter() - t0
 
     def ours(n, dt):
@@ -277,7 +279,7 @@ def main(argv=None):
     n0 = a.num_samples
     z = jnp.asarray(rng.normal(size=(n0, 28, 28, 4)), jnp.float32)
     goals = jnp.broadcast_to(jnp.asarray(goal), (n0,) + goal.shape[1:])
-    score = jax.jit(lambda s, m, z, g: s(z, P.decode_frames(m, z), None, None, s.prepare(g)))
+    score = jax.jit(lambda s, m, z, g: s(z, decode_frames(m, z), None, None, s.prepare(g)))
     own = {}
     for dt in a.dtypes:
         m = in_dtype(dt)
@@ -307,7 +309,7 @@ def main(argv=None):
             print(f"| NWM's step parts, summed (float32) | {n} | {ref.min():.3f} | {statistics.median(ref):.3f} | | |")
         for dt in a.dtypes:
             o = times[f"ours {(n, dt)}"] / (n * L)
-            print(f"| ours, {dt} (`plan.Planner`) vs NWM's {what} | {n} | {o.min():.3f} | {statistics.median(o):.3f} | "
+            print(f"| ours, {dt} (`planning.cem.Planner`) vs NWM's {what} | {n} | {o.min():.3f} | {statistics.median(o):.3f} | "
                   f"{ref.min() / o.min():.1f} | {statistics.median(ref) / statistics.median(o):.1f} |")
     print(f"\n| part, per candidate-step (N={n0} unless named) | s, min | median |\n|---|---:|---:|")
     for n in sizes:

@@ -30,8 +30,11 @@ import numpy as np
 
 from mwmjax import cdit
 from mwmjax import lpips as L
-from mwmjax import plan as P
+from mwmjax.compilation import TraceCounter
 from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.planning.cem import CEMConfig, Planner, cem_plan, plan_inputs
+from mwmjax.planning.rollout import decode_frames, episode_keys, model_image_hw
+from mwmjax.planning.scorers import LPIPSScorer, default_scorer
 from mwmjax.tokenizer import TokenizerConfig, pixel_tokenizer
 
 DEMO_MODEL = "mwmjax/assets/demo/stage1.safetensors"
@@ -66,17 +69,17 @@ def random_lpips():
     return _random_tree(shapes, 2, 0.05)
 
 
-def lpips_scorer(random: bool) -> P.LPIPSScorer:
+def lpips_scorer(random: bool) -> LPIPSScorer:
     if random:
-        return P.LPIPSScorer(random_lpips())
+        return LPIPSScorer(random_lpips())
     try:
-        return P.default_scorer()
+        return default_scorer()
     except Exception:  # no cached weights: the same network with random weights times the same
-        return P.LPIPSScorer(random_lpips())
+        return LPIPSScorer(random_lpips())
 
 
 def inputs(wm: WorldModel, episodes: int):
-    h, w = P.model_image_hw(wm)
+    h, w = model_image_hw(wm)
     rng = np.random.default_rng(0)
     c = wm.cfg
     ctx = jnp.asarray(rng.normal(size=(episodes, c.context_size, c.input_size, c.input_size, c.in_channels)), jnp.float32)
@@ -103,10 +106,10 @@ def interleaved(fns: dict, rounds: int) -> dict:
 
 # ============================================================================ Table III setting
 def bench(wm: WorldModel, sampler: str, chunk: int, repeats_timing: int, episodes: int) -> dict:
-    cfg = P.CEMConfig(num_samples=120, topk=5, iterations=1, repeats=3, aggregate="best", len_traj=8,
-                      sampler=SamplerConfig.parse(sampler), chunk=chunk)
+    cfg = CEMConfig(num_samples=120, topk=5, iterations=1, repeats=3, aggregate="best", len_traj=8,
+                    sampler=SamplerConfig.parse(sampler), chunk=chunk)
     ctx, goal = inputs(wm, episodes)
-    planner = P.Planner(wm, cfg, P.LPIPSScorer(random_lpips()), ctx, goal)
+    planner = Planner(wm, cfg, LPIPSScorer(random_lpips()), ctx, goal)
     t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas}, repeats_timing)["plan"]
     forwards = cfg.candidates * cfg.len_traj * cfg.sampler.steps + cfg.len_traj * cfg.sampler.steps  # + final rollout
     return {"compile_s": planner.compile_s, "s_per_plan": float(np.median(t)), "forwards": forwards * episodes}
@@ -141,26 +144,26 @@ def cdit_calls(wm: WorldModel, batch: int, calls: int):
     return lambda i: run(wm.params, x + i)
 
 
-def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: int) -> list[tuple[str, float, str]]:
+def breakdown(wm: WorldModel, cfg: CEMConfig, scorer, episodes: int, rounds: int) -> list[tuple[str, float, str]]:
     ctx, goal = inputs(wm, episodes)
     e = episodes
-    planner = P.Planner(wm, cfg, scorer, ctx, goal)
+    planner = Planner(wm, cfg, scorer, ctx, goal)
     free_wm = FreeDenoiser(wm.params, wm.cfg, wm.tok_params, wm.tok_cfg, wm.spec)
-    free = P.Planner(free_wm, cfg, scorer, ctx, goal)
+    free = Planner(free_wm, cfg, scorer, ctx, goal)
     rows = e * cfg.candidates
     k = cfg.sampler.steps * cfg.len_traj * cfg.iterations
     kf = cfg.sampler.steps * cfg.len_traj if cfg.final_rollout else 0
-    h, w = P.model_image_hw(wm)
+    h, w = model_image_hw(wm)
     frames = jnp.zeros((rows, wm.cfg.input_size, wm.cfg.input_size, wm.cfg.in_channels), jnp.float32)
 
     @jax.jit
     def score(s, z, g):  # goals prepared once per episode, as in the plan
         per_row = jax.tree_util.tree_map(lambda a: jnp.repeat(a, rows // e, axis=0), s.prepare(g))
-        return s(z, P.decode_frames(wm, z), None, None, per_row)
+        return s(z, decode_frames(wm, z), None, None, per_row)
 
     def host(i):  # what a Planner call does besides running its executable
-        args = P._prepare_call(wm, planner.cfg, ctx, goal, planner.scorer, "image", None, None, None)
-        return args[0], P.episode_keys(jax.random.PRNGKey(i), e)
+        args = plan_inputs(wm, planner.cfg, ctx, goal, "image")
+        return args[0], episode_keys(jax.random.PRNGKey(i), e)
 
     fns = {"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
            "cdit": cdit_calls(wm, rows, k),
@@ -169,11 +172,11 @@ def breakdown(wm: WorldModel, cfg: P.CEMConfig, scorer, episodes: int, rounds: i
            "host": host}
     if kf:
         fns["cdit_final"] = cdit_calls(wm, e, kf)
-    if isinstance(scorer, P.LPIPSScorer) and scorer.params is P.default_scorer().params:
-        fns["cem_plan"] = lambda i: P.cem_plan(wm, ctx, goal, jax.random.PRNGKey(i), cfg).deltas  # scorer=None
-    traces = dict(P.TRACE_COUNT)
-    t = {n: float(np.median(v)) for n, v in interleaved(fns, rounds).items()}
-    retraces = sum(P.TRACE_COUNT[n] - traces[n] for n in traces)
+    if isinstance(scorer, LPIPSScorer) and scorer.params is default_scorer().params:
+        fns["cem_plan"] = lambda i: cem_plan(wm, ctx, goal, jax.random.PRNGKey(i), cfg).deltas  # scorer=None
+    with TraceCounter() as traces:
+        t = {n: float(np.median(v)) for n, v in interleaved(fns, rounds).items()}
+    retraces = sum(traces[n] for n in ("cem_core", "rollout_jit", "rank_core"))
     model = t["cdit"] + t.get("cdit_final", 0.0)
     out = [("whole plan (Planner call)", t["plan"], f"compile {planner.compile_s:.1f} s, not included"),
            (f"CDiT alone: {k} calls × {rows} rows (candidates)", t["cdit"], "scan of the same forwards")]
@@ -195,13 +198,13 @@ def nwm_setting(samples: int, len_traj: int, rounds: int, chunk: int, dtype: str
     (NWM's planner loop scores candidates only): seconds per candidate-step, with the plan's CDiT
     forwards alone and its decode + −LPIPS alone timed in the same rounds."""
     wm = vae_model("CDiT-S/2", dtype)
-    cfg = P.CEMConfig(num_samples=samples, topk=2, iterations=1, repeats=1, len_traj=len_traj, sampler=SamplerConfig("ddim", 5),
-                      chunk=chunk, final_rollout=False)
+    cfg = CEMConfig(num_samples=samples, topk=2, iterations=1, repeats=1, len_traj=len_traj, sampler=SamplerConfig("ddim", 5),
+                    chunk=chunk, final_rollout=False)
     ctx, goal = inputs(wm, 1)
-    scorer = P.LPIPSScorer(random_lpips())
-    planner = P.Planner(wm, cfg, scorer, ctx, goal)
+    scorer = LPIPSScorer(random_lpips())
+    planner = Planner(wm, cfg, scorer, ctx, goal)
     z = jnp.zeros((samples,) + ctx.shape[2:], jnp.float32)
-    score = jax.jit(lambda s, m, z, g: s(z, P.decode_frames(m, z), None, None, s.prepare(g)))
+    score = jax.jit(lambda s, m, z, g: s(z, decode_frames(m, z), None, None, s.prepare(g)))
     t = interleaved({"plan": lambda i: planner(wm, ctx, goal, jax.random.PRNGKey(i)).deltas,
                      "cdit": cdit_calls(wm, samples, cfg.sampler.steps * len_traj),
                      "score": lambda i: score(scorer, wm, z + i, jnp.broadcast_to(goal, (samples,) + goal.shape[1:]))}, rounds)
@@ -233,9 +236,9 @@ def main():
           f"medians of {a.timing_repeats} interleaved rounds\n")
     if a.breakdown:
         wm, _ = load_model(a.model)
-        cfg = P.CEMConfig(num_samples=a.num_samples, topk=min(4, a.num_samples), iterations=1, repeats=a.repeats,
-                          aggregate="best", len_traj=a.len_traj, sampler=SamplerConfig.parse(a.sampler), chunk=a.chunk,
-                          mu=(0.3, 0.0, 0.0), scale=(0.2, 0.2, 0.2))
+        cfg = CEMConfig(num_samples=a.num_samples, topk=min(4, a.num_samples), iterations=1, repeats=a.repeats,
+                        aggregate="best", len_traj=a.len_traj, sampler=SamplerConfig.parse(a.sampler), chunk=a.chunk,
+                        mu=(0.3, 0.0, 0.0), scale=(0.2, 0.2, 0.2))
         print(f"plan breakdown: {a.model}, {a.episodes} episode(s) × {a.num_samples} samples × {a.repeats} repeat(s) × "
               f"{a.len_traj} steps, {cfg.sampler.name}, −LPIPS, final rollout\n")
         print("| part | seconds | note |\n|---|---:|---|")

@@ -23,14 +23,15 @@ import jax
 import numpy as np
 
 from mwmjax import cdit
-from mwmjax import plan as P
 from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.planning.cem import CEMConfig
+from mwmjax.planning.scorers import PixelScorer, default_scorer
 from mwmjax.serve import PlanService, ServeConfig, Server
 from mwmjax.tokenizer import pixel_tokenizer
 
 DEMO_MODEL = "mwmjax/assets/demo/stage1.safetensors"
-DEMO_CEM = P.CEMConfig(num_samples=16, topk=4, iterations=1, repeats=1, aggregate="best", len_traj=8,
-                       sampler=SamplerConfig("ddim", 5))
+DEMO_CEM = CEMConfig(num_samples=16, topk=4, iterations=1, repeats=1, aggregate="best", len_traj=8,
+                     sampler=SamplerConfig("ddim", 5))
 
 
 def tiny_model() -> WorldModel:
@@ -73,16 +74,16 @@ def together(url: str, bodies: list[dict]) -> tuple[float, list[dict]]:
 
 def run(quick: bool, robots: int, rounds: int, model: str, window_ms: float, log=print) -> dict:
     if quick:
-        wm, cem, scorer = tiny_model(), P.CEMConfig(num_samples=6, topk=2, iterations=1, repeats=1, len_traj=2,
-                                                    sampler=SamplerConfig("ddim", 2), mu=(0.2, 0, 0), scale=(0.2, 0.2, 0.2)), \
-            P.PixelScorer()
+        wm, cem, scorer = tiny_model(), CEMConfig(num_samples=6, topk=2, iterations=1, repeats=1, len_traj=2,
+                                                  sampler=SamplerConfig("ddim", 2), mu=(0.2, 0, 0), scale=(0.2, 0.2, 0.2)), \
+            PixelScorer()
     else:
         wm, _ = load_model(model)
         cem = DEMO_CEM
         try:
-            scorer = P.default_scorer()
+            scorer = default_scorer()
         except Exception:  # no cached LPIPS weights: the pixel scorer (a lower bound on the scoring cost)
-            scorer = P.PixelScorer()
+            scorer = PixelScorer()
     sizes = tuple(sorted({1, robots}))
     cfg = ServeConfig(port=0, batch_sizes=sizes, batch_window_ms=window_ms, queue_size=max(8, 2 * robots), rank_candidates=0)
     svc = PlanService(wm, cem, scorer, cfg)

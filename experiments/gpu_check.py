@@ -25,9 +25,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from experiments import bench_cdit, bench_plan, bench_train  # noqa: E402
 from mwmjax import cdit  # noqa: E402
-from mwmjax import plan as P  # noqa: E402
 from mwmjax.checkpoints.nwm import load_nwm  # noqa: E402
 from mwmjax.model import SamplerConfig, WorldModel  # noqa: E402
+from mwmjax.planning.cem import CEMConfig, Planner  # noqa: E402
+from mwmjax.planning.rollout import model_image_hw  # noqa: E402
+from mwmjax.planning.scorers import LPIPSScorer  # noqa: E402
 from mwmjax.tokenizer import pixel_tokenizer  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures"
@@ -64,14 +66,14 @@ def train_steps(name: str, cfg: cdit.CDiTConfig, b: int, g: int, acc_b: int, n_f
 
 
 def plan(wm: WorldModel, name: str, samples: int, repeats: int, len_traj: int, chunk: int) -> tuple:
-    cfg = P.CEMConfig(num_samples=samples, topk=min(5, samples), iterations=1, repeats=repeats, aggregate="best",
-                      len_traj=len_traj, sampler=SamplerConfig.parse("ddim5"), chunk=chunk)
-    h, w = P.model_image_hw(wm)
+    cfg = CEMConfig(num_samples=samples, topk=min(5, samples), iterations=1, repeats=repeats, aggregate="best",
+                    len_traj=len_traj, sampler=SamplerConfig.parse("ddim5"), chunk=chunk)
+    h, w = model_image_hw(wm)
     rng = np.random.default_rng(0)
     s, c = wm.cfg.input_size, wm.cfg.in_channels
     ctx = jnp.asarray(rng.normal(size=(1, wm.cfg.context_size, s, s, c)), jnp.float32)
     goal = jnp.asarray(rng.uniform(-1, 1, (1, h, w, 3)), jnp.float32)
-    planner = P.Planner(wm, cfg, P.LPIPSScorer(bench_plan.random_lpips()), ctx, goal)
+    planner = Planner(wm, cfg, LPIPSScorer(bench_plan.random_lpips()), ctx, goal)
     jax.block_until_ready(planner(wm, ctx, goal, jax.random.PRNGKey(0)).deltas)
     t0 = time.perf_counter()
     jax.block_until_ready(planner(wm, ctx, goal, jax.random.PRNGKey(1)).deltas)

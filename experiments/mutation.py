@@ -1,9 +1,9 @@
 """Mutation testing of one module against its fast tests (mutmut 3; `pip install -e ".[dev]"`).
 
     python experiments/mutation.py claims                 # a target of [tool.mwmjax.mutation] in pyproject.toml
-    python experiments/mutation.py plan "mwmjax.plan.x_plan_deltas__*"   # only these mutants
-    python experiments/mutation.py plan --results          # the tally and the survivors of the last run
-    python experiments/mutation.py plan --recheck          # each survivor against the tests as they are now
+    python experiments/mutation.py cem "mwmjax.planning.cem.x_plan_deltas__*"   # only these mutants
+    python experiments/mutation.py cem --results           # the tally and the survivors of the last run
+    python experiments/mutation.py cem --recheck           # each survivor against the tests as they are now
 
 A target runs in its own folder, mutation/TARGET/ (git ignores it): a pyproject.toml made of the
 repository's [tool.mutmut] and [tool.pytest.ini_options] plus the target's file and test

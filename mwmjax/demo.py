@@ -27,11 +27,12 @@ import numpy as np
 
 from mwmjax import config, shipped, stats
 from mwmjax import evaluate as E
-from mwmjax import plan as P
 from mwmjax.config import override, with_value
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
 from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.planning.cem import CEMConfig
+from mwmjax.planning.scorers import default_scorer
 from mwmjax.train.config import RunConfig, load_config
 
 ASSETS = shipped.ASSETS / "world64"
@@ -159,7 +160,7 @@ def _rollout_config(st: DemoSettings, sampler: str) -> E.RolloutEvalConfig:
                                seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
 
 
-def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
+def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: CEMConfig, out: Path,
                  log=print, nav: bool = True, navigate: bool = True, model_name: str = "model") -> dict:
     """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan, and with
     navigate also navigation SR/NE/collisions, for one model (named `model_name` in the figures)
@@ -171,7 +172,7 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     row.update(ms_per_rollout=run["ms_per_rollout"], rollout=ro)
     if not nav:
         return row
-    scorer = P.default_scorer(*lp)
+    scorer = default_scorer(*lp)
     cem = dataclasses.replace(cem, sampler=SamplerConfig.parse(sampler))
     pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log, model_name=model_name)

@@ -32,10 +32,12 @@ import jax
 import jax.numpy as jnp
 
 from mwmjax import nn, optim
-from mwmjax import plan as P
 from mwmjax.errors import MWMError
 from mwmjax.files import write_bytes, write_json
 from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.planning.cem import CEMConfig, cem_core, initial_distribution
+from mwmjax.planning.rollout import rollout
+from mwmjax.planning.scorers import as_scorer
 
 PLATFORMS = ("cpu", "cuda", "tpu")
 PLAN_OUTPUTS = ("deltas", "positions", "yaw", "score", "best_score", "history_best")
@@ -45,18 +47,17 @@ PLAN_OUTPUTS = ("deltas", "positions", "yaw", "score", "best_score", "history_be
 jax.export.register_namedtuple_serialization(optim.AdamWState, serialized_name="mwmjax.optim.AdamWState")
 
 
-def plan_program(wm: WorldModel, cfg: P.CEMConfig, scorer):
+def plan_program(wm: WorldModel, cfg: CEMConfig, scorer):
     """The CEM planner on images: fn(context, goal, keys) -> {name: array} of `PLAN_OUTPUTS`
-    (as `plan.CEMResult`), equal to `cem_plan(wm, wm.encode(context), goal, keys, cfg, scorer)`."""
-    scorer = P.as_scorer(scorer)
+    (as `planning.cem.CEMResult`), equal to `cem_plan(wm, wm.encode(context), goal, keys, cfg, scorer)`."""
+    scorer = as_scorer(scorer)
     cfg = dataclasses.replace(cfg, keep_latents=False)
 
     def plan(context, goal, keys):
         e = context.shape[0]
-        mu, std = P.initial_distribution(wm, cfg, e)
+        mu, std = initial_distribution(wm, cfg, e)
         n = jnp.full((e,), cfg.len_traj, jnp.int32)
-        r = P._cem_core(wm, wm.encode(context), goal, keys, mu, std, n, scorer,
-                        dataclasses.replace(cfg, mu=None, scale=None), "image")
+        r = cem_core(wm, wm.encode(context), goal, keys, mu, std, n, scorer, cfg.static(), "image")
         return {k: getattr(r, k) for k in PLAN_OUTPUTS}
 
     return plan
@@ -64,11 +65,11 @@ def plan_program(wm: WorldModel, cfg: P.CEMConfig, scorer):
 
 def rollout_program(wm: WorldModel, rel_t: float, sampler: SamplerConfig = SamplerConfig("ddim", 5)):
     """A rollout on images: fn(context, actions, keys) -> (E, T, H, W, 3) predicted frames in
-    [−1, 1] (decoded, unclipped), as `plan.rollout` over `wm.encode(context)`. rel_t: the time a
+    [−1, 1] (decoded, unclipped), as `planning.rollout.rollout` over `wm.encode(context)`. rel_t: the time a
     model step spans, in NWM's units (frames / 128)."""
 
     def roll(context, actions, keys):
-        return wm.decode(P.rollout(wm, wm.encode(context), actions, rel_t, keys, sampler))
+        return wm.decode(rollout(wm, wm.encode(context), actions, rel_t, keys, sampler))
 
     return roll
 

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax.errors import MWMError
+from mwmjax.geometry import wrap_angle
 
 INPUT_RANGES = ("[-1,1]", "[0,1]", "[0,255]")
 
@@ -108,7 +109,7 @@ def rpe(gt, pred, delta: int = 1, *, all_pairs: bool = False, gt_yaw=None, pred_
     tq = np.einsum("...ba,...b->...a", _rot_z(gy[..., i]), dq)
     tp = np.einsum("...ba,...b->...a", _rot_z(py[..., i]), dp)
     ang = (py[..., j] - py[..., i]) - (gy[..., j] - gy[..., i])
-    ang = np.abs(np.arctan2(np.sin(ang), np.cos(ang)))
+    ang = np.abs(wrap_angle(ang))
     return _rmse(np.linalg.norm(tp - tq, axis=-1)), _rmse(np.degrees(ang))
 
 

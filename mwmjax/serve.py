@@ -73,11 +73,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import plan as P
+from mwmjax.compilation import compiled
 from mwmjax.data.transforms import decode_bgr, encode_image, preprocess_bgr, to_uint8, to_unit_range
 from mwmjax.errors import MWMError
 from mwmjax.files import jsonable
+from mwmjax.geometry import plan_poses
 from mwmjax.model import WorldModel, nonfinite_count
+from mwmjax.planning.cem import CEMConfig, Planner, initial_distribution
+from mwmjax.planning.rank import RankConfig, Ranker, rank_keys
+from mwmjax.planning.rollout import REL_T_SCALE, decode_frames, model_image_hw, rollout_jit
 
 log = logging.getLogger("mwmjax.serve")
 
@@ -288,7 +292,7 @@ class RequestParser:
         t = self.cfg.rollout_steps
         if a.ndim != 2 or a.shape[1] != 3 or not 1 <= len(a) <= t or not np.all(np.isfinite(a)):
             raise RequestError(400, f"'actions' must be 1..{t} finite [dx, dy, dyaw] triples, got shape {a.shape}")
-        rel = _json_field(fields, "rel_t", 1.0 / P.REL_T_SCALE)
+        rel = _json_field(fields, "rel_t", 1.0 / REL_T_SCALE)
         try:
             r = np.broadcast_to(np.asarray(rel, np.float32), (len(a),))
         except (TypeError, ValueError):
@@ -316,18 +320,18 @@ class PlanService:
     `plan_batch` / `rank_batch` take a list of parsed requests (at most `cfg.max_batch`) and
     answer each as if it had been sent alone; `plan` / `rank` / `rollout` serve one request."""
 
-    def __init__(self, wm: WorldModel, cem: P.CEMConfig, scorer, cfg: ServeConfig = ServeConfig()):
+    def __init__(self, wm: WorldModel, cem: CEMConfig, scorer, cfg: ServeConfig = ServeConfig()):
         bad = nonfinite_count((wm.params, wm.tok_params))
         if bad:
             raise MWMError(f"refusing to serve a world model with {bad} non-finite parameter values (NaN or Inf): every "
                            "plan would be NaN. Serve a model saved before its training diverged, or retrain with a lower "
                            "train.lr or a train.clip_norm")
         self.wm, self.cem, self.cfg = wm, dataclasses.replace(cem, keep_latents=False, final_rollout=True), cfg
-        self.hw = P.model_image_hw(wm)
+        self.hw = model_image_hw(wm)
         self.ctx_n = wm.cfg.context_size
         self.parser = RequestParser(self.hw, self.ctx_n, cfg)
         self.spacing = wm.spec.metric_waypoint_spacing
-        self.rank_cfg = P.RankConfig.from_cem(self.cem)
+        self.rank_cfg = RankConfig.from_cem(self.cem)
         self.compile_times: dict[str, dict[int, float]] = {"plan": {}, "rank": {}}
         t0 = time.perf_counter()
         img = jnp.zeros((1, self.ctx_n) + self.hw + (3,), jnp.float32)
@@ -335,21 +339,21 @@ class PlanService:
         ctx = self._encode(wm, img)
         self.latent_shape = tuple(ctx.shape[2:])
         goal = jnp.zeros((1,) + self.hw + (3,), jnp.float32)
-        self.mu0, self.scale0 = (np.asarray(a[0]) for a in P.initial_distribution(wm, self.cem, 1))
+        self.mu0, self.scale0 = (np.asarray(a[0]) for a in initial_distribution(wm, self.cem, 1))
         self.planners, self.rankers = {}, {}
         for b in cfg.batch_sizes:
             ctx_b, goal_b = (jax.ShapeDtypeStruct((b,) + a.shape[1:], jnp.float32) for a in (ctx, goal))
-            self.planners[b] = P.Planner(wm, self.cem, scorer, ctx_b, goal_b)
+            self.planners[b] = Planner(wm, self.cem, scorer, ctx_b, goal_b)
             self.compile_times["plan"][b] = self.planners[b].compile_s
             if cfg.rank_candidates:
-                self.rankers[b] = P.Ranker(wm, self.rank_cfg, scorer, ctx_b, goal_b, cfg.rank_candidates, self.cem.len_traj)
+                self.rankers[b] = Ranker(wm, self.rank_cfg, scorer, ctx_b, goal_b, cfg.rank_candidates, self.cem.len_traj)
                 self.compile_times["rank"][b] = self.rankers[b].compile_s
         t = cfg.rollout_steps
         acts, rel = jnp.zeros((1, t, 3)), jnp.zeros((1, t))
-        self._rollout, _ = P.compiled(P.rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
-                                      context=self.cem.context, return_all=True)
-        self._decode = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1, t) + self.latent_shape)).compile()
-        self._decode1 = jax.jit(lambda w, z: P.decode_frames(w, z)).lower(wm, jnp.zeros((1,) + self.latent_shape)).compile()
+        self._rollout, _ = compiled(rollout_jit, (wm, ctx, acts, rel, jax.random.PRNGKey(0)), sampler=self.cem.sampler,
+                                    context=self.cem.context, return_all=True)
+        self._decode = jax.jit(lambda w, z: decode_frames(w, z)).lower(wm, jnp.zeros((1, t) + self.latent_shape)).compile()
+        self._decode1 = jax.jit(lambda w, z: decode_frames(w, z)).lower(wm, jnp.zeros((1,) + self.latent_shape)).compile()
         self.compile_s = time.perf_counter() - t0
         self.served = 0
 
@@ -381,7 +385,7 @@ class PlanService:
         res = self.planners[b](self.wm, ctx, goal, keys, mu=mu, scale=scale)
         frames = [np.asarray(self._decode1(self.wm, res.terminal[i:i + 1]))[0] for i in range(len(reqs))]
         r = jax.device_get(res._replace(latents=None, terminal=None))
-        poses = np.asarray(P.plan_poses(r.positions, r.deltas, self.spacing))
+        poses = np.asarray(plan_poses(r.positions, r.deltas, self.spacing))
         dt = 1000 * (time.perf_counter() - t0)
         return [{"deltas": r.deltas[i].tolist(), "waypoints": r.positions[i].tolist(), "poses": poses[i].tolist(),
                  "yaw": float(r.yaw[i]), "score": float(r.score[i]), "best_score": float(r.best_score[i]),
@@ -403,7 +407,7 @@ class PlanService:
             n = len(r["steps"])
             cands.append(np.concatenate([r["candidates"], np.repeat(r["candidates"][:1], n_max - n, axis=0)]))
             steps.append(np.concatenate([r["steps"], np.repeat(r["steps"][:1], n_max - n)]))
-            k = P.rank_keys(jax.random.PRNGKey(r["seed"]), 1, rep, n)[0]  # the keys rank() gives these n candidates
+            k = rank_keys(jax.random.PRNGKey(r["seed"]), 1, rep, n)[0]  # the keys rank() gives these n candidates
             keys.append(jnp.concatenate([k, jnp.repeat(k[:, :1], n_max - n, axis=1)], axis=1))
         res = self.rankers[b](self.wm, ctx, goal, jnp.asarray(np.stack(cands)), jnp.stack(keys), n_steps=np.stack(steps))
         res = jax.device_get(res._replace(latents=None))
@@ -415,7 +419,7 @@ class PlanService:
             best = int(np.argmax(sc))
             deltas = r["candidates"][best, :r["steps"][best]]
             way = res.positions[i, best, :r["steps"][best]]
-            poses = np.asarray(P.plan_poses(way, deltas, self.spacing))
+            poses = np.asarray(plan_poses(way, deltas, self.spacing))
             out.append({"scores": sc.tolist(), "best": best, "best_score": float(sc[best]), "best_waypoints": way.tolist(),
                         "best_poses": poses.tolist(), "repeats": rep, "batch": {"requests": len(reqs), "padded_to": b},
                         "timing_ms": {"rank": dt}})

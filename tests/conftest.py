@@ -65,10 +65,10 @@ def plan_service():
     """The tiny model's PlanService with models.SERVE_CEM, compiled once per session for the
     service tests (test_serve*.py), which start Servers of their own on it; a test that
     replaces one of its methods restores it."""
-    from mwmjax import plan as P
+    from mwmjax.planning.scorers import PixelScorer
     from mwmjax.serve import PlanService, ServeConfig
 
     from models import SERVE_CEM, tiny_model
 
-    return PlanService(tiny_model(), SERVE_CEM, P.PixelScorer(), ServeConfig(
+    return PlanService(tiny_model(), SERVE_CEM, PixelScorer(), ServeConfig(
         port=0, max_body_bytes=200_000, rollout_steps=3, queue_size=1, batch_sizes=(1, 4), rank_candidates=4))

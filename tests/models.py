@@ -8,9 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import cdit
-from mwmjax import plan as P
 from mwmjax.lpips import LPIPSConfig, init_lpips
 from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.planning.cem import CEMConfig
 from mwmjax.tokenizer import pixel_tokenizer
 
 
@@ -26,7 +26,7 @@ def tiny_model(seed: int = 0, input_size: int = 8) -> WorldModel:
 
 
 # The service tests' planner: small, two CEM iterations, a 2-step sampler.
-SERVE_CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=1, len_traj=3, sampler=SamplerConfig("ddim", 2))
+SERVE_CEM = CEMConfig(num_samples=6, topk=2, iterations=2, repeats=1, len_traj=3, sampler=SamplerConfig("ddim", 2))
 
 
 def random_lpips(seed: int = 0) -> dict:

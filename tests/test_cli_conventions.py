@@ -65,7 +65,7 @@ def test_every_option_has_help_and_shows_its_default():
 
 def test_defaults_shown_are_the_libraries():
     from mwmjax.evaluate import NavConfig, RolloutEvalConfig
-    from mwmjax.plan import ROBOT_CEM, CEMConfig
+    from mwmjax.planning.cem import ROBOT_CEM, CEMConfig
     from mwmjax.serve import ServeConfig
 
     helps = {(cmd, a.option_strings[0]): text for cmd, a, text, _ in options() if a.option_strings}
@@ -83,7 +83,7 @@ def test_defaults_shown_are_the_libraries():
         assert f"(default: {value})" in helps[key], (key, helps[key])
     assert "(default: 8765)" in helps[("mwm serve", "--port")]
     with pytest.raises(AttributeError):  # a link to a field that does not exist fails, not shows nothing
-        str(FieldDefault("mwmjax.plan:CEMConfig", "num_sample"))
+        str(FieldDefault("mwmjax.planning.cem:CEMConfig", "num_sample"))
 
 
 def test_metavars_are_consistent():

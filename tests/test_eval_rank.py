@@ -12,19 +12,20 @@ import numpy as np
 import pytest
 
 from mwmjax import evaluate as E
-from mwmjax import plan as P
 from mwmjax.data.actions import get_action
 from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.errors import MWMError
 from mwmjax.model import SamplerConfig, save_model
+from mwmjax.planning.rank import RankConfig
+from mwmjax.planning.scorers import PixelScorer
 from mwmjax.sim.world import WorldConfig
 
 from models import tiny_model
 
 SIM = load_dataset_spec("sim")
 WCFG = WorldConfig(size=12)
-CFG = E.RankEvalConfig(num_candidates=4, len_traj=3, perturb=(0.2, 0.2, 0.2), rank=P.RankConfig(sampler=SamplerConfig("ddim", 2)))
+CFG = E.RankEvalConfig(num_candidates=4, len_traj=3, perturb=(0.2, 0.2, 0.2), rank=RankConfig(sampler=SamplerConfig("ddim", 2)))
 
 
 @pytest.fixture(scope="module")
@@ -63,9 +64,9 @@ def test_perturbations_are_fixed_by_seed_and_sample():
 
 def test_eval_rank_is_batch_independent_and_self_consistent(ds, tmp_path):
     wm = tiny_model()
-    a = E.eval_rank(wm, ds, dataclasses.replace(CFG, batch_size=2, max_samples=3), scorer=P.PixelScorer(),
+    a = E.eval_rank(wm, ds, dataclasses.replace(CFG, batch_size=2, max_samples=3), scorer=PixelScorer(),
                     out_dir=tmp_path, spec=SIM, log=lambda *_: None)
-    b = E.eval_rank(wm, ds, dataclasses.replace(CFG, batch_size=3, max_samples=3), scorer=P.PixelScorer(),
+    b = E.eval_rank(wm, ds, dataclasses.replace(CFG, batch_size=3, max_samples=3), scorer=PixelScorer(),
                     spec=SIM, log=lambda *_: None)
     for k in ("truth_score", "others_mean_score"):
         np.testing.assert_allclose(a["per_episode"][k], b["per_episode"][k], rtol=1e-5, atol=1e-6)

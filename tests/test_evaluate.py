@@ -13,12 +13,13 @@ import pytest
 
 from mwmjax import evaluate as E
 from mwmjax import metrics as M
-from mwmjax import plan as P
 from mwmjax.data.nwm_format import ArrayDataset, load_dataset_spec
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig
 from mwmjax.model import SamplerConfig, save_model
+from mwmjax.planning.cem import CEMConfig
+from mwmjax.planning.scorers import PixelScorer
 from mwmjax.sim.world import WorldConfig, make_world
 
 from models import random_lpips
@@ -181,11 +182,11 @@ def test_psnr_cap():
     np.testing.assert_allclose(np.asarray(M.psnr(x, y, max_db=M.PSNR_CAP_DB)), np.asarray(M.psnr(x, y)), rtol=0)
 
 
-CEM = P.CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S2)
+CEM = CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S2)
 
 
 def test_eval_plan(wm, ds, tmp_path):
-    r = E.eval_plan(wm, ds, CEM, scorer=P.PixelScorer(), batch_size=2, max_samples=3, figures=1, out_dir=tmp_path, spec=SIM)
+    r = E.eval_plan(wm, ds, CEM, scorer=PixelScorer(), batch_size=2, max_samples=3, figures=1, out_dir=tmp_path, spec=SIM)
     assert r["num_episodes"] == 3 and r["cem"]["num_samples"] == 8
     # The reported numbers are the metrics of the reported plans against the true paths.
     b = PlanningSamples(SIM, context_size=4, goal_offset=4, len_traj_pred=4)
@@ -213,7 +214,7 @@ def test_execute_follows_a_true_path_exactly():
 def test_eval_nav_open_and_closed_loop(wm, tmp_path):
     world = make_world(0, WCFG)
     nav = E.NavConfig(episodes=2, replan_every=3, success_radius=0.6, traj_len=24, figures=1)
-    r = E.eval_nav(wm, world, CEM, nav, scorer=P.PixelScorer(), out_dir=tmp_path)
+    r = E.eval_nav(wm, world, CEM, nav, scorer=PixelScorer(), out_dir=tmp_path)
     goals = np.asarray(r["goals"])
     for mode, plans in (("open", 1), ("closed", 2)):  # 4 steps, replanning after 3: two plans
         m = r["modes"][mode]

@@ -14,11 +14,13 @@ import pytest
 
 from mwmjax import cdit, nn
 from mwmjax import export as X
-from mwmjax import plan as P
 from mwmjax.cli import main
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, init_lpips
 from mwmjax.model import SamplerConfig, save_model
+from mwmjax.planning.cem import cem_plan
+from mwmjax.planning.rollout import rollout
+from mwmjax.planning.scorers import LPIPSScorer
 from mwmjax.tokenizer import pixel_tokenizer
 from mwmjax.train import stage1
 
@@ -29,7 +31,7 @@ from models import SERVE_CEM, tiny_model
 def planner():
     wm = tiny_model()
     lc = LPIPSConfig("alex")
-    scorer = P.LPIPSScorer(init_lpips(jax.random.PRNGKey(3), lc), lc)
+    scorer = LPIPSScorer(init_lpips(jax.random.PRNGKey(3), lc), lc)
     rng = np.random.default_rng(0)
     e = 2
     args = (rng.uniform(-1, 1, (e, 4, 32, 32, 3)).astype(np.float32), rng.uniform(-1, 1, (e, 32, 32, 3)).astype(np.float32),
@@ -43,7 +45,7 @@ def test_the_planner_exports_for_every_platform_and_plans_as_cem_plan(planner, t
     assert exported.platforms == ("cpu", "cuda", "tpu")
     path = X.save(tmp_path / "plan.jaxexport", exported, X.describe(exported, "plan"))
     got = X.load(path).call(ctx, goal, keys)
-    want = P.cem_plan(wm, wm.encode(jnp.asarray(ctx)), goal, keys, SERVE_CEM, scorer)
+    want = cem_plan(wm, wm.encode(jnp.asarray(ctx)), goal, keys, SERVE_CEM, scorer)
     assert sorted(got) == sorted(X.PLAN_OUTPUTS)
     for k in X.PLAN_OUTPUTS:
         np.testing.assert_allclose(np.asarray(got[k]), np.asarray(getattr(want, k)), rtol=1e-6, atol=1e-6, err_msg=k)
@@ -86,7 +88,7 @@ def test_a_rollout_exports_and_equals_the_library_rollout():
     exported = X.export_program(X.rollout_program(wm, 4 / 128, sampler), (ctx, actions, keys))
     assert exported.platforms == X.PLATFORMS
     got = jax.export.deserialize(exported.serialize()).call(ctx, actions, keys)
-    want = wm.decode(P.rollout(wm, wm.encode(jnp.asarray(ctx)), actions, 4 / 128, keys, sampler))
+    want = wm.decode(rollout(wm, wm.encode(jnp.asarray(ctx)), actions, 4 / 128, keys, sampler))
     assert got.shape == (2, 3, 32, 32, 3)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
 

@@ -22,7 +22,7 @@ LAYERS = [
                                    "mwmjax.checkpoints.tensors", "mwmjax.checkpoints.numpy_pickle", "mwmjax.sim"]),
     ("models", ["mwmjax.cdit", "mwmjax.vae", "mwmjax.lpips", "mwmjax.tokenizer", "mwmjax.lora", "mwmjax.model",
                 "mwmjax.checkpoints"]),
-    ("training, planning, evaluation", ["mwmjax.train", "mwmjax.plan", "mwmjax.evaluate", "mwmjax.metrics",
+    ("training, planning, evaluation", ["mwmjax.train", "mwmjax.planning", "mwmjax.evaluate", "mwmjax.metrics",
                                         "mwmjax.weights"]),
     ("programs", ["mwmjax.demo", "mwmjax.serve", "mwmjax.export"]),
     ("command line", ["mwmjax.cli", "mwmjax.commands"]),

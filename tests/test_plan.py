@@ -1,4 +1,4 @@
-"""mwmjax.plan: per-row samplers against the parity-tested diffusion samplers, sliding-context
+"""mwmjax.planning: per-row samplers against the parity-tested diffusion samplers, sliding-context
 rollouts, time mode, NWM's CEM parameterisation (fixture parity), CEM convergence to a known
 optimum, no recompilation, chunk invariance, the refit rules, LPIPS scoring and plan execution."""
 
@@ -16,11 +16,29 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from mwmjax import diffusion as D
-from mwmjax import plan as P
+from mwmjax.compilation import TraceCounter
 from mwmjax.data import actions as A
 from mwmjax.errors import MWMError
+from mwmjax.geometry import action_to, plan_poses, to_world
 from mwmjax.lpips import LPIPSConfig, lpips
 from mwmjax.model import SamplerConfig
+from mwmjax.planning.cem import CEMConfig, Planner, cem_plan, initial_distribution, plan_deltas
+from mwmjax.planning.rollout import (
+    REL_T_SCALE,
+    action_bounds,
+    candidate_keys,
+    decode_frames,
+    model_image_hw,
+    plan_path,
+    rollout,
+    rollout_jit,
+    rollout_time,
+    rollout_time_jit,
+    sample_rows,
+    score_rollouts,
+    stride_actions,
+)
+from mwmjax.planning.scorers import FunctionScorer, LPIPSScorer, PixelScorer, PoseScorer, as_scorer, default_scorer
 from mwmjax.sim.robot import world_displacement
 
 from models import random_lpips
@@ -41,7 +59,7 @@ def test_sample_rows_equals_diffusion_samplers(sampler):
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
     shape = (2, 2, 3)
     s = sampler.schedule()
-    got = P.sample_rows(_linear_denoiser, sampler, keys, shape)
+    got = sample_rows(_linear_denoiser, sampler, keys, shape)
     x_T = D.row_normals(keys, 0, shape)
     noise = jnp.stack([D.row_normals(keys, 1 + j, shape) for j in range(s.num_steps)])
     if sampler.kind == "ddim":
@@ -86,7 +104,7 @@ def _by_hand(wm, ctx, acts, rel, keys):
     c, out = ctx, []
     for j in range(acts.shape[1]):
         sk = jax.vmap(lambda k: jax.random.fold_in(k, j))(keys)
-        z = P.sample_rows(wm.denoiser(c, acts[:, j], rel[:, j]), S1, sk, ctx.shape[2:])
+        z = sample_rows(wm.denoiser(c, acts[:, j], rel[:, j]), S1, sk, ctx.shape[2:])
         out.append(z)
         c = jnp.concatenate([c[:, 1:], z[:, None]], axis=1)
     return jnp.stack(out, 1)
@@ -98,13 +116,13 @@ def _time_by_hand(wm, ctx, deltas, keys, horizons):
     for j, h in enumerate(horizons):
         sk = jax.vmap(lambda k: jax.random.fold_in(k, j))(keys)
         y = jnp.sum(deltas[:, :h], axis=1)
-        out.append(P.sample_rows(wm.denoiser(ctx, y, jnp.full((ctx.shape[0],), h / 128)), S1, sk, ctx.shape[2:]))
+        out.append(sample_rows(wm.denoiser(ctx, y, jnp.full((ctx.shape[0],), h / 128)), S1, sk, ctx.shape[2:]))
     return jnp.stack(out, 1)
 
 
 @jax.jit
 def _rollout(wm, ctx, acts, rel, keys, n_active):
-    return P.rollout(wm, ctx, acts, rel, keys, S1, n_active=n_active)
+    return rollout(wm, ctx, acts, rel, keys, S1, n_active=n_active)
 
 
 def test_rollout_slides_the_context_and_masks_inactive_steps(ctx):
@@ -126,41 +144,41 @@ def test_rollout_slides_the_context_and_masks_inactive_steps(ctx):
 def test_rollout_time_jumps_to_each_horizon(ctx):
     deltas = jnp.asarray(np.random.default_rng(3).uniform(-0.3, 0.3, (2, 8, 3)), jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(4), 2)
-    got = P.rollout_time_jit(LIN, ctx, deltas, keys, horizons=(1, 4, 8), sampler=S1)
+    got = rollout_time_jit(LIN, ctx, deltas, keys, horizons=(1, 4, 8), sampler=S1)
     assert got.shape == (2, 3, 8, 8, 12)
     want = _time_by_hand(LIN, ctx, deltas, keys, (1, 4, 8))
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
     with pytest.raises(MWMError, match="horizons"):
-        P.rollout_time(LIN, ctx, deltas, (9,), keys, S1)
+        rollout_time(LIN, ctx, deltas, (9,), keys, S1)
 
 
 def test_stride_actions_and_errors(wm, ctx):
     d = jnp.arange(2 * 8 * 3, dtype=jnp.float32).reshape(2, 8, 3)
-    s = P.stride_actions(d, 4)
+    s = stride_actions(d, 4)
     np.testing.assert_array_equal(np.asarray(s), np.asarray(d).reshape(2, 2, 4, 3).sum(2))
     with pytest.raises(MWMError, match="strides"):
-        P.stride_actions(d, 3)
+        stride_actions(d, 3)
     with pytest.raises(MWMError, match="takes 4 context frames, got 3"):
-        P.rollout(wm, ctx[:, :3], d[:, :1], 0.0, jax.random.PRNGKey(0), S1)
+        rollout(wm, ctx[:, :3], d[:, :1], 0.0, jax.random.PRNGKey(0), S1)
     with pytest.raises(MWMError, match="context must be"):
-        P.rollout(wm, ctx, d[:, :1], 0.0, jax.random.PRNGKey(0), S1, context="pixels")
+        rollout(wm, ctx, d[:, :1], 0.0, jax.random.PRNGKey(0), S1, context="pixels")
 
 
 def test_model_image_size(wm):
-    assert P.model_image_hw(wm) == (32, 32)
+    assert model_image_hw(wm) == (32, 32)
 
 
 # ============================================================================ CEM parameterisation
 def test_plan_deltas_and_path_match_nwm_fixture(fixtures):
     d = np.load(fixtures / "actions_nwm.npz")
     amin, amax = tuple(d["action_min"]), tuple(d["action_max"])
-    deltas = P.plan_deltas(jnp.asarray(d["cem_samples"]), 8, None, amin, amax)
+    deltas = plan_deltas(jnp.asarray(d["cem_samples"]), 8, None, amin, amax)
     np.testing.assert_allclose(np.asarray(deltas), d["cem_deltas"], rtol=1e-5, atol=1e-5)
-    pos, yaw = P.plan_path(deltas, None, amin, amax)
+    pos, yaw = plan_path(deltas, None, amin, amax)
     np.testing.assert_allclose(np.asarray(pos), d["cem_pred_actions"], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(yaw), d["cem_pred_yaw"], rtol=1e-5, atol=1e-5)
     # A full horizon n = L is exactly cem_deltas.
-    full = P.plan_deltas(jnp.asarray(d["cem_samples"]), 8, jnp.full((5,), 8), amin, amax)
+    full = plan_deltas(jnp.asarray(d["cem_samples"]), 8, jnp.full((5,), 8), amin, amax)
     np.testing.assert_array_equal(np.asarray(full), np.asarray(deltas))
 
 
@@ -170,8 +188,8 @@ def test_shorter_horizon_laws(n, dx, dy, fy):
     """With n active steps: n equal unnormalised moves, the final-yaw term on step n−1, nothing
     after, positions held, and the summed yaw = heading + fy·π."""
     sample = jnp.array([[dx, dy, fy]], jnp.float32)
-    d = P.plan_deltas(sample, 6, jnp.array([n]))
-    pos, yaw = P.plan_path(d, jnp.array([n]))
+    d = plan_deltas(sample, 6, jnp.array([n]))
+    pos, yaw = plan_path(d, jnp.array([n]))
     step = np.asarray(A.unnormalize_data(np.array([dx, dy], np.float64)))
     want = np.arange(1, 7)[:, None] * step[None] * 1.0
     want[n:] = want[n - 1]
@@ -182,15 +200,15 @@ def test_shorter_horizon_laws(n, dx, dy, fy):
 
 # ============================================================================ CEM
 TARGET = np.array([[3.0, 1.0, 0.6], [2.0, -1.5, -0.4]], np.float32)  # spacing units, radians
-CONVERGE = P.CEMConfig(num_samples=48, topk=8, iterations=6, repeats=1, len_traj=4, sampler=S1,
-                       mu=(-0.0667, 0.0, 0.0), scale=(0.2, 0.2, 0.2), final_rollout=False)
+CONVERGE = CEMConfig(num_samples=48, topk=8, iterations=6, repeats=1, len_traj=4, sampler=S1,
+                     mu=(-0.0667, 0.0, 0.0), scale=(0.2, 0.2, 0.2), final_rollout=False)
 
 
 @pytest.fixture(scope="module")
 def converged(wm, ctx):
-    before = P.TRACE_COUNT["cem"]
-    r = P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), CONVERGE, P.PoseScorer(yaw_weight=1.0))
-    return r, P.TRACE_COUNT["cem"] - before
+    with TraceCounter() as traces:
+        r = cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), CONVERGE, PoseScorer(yaw_weight=1.0))
+    return r, traces["cem_core"]
 
 
 def test_cem_converges_to_a_known_optimum(converged):
@@ -215,11 +233,11 @@ def test_cem_converges_to_a_known_optimum(converged):
 
 def test_cem_second_call_with_new_inputs_does_not_recompile(wm, ctx, converged):
     r0, _ = converged
-    before = P.TRACE_COUNT["cem"]
     target = TARGET[::-1].copy()
-    r = P.cem_plan(wm, ctx * 0.5, target, jax.random.PRNGKey(1), CONVERGE, P.PoseScorer(yaw_weight=1.0),
-                   mu=(-0.1, 0.05, 0.0), n_steps=jnp.array([4, 3]))
-    assert P.TRACE_COUNT["cem"] == before
+    with TraceCounter() as traces:
+        r = cem_plan(wm, ctx * 0.5, target, jax.random.PRNGKey(1), CONVERGE, PoseScorer(yaw_weight=1.0),
+                       mu=(-0.1, 0.05, 0.0), n_steps=jnp.array([4, 3]))
+    assert traces["cem_core"] == 0
     assert not np.allclose(np.asarray(r.positions), np.asarray(r0.positions))
     # Episode 1 had 3 steps: its last waypoint is held and its 4th delta is zero.
     np.testing.assert_array_equal(np.asarray(r.positions[1, 3]), np.asarray(r.positions[1, 2]))
@@ -230,12 +248,12 @@ def test_cem_second_call_with_new_inputs_does_not_recompile(wm, ctx, converged):
 def test_cem_chunking_does_not_change_candidates_and_nwm_refit(wm, ctx, converged):
     r0, _ = converged
     cfg = dataclasses.replace(CONVERGE, chunk=5, refit="nwm")
-    r = P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), cfg, P.PoseScorer(yaw_weight=1.0))
+    r = cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), cfg, PoseScorer(yaw_weight=1.0))
     # Iteration 0 samples the same candidates with the same keys: same scores whatever the chunking.
     np.testing.assert_allclose(np.asarray(r.history_best[:, 0]), np.asarray(r0.history_best[:, 0]), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.history_elite[:, 0]), np.asarray(r0.history_elite[:, 0]), rtol=1e-5, atol=1e-6)
     # NWM's refit: mean/std of the elites' last-step deltas (the yaw one is sample·π).
-    last = np.asarray(P.plan_deltas(r.samples.reshape(-1, 3), 4))[:, -1].reshape(2, -1, 3)
+    last = np.asarray(plan_deltas(r.samples.reshape(-1, 3), 4))[:, -1].reshape(2, -1, 3)
     elite = np.take_along_axis(last, np.asarray(r.elite)[..., None], axis=1)
     np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.mu[:, 2]),
@@ -248,9 +266,9 @@ def test_cem_lpips_score_is_minus_lpips_of_the_decoded_terminal_frame(wm, ctx):
     score is the best over its repeats of −LPIPS(clip(decode(terminal)), goal)."""
     lp = random_lpips()
     goal_lat = jnp.asarray(np.random.default_rng(4).uniform(-1.5, 1.5, (2, 8, 8, 12)), jnp.float32)
-    cfg = P.CEMConfig(num_samples=6, topk=2, iterations=1, repeats=2, aggregate="best", len_traj=2, sampler=S1,
-                      keep_latents=True, final_rollout=False)
-    r = P.cem_plan(wm, ctx, goal_lat, jax.random.PRNGKey(5), cfg, P.LPIPSScorer(lp), goal_kind="latent")
+    cfg = CEMConfig(num_samples=6, topk=2, iterations=1, repeats=2, aggregate="best", len_traj=2, sampler=S1,
+                    keep_latents=True, final_rollout=False)
+    r = cem_plan(wm, ctx, goal_lat, jax.random.PRNGKey(5), cfg, LPIPSScorer(lp), goal_kind="latent")
     assert r.latents.shape == (2, 2, 6, 8, 8, 12)
     goal = jnp.clip(wm.decode(goal_lat), -1, 1)
     imgs = jnp.clip(wm.decode(r.latents.reshape(-1, 8, 8, 12)), -1, 1)
@@ -264,29 +282,29 @@ def test_final_rollout_scores_its_own_terminal_frame(wm, ctx):
     """The returned plan is rolled out once more; its score is the scorer's on that terminal."""
     goal = jnp.asarray(np.random.default_rng(8).uniform(-1, 1, (2, 32, 32, 3)), jnp.float32)
     # The configuration test_evaluate plans with (same shapes: the compilation is shared).
-    cfg = P.CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S1, keep_latents=True)
-    r = P.cem_plan(wm, ctx, goal, jax.random.PRNGKey(9), cfg, P.PixelScorer())
+    cfg = CEMConfig(num_samples=8, topk=3, iterations=1, repeats=2, len_traj=4, sampler=S1, keep_latents=True)
+    r = cem_plan(wm, ctx, goal, jax.random.PRNGKey(9), cfg, PixelScorer())
     img = jnp.clip(wm.decode(r.terminal), -1, 1)
     np.testing.assert_allclose(np.asarray(r.score), -np.mean(np.abs(np.asarray(img - goal)), axis=(1, 2, 3)), rtol=1e-5)
     # The plan is the refit mean's: its waypoints are the mean sample's.
-    want, _ = P.plan_path(P.plan_deltas(r.mu, 4))
+    want, _ = plan_path(plan_deltas(r.mu, 4))
     np.testing.assert_allclose(np.asarray(r.positions), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
 def test_function_scorer_and_config_errors(wm, ctx):
     fn = lambda lat, img, pos, yaw, goal: -jnp.abs(pos[:, -1, 1] - goal[:, 0])  # noqa: E731
     fn.needs_image = False
-    sc = P.as_scorer(fn)
-    assert isinstance(sc, P.FunctionScorer) and not sc.needs_image
+    sc = as_scorer(fn)
+    assert isinstance(sc, FunctionScorer) and not sc.needs_image
     with pytest.raises(MWMError, match="topk"):
-        P.CEMConfig(num_samples=4, topk=5)
+        CEMConfig(num_samples=4, topk=5)
     with pytest.raises(MWMError, match="aggregate"):
-        P.CEMConfig(aggregate="max")
+        CEMConfig(aggregate="max")
     with pytest.raises(MWMError, match="n_steps"):
-        P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), CONVERGE, P.PoseScorer(), n_steps=jnp.array([0, 4]))
+        cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(0), CONVERGE, PoseScorer(), n_steps=jnp.array([0, 4]))
     with pytest.raises(MWMError, match="cem_mu"):
-        P.cem_plan(wm.replace(dataset="go_stanford"), ctx, TARGET, jax.random.PRNGKey(0),
-                   dataclasses.replace(CONVERGE, mu=None, scale=None), P.PoseScorer())
+        cem_plan(wm.replace(dataset="go_stanford"), ctx, TARGET, jax.random.PRNGKey(0),
+                 dataclasses.replace(CONVERGE, mu=None, scale=None), PoseScorer())
 
 
 def test_initial_distribution_prefers_arguments_then_config_then_dataset(wm):
@@ -294,27 +312,27 @@ def test_initial_distribution_prefers_arguments_then_config_then_dataset(wm):
     dataset spec's cem_mu / cem_var_scale; a dataset without them (and no other source) for
     either one is a clear error."""
     spec = wm.spec
-    cfg = P.CEMConfig(mu=(0.1, 0.2, 0.3), scale=(0.4, 0.5, 0.6))
+    cfg = CEMConfig(mu=(0.1, 0.2, 0.3), scale=(0.4, 0.5, 0.6))
     for kw, want in (({}, (spec.cem_mu, spec.cem_var_scale)), ({"cfg": cfg}, (cfg.mu, cfg.scale)),
                      ({"cfg": cfg, "mu": (1.0, 2.0, 3.0), "scale": (4.0, 5.0, 6.0)}, ((1.0, 2.0, 3.0), (4.0, 5.0, 6.0)))):
-        c = kw.pop("cfg", P.CEMConfig())
-        mu, std = P.initial_distribution(wm, c, 2, **kw)
+        c = kw.pop("cfg", CEMConfig())
+        mu, std = initial_distribution(wm, c, 2, **kw)
         assert mu.shape == std.shape == (2, 3) and mu.dtype == std.dtype == jnp.float32
         np.testing.assert_allclose(np.asarray(mu), np.broadcast_to(want[0], (2, 3)), rtol=1e-6)
         np.testing.assert_allclose(np.asarray(std), np.broadcast_to(want[1], (2, 3)), rtol=1e-6)
     for missing in ({"cem_mu": None}, {"cem_var_scale": None}):
         bare = wm.replace(spec=dataclasses.replace(spec, **missing))
         with pytest.raises(MWMError, match="cem_mu, cem_var_scale"):
-            P.initial_distribution(bare, P.CEMConfig(), 2)
+            initial_distribution(bare, CEMConfig(), 2)
 
 
 def test_planner_shares_the_compilation_and_checks_shapes(wm, ctx, converged):
     r0, _ = converged
-    before = P.TRACE_COUNT["cem"]
-    planner = P.Planner(wm, CONVERGE, P.PoseScorer(yaw_weight=1.0), ctx, jnp.asarray(TARGET))
-    a = planner(wm, ctx, TARGET, jax.random.PRNGKey(0))
-    b = planner(wm, ctx, TARGET[::-1].copy(), jax.random.PRNGKey(1))
-    assert P.TRACE_COUNT["cem"] == before and planner.compile_s > 0
+    with TraceCounter() as traces:
+        planner = Planner(wm, CONVERGE, PoseScorer(yaw_weight=1.0), ctx, jnp.asarray(TARGET))
+        a = planner(wm, ctx, TARGET, jax.random.PRNGKey(0))
+        b = planner(wm, ctx, TARGET[::-1].copy(), jax.random.PRNGKey(1))
+    assert traces["cem_core"] == 0 and planner.compile_s > 0
     np.testing.assert_array_equal(np.asarray(a.positions), np.asarray(r0.positions))
     assert not np.allclose(np.asarray(a.positions), np.asarray(b.positions))
     with pytest.raises(MWMError, match="compiled for context"):
@@ -331,7 +349,7 @@ coords = st.floats(-5, 5)
 def test_action_to_lands_on_the_target(x, y, a, tx, ty, ta):
     """The robot's kinematics (new xy = xy + R(yaw)·(dx, dy), yaw + dyaw) applied to action_to."""
     pose, target = jnp.array([x, y, a]), jnp.array([tx, ty, ta])
-    act = P.action_to(pose, target)
+    act = action_to(pose, target)
     new_xy = pose[:2] + world_displacement(pose, act)
     np.testing.assert_allclose(np.asarray(new_xy), [tx, ty], atol=1e-4)
     e = float(pose[2] + act[2] - ta)
@@ -343,10 +361,10 @@ def test_action_to_lands_on_the_target(x, y, a, tx, ty, ta):
 def test_plan_poses_to_world(x, y, a, dx, dy):
     # a step of (almost) zero length has no direction of travel to face
     assume(np.hypot(*A.unnormalize_data(np.array([dx, dy]))) > 1e-3)
-    d = P.plan_deltas(jnp.array([[dx, dy, 0.0]]), 3)
-    pos, _ = P.plan_path(d)
-    local = P.plan_poses(pos, d, 0.25)
-    w = np.asarray(P.to_world(jnp.array([x, y, a]), local[0]))
+    d = plan_deltas(jnp.array([[dx, dy, 0.0]]), 3)
+    pos, _ = plan_path(d)
+    local = plan_poses(pos, d, 0.25)
+    w = np.asarray(to_world(jnp.array([x, y, a]), local[0]))
     c, s = math.cos(a), math.sin(a)
     p = np.asarray(pos[0]) * 0.25
     np.testing.assert_allclose(w[:, 0], x + c * p[:, 0] - s * p[:, 1], atol=1e-4)
@@ -358,8 +376,8 @@ def test_plan_poses_to_world(x, y, a, dx, dy):
 
 # ============================================================================ CEM branches
 # One small config per branch (each config is one compilation); the goal images are random.
-BRANCH = P.CEMConfig(num_samples=6, topk=2, iterations=1, repeats=3, aggregate="best", select="best", len_traj=2,
-                     sampler=S1, keep_latents=True, final_rollout=False)
+BRANCH = CEMConfig(num_samples=6, topk=2, iterations=1, repeats=3, aggregate="best", select="best", len_traj=2,
+                   sampler=S1, keep_latents=True, final_rollout=False)
 
 
 @pytest.fixture(scope="module")
@@ -370,9 +388,9 @@ def branch_goal():
 @pytest.fixture(scope="module")
 def best_and_mean(wm, ctx, branch_goal):
     key = jax.random.PRNGKey(21)
-    best = P.cem_plan(wm, ctx, branch_goal, key, BRANCH, P.PixelScorer())
-    mean = P.cem_plan(wm, ctx, branch_goal, key, dataclasses.replace(BRANCH, aggregate="mean", select="mean"),
-                      P.PixelScorer())
+    best = cem_plan(wm, ctx, branch_goal, key, BRANCH, PixelScorer())
+    mean = cem_plan(wm, ctx, branch_goal, key, dataclasses.replace(BRANCH, aggregate="mean", select="mean"),
+                    PixelScorer())
     return best, mean
 
 
@@ -399,7 +417,7 @@ def test_cem_samples_come_from_their_own_key_stream(wm, best_and_mean):
     initial distribution."""
     best = best_and_mean[0]
     keys = jax.random.split(jax.random.PRNGKey(21), 2)
-    mu, std = P.initial_distribution(wm, BRANCH, 2)
+    mu, std = initial_distribution(wm, BRANCH, 2)
     for e in range(2):
         z = D.normal(jax.random.fold_in(jax.random.fold_in(keys[e], 0), 0), (BRANCH.num_samples, 3))
         np.testing.assert_allclose(np.asarray(best.samples[e]), np.asarray(mu[e] + std[e] * z), rtol=1e-6, atol=1e-7)
@@ -439,9 +457,9 @@ def test_cem_select_best_and_mean(best_and_mean):
     i = np.argmax(np.asarray(best.scores), axis=1)
     np.testing.assert_array_equal(np.asarray(best.best_sample), np.asarray(best.samples)[np.arange(2), i])
     np.testing.assert_array_equal(np.asarray(best.best_score), np.asarray(best.scores).max(axis=1))
-    want = np.asarray(P.plan_deltas(best.best_sample, 2))
+    want = np.asarray(plan_deltas(best.best_sample, 2))
     np.testing.assert_allclose(np.asarray(best.deltas), want, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(np.asarray(mean.deltas), np.asarray(P.plan_deltas(mean.mu, 2)), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(mean.deltas), np.asarray(plan_deltas(mean.mu, 2)), rtol=1e-6, atol=1e-7)
     assert not np.allclose(np.asarray(best.deltas), np.asarray(mean.deltas))
 
 
@@ -450,7 +468,7 @@ def _pixel_by_hand(wm, ctx, acts, rel, keys):
     c, out = ctx, []
     for j in range(acts.shape[1]):
         sk = jax.vmap(lambda k: jax.random.fold_in(k, j))(keys)
-        z = P.sample_rows(wm.denoiser(c, acts[:, j], rel[:, j]), S1, sk, ctx.shape[2:])
+        z = sample_rows(wm.denoiser(c, acts[:, j], rel[:, j]), S1, sk, ctx.shape[2:])
         out.append(z)
         c = jnp.concatenate([c[:, 1:], wm.encode(jnp.clip(wm.decode(z), -1, 1))[:, None]], axis=1)
     return jnp.stack(out, 1)
@@ -461,8 +479,8 @@ def test_rollout_pixel_context_is_the_clipped_decode_re_encoded(wm, ctx):
     acts = jnp.asarray(np.random.default_rng(12).uniform(-0.5, 0.5, (2, 3, 3)), jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(13), 2)
     rel = jnp.full((2, 3), 1 / 128, jnp.float32)
-    got = P.rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="pixel")
-    latent = P.rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="latent")
+    got = rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="pixel")
+    latent = rollout_jit(wm, ctx, acts, rel, keys, sampler=S1, context="latent")
     want = _pixel_by_hand(wm, ctx, acts, rel, keys)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(latent).max()) > 1.5  # predictions leave [−1, 1], so the clip matters ...
@@ -474,8 +492,8 @@ def test_cem_context_mode_reaches_the_rollouts(wm, ctx, branch_goal, best_and_me
     """With context="pixel" the same candidates and keys give different terminal (second-step)
     frames (the rollout test above shows what the pixel context is)."""
     best, _ = best_and_mean
-    pix = P.cem_plan(wm, ctx, branch_goal, jax.random.PRNGKey(21), dataclasses.replace(BRANCH, context="pixel"),
-                     P.PixelScorer())
+    pix = cem_plan(wm, ctx, branch_goal, jax.random.PRNGKey(21), dataclasses.replace(BRANCH, context="pixel"),
+                   PixelScorer())
     np.testing.assert_array_equal(np.asarray(pix.samples), np.asarray(best.samples))
     assert not np.allclose(np.asarray(pix.latents), np.asarray(best.latents), atol=1e-3)
 
@@ -485,28 +503,28 @@ def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged):
     active one; the steps after it are zero), yaw = heading + sample·π."""
     cfg = dataclasses.replace(CONVERGE, chunk=5, refit="nwm")  # the chunking test's compilation
     n = np.array([2, 3])
-    r = P.cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(4), cfg, P.PoseScorer(yaw_weight=1.0), n_steps=jnp.asarray(n))
+    r = cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(4), cfg, PoseScorer(yaw_weight=1.0), n_steps=jnp.asarray(n))
     samples = np.asarray(r.samples)
-    d = np.asarray(P.plan_deltas(samples.reshape(-1, 3), 4, np.repeat(n, 48))).reshape(2, 48, 4, 3)
+    d = np.asarray(plan_deltas(samples.reshape(-1, 3), 4, np.repeat(n, 48))).reshape(2, 48, 4, 3)
     last = d[np.arange(2), :, n - 1]  # (E, S, 3)
     elite = np.take_along_axis(last, np.asarray(r.elite)[..., None], axis=1)
     np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
     assert np.all(np.abs(np.asarray(r.mu[:, :2])) > 1e-3)  # not the zero deltas after the horizon
     assert np.all(np.asarray(r.deltas)[0, 2:] == 0) and np.all(np.asarray(r.deltas)[1, 3:] == 0)
-    held, _ = P.plan_path(r.deltas, jnp.asarray(n), *P.action_bounds(wm))  # the plan's path stops at step n − 1
+    held, _ = plan_path(r.deltas, jnp.asarray(n), *action_bounds(wm))  # the plan's path stops at step n − 1
     np.testing.assert_allclose(np.asarray(r.positions), np.asarray(held), rtol=1e-6, atol=1e-6)
     assert np.all(np.asarray(r.positions)[0, 2:] == np.asarray(r.positions)[0, 1])
     # the candidates were scored at the pose their n active steps reach (positions held after it)
-    pos, yaw = P.plan_path(jnp.asarray(d.reshape(-1, 4, 3)), jnp.asarray(np.repeat(n, 48)), *P.action_bounds(wm))
-    want = P.PoseScorer(yaw_weight=1.0)(None, None, pos, yaw, jnp.asarray(np.repeat(TARGET, 48, axis=0)))
+    pos, yaw = plan_path(jnp.asarray(d.reshape(-1, 4, 3)), jnp.asarray(np.repeat(n, 48)), *action_bounds(wm))
+    want = PoseScorer(yaw_weight=1.0)(None, None, pos, yaw, jnp.asarray(np.repeat(TARGET, 48, axis=0)))
     np.testing.assert_allclose(np.asarray(r.scores), np.asarray(want).reshape(2, 48), rtol=1e-5, atol=1e-5)
 
 
 def test_candidate_keys_follow_their_documented_derivation():
     """(E, R, N) rollout keys: row r·N + n of split(fold_in(k_e, 1), R·N), for any E (here 3)."""
     keys = jax.random.split(jax.random.PRNGKey(3), 3)
-    got = np.asarray(P.candidate_keys(keys, 2, 4))
+    got = np.asarray(candidate_keys(keys, 2, 4))
     assert got.shape == (3, 2, 4) + keys.shape[1:]
     for e in range(3):
         rows = np.asarray(jax.random.split(jax.random.fold_in(keys[e], 1), 8))
@@ -521,14 +539,14 @@ def test_score_rollouts_scores_each_rows_rollout_whatever_the_chunk(wm, ctx):
     e, n, r, lt = 2, 3, 2, 2
     deltas = jax.random.uniform(jax.random.PRNGKey(0), (e, n, lt, 3), minval=-0.5, maxval=0.5)
     n_steps = jnp.asarray([[2, 1, 2], [1, 2, 1]], jnp.int32)
-    keys = P.candidate_keys(jax.random.split(jax.random.PRNGKey(1), e), r, n)
+    keys = candidate_keys(jax.random.split(jax.random.PRNGKey(1), e), r, n)
     def fn(latents, images, positions, yaw, goal):  # every argument reaches the score
         return (-jnp.mean(jnp.abs(images - goal), axis=(1, 2, 3)) + 1e-3 * jnp.mean(latents, axis=(1, 2, 3))
                 + 0.1 * positions[:, -1, 0] - 0.2 * positions[:, -1, 1] + 0.05 * yaw)
 
-    scorer = P.FunctionScorer(fn)
-    goal = P.decode_frames(wm, ctx[:, -1])
-    run = functools.partial(P.score_rollouts, wm, ctx, goal, deltas, n_steps, keys, scorer, S1, keep_latents=True)
+    scorer = FunctionScorer(fn)
+    goal = decode_frames(wm, ctx[:, -1])
+    run = functools.partial(score_rollouts, wm, ctx, goal, deltas, n_steps, keys, scorer, S1, keep_latents=True)
     whole, chunked = run(chunk=0), run(chunk=5)  # 12 rows: chunks of 5, 5 and 2 + 3 padding
     assert whole[1].shape == (e, r, n) + ctx.shape[2:]
     # the tiny random model's latents reach O(200): float32 rounding of a differently blocked batch
@@ -536,11 +554,11 @@ def test_score_rollouts_scores_each_rows_rollout_whatever_the_chunk(wm, ctx):
     for a, b in zip(whole, chunked):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-4)
     rows = lambda a: jnp.broadcast_to(a[:, None], (e, r) + a.shape[1:]).reshape((e * r * n,) + a.shape[2:])  # noqa: E731
-    term = P.rollout(wm, jnp.repeat(ctx, r * n, axis=0), rows(deltas), 1.0 / P.REL_T_SCALE,
-                     keys.reshape((e * r * n,) + keys.shape[3:]), S1, return_all=False, n_active=rows(n_steps))
+    term = rollout(wm, jnp.repeat(ctx, r * n, axis=0), rows(deltas), 1.0 / REL_T_SCALE,
+                   keys.reshape((e * r * n,) + keys.shape[3:]), S1, return_all=False, n_active=rows(n_steps))
     np.testing.assert_allclose(np.asarray(whole[1]).reshape(term.shape), np.asarray(term), rtol=1e-5, atol=1e-4)
-    pos, yaw = P.plan_path(rows(deltas), rows(n_steps), *P.action_bounds(wm))
-    want = fn(term, P.decode_frames(wm, term), pos, yaw, jnp.repeat(goal, r * n, axis=0))
+    pos, yaw = plan_path(rows(deltas), rows(n_steps), *action_bounds(wm))
+    want = fn(term, decode_frames(wm, term), pos, yaw, jnp.repeat(goal, r * n, axis=0))
     np.testing.assert_allclose(np.asarray(whole[0]).reshape(-1), np.asarray(want), rtol=1e-5, atol=1e-6)
 
 
@@ -549,14 +567,14 @@ def test_cem_permuting_episodes_permutes_the_plans(wm, ctx, converged):
     (with their keys) swaps the results; one key equals the E keys it splits into."""
     keys = jax.random.split(jax.random.PRNGKey(0), 2)
     r0, _ = converged
-    same = P.cem_plan(wm, ctx, TARGET, keys, CONVERGE, P.PoseScorer(yaw_weight=1.0))
+    same = cem_plan(wm, ctx, TARGET, keys, CONVERGE, PoseScorer(yaw_weight=1.0))
     np.testing.assert_array_equal(np.asarray(same.positions), np.asarray(r0.positions))
-    swapped = P.cem_plan(wm, ctx[::-1], TARGET[::-1].copy(), keys[::-1], CONVERGE, P.PoseScorer(yaw_weight=1.0))
+    swapped = cem_plan(wm, ctx[::-1], TARGET[::-1].copy(), keys[::-1], CONVERGE, PoseScorer(yaw_weight=1.0))
     for name in ("deltas", "positions", "mu", "std", "samples", "scores", "history_best"):
         np.testing.assert_allclose(np.asarray(getattr(swapped, name)), np.asarray(getattr(r0, name))[::-1],
                                    rtol=1e-5, atol=1e-6, err_msg=name)
     with pytest.raises(MWMError, match="3 episode keys for 2 episodes"):
-        P.cem_plan(wm, ctx, TARGET, jax.random.split(jax.random.PRNGKey(0), 3), CONVERGE, P.PoseScorer())
+        cem_plan(wm, ctx, TARGET, jax.random.split(jax.random.PRNGKey(0), 3), CONVERGE, PoseScorer())
 
 
 def test_default_scorer_reads_the_cached_weights_once_per_file_version(tmp_path, monkeypatch):
@@ -569,7 +587,7 @@ def test_default_scorer_reads_the_cached_weights_once_per_file_version(tmp_path,
 
     monkeypatch.setenv("MWM_HOME", str(tmp_path))
     with pytest.raises(MWMError, match="weights fetch lpips"):
-        P.default_scorer()
+        default_scorer()
     reads = []
 
     def spy(net, path=None):
@@ -580,7 +598,7 @@ def test_default_scorer_reads_the_cached_weights_once_per_file_version(tmp_path,
     f = lpips_weights_path("alex")
     f.parent.mkdir(parents=True)
     f.write_bytes(b"v1")
-    a, b = P.default_scorer(), P.default_scorer()
+    a, b = default_scorer(), default_scorer()
     assert reads == [str(f)] and a.params is b.params
     os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))
-    assert P.default_scorer().params == {"w": 2} and len(reads) == 2
+    assert default_scorer().params == {"w": 2} and len(reads) == 2

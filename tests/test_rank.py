@@ -1,4 +1,4 @@
-"""mwmjax.plan.rank: it scores candidates exactly as the CEM does (its last iteration's scores and
+"""mwmjax.planning.rank: it scores candidates exactly as the CEM does (its last iteration's scores and
 its final plan's score come back from `rank` with the same keys), it picks the truth where the
 goal is the truth's own prediction, shorter candidates are padded without changing their scores,
 chunking and batching do not change scores, and bad shapes get a clear error."""
@@ -12,13 +12,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import plan as P
 from mwmjax.errors import MWMError
 from mwmjax.model import SamplerConfig
+from mwmjax.planning.cem import CEMConfig, cem_plan, plan_deltas
+from mwmjax.planning.rank import RankConfig, Ranker, rank, rank_keys
+from mwmjax.planning.rollout import decode_frames, rollout_jit
+from mwmjax.planning.scorers import PixelScorer, PoseScorer
 
 S1 = SamplerConfig("ddim", 2)
-CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=2, len_traj=3, sampler=S1, mu=(0.2, 0.0, 0.0),
-                  scale=(0.3, 0.3, 0.3))
+CEM = CEMConfig(num_samples=6, topk=2, iterations=2, repeats=2, len_traj=3, sampler=S1, mu=(0.2, 0.0, 0.0),
+                scale=(0.3, 0.3, 0.3))
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +32,7 @@ def goal():
 @pytest.fixture(scope="module")
 def planned(wm, ctx, goal):
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
-    return keys, P.cem_plan(wm, ctx, goal, keys, CEM, P.PixelScorer())
+    return keys, cem_plan(wm, ctx, goal, keys, CEM, PixelScorer())
 
 
 @pytest.mark.parametrize("aggregate", ["best", "mean"])
@@ -39,10 +42,10 @@ def test_rank_of_the_cems_last_candidates_equals_its_scores(wm, ctx, goal, plann
     keys, r = planned
     cfg = CEM if aggregate == "best" else dataclasses.replace(CEM, aggregate="mean")
     if aggregate == "mean":
-        r = P.cem_plan(wm, ctx, goal, keys, cfg, P.PixelScorer())
-    cand = P.plan_deltas(r.samples.reshape(-1, 3), 3).reshape(2, 6, 3, 3)
+        r = cem_plan(wm, ctx, goal, keys, cfg, PixelScorer())
+    cand = plan_deltas(r.samples.reshape(-1, 3), 3).reshape(2, 6, 3, 3)
     last = jax.vmap(lambda k: jax.random.fold_in(k, CEM.iterations - 1))(keys)
-    got = P.rank(wm, ctx, goal, cand, last, P.RankConfig.from_cem(cfg), P.PixelScorer())
+    got = rank(wm, ctx, goal, cand, last, RankConfig.from_cem(cfg), PixelScorer())
     np.testing.assert_allclose(np.asarray(got.scores), np.asarray(r.scores), rtol=1e-6, atol=1e-7)
     np.testing.assert_array_equal(np.asarray(got.best), np.argmax(np.asarray(r.scores), axis=1))
     np.testing.assert_allclose(np.asarray(got.best_score), np.asarray(r.best_score), rtol=1e-6, atol=1e-7)
@@ -55,11 +58,11 @@ def test_rank_reproduces_the_cems_scores_at_a_shortened_horizon(wm, ctx, goal):
     last iteration's keys gives the CEM's scores (an image scorer sees the yaw term)."""
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
     n = jnp.asarray([2, 1], jnp.int32)
-    r = P.cem_plan(wm, ctx, goal, keys, CEM, P.PixelScorer(), n_steps=n)
+    r = cem_plan(wm, ctx, goal, keys, CEM, PixelScorer(), n_steps=n)
     n_cand = jnp.repeat(n, 6)
-    cand = P.plan_deltas(r.samples.reshape(-1, 3), 3, n_cand).reshape(2, 6, 3, 3)
+    cand = plan_deltas(r.samples.reshape(-1, 3), 3, n_cand).reshape(2, 6, 3, 3)
     last = jax.vmap(lambda k: jax.random.fold_in(k, CEM.iterations - 1))(keys)
-    got = P.rank(wm, ctx, goal, cand, last, P.RankConfig.from_cem(CEM), P.PixelScorer(), n_steps=n_cand.reshape(2, 6))
+    got = rank(wm, ctx, goal, cand, last, RankConfig.from_cem(CEM), PixelScorer(), n_steps=n_cand.reshape(2, 6))
     np.testing.assert_allclose(np.asarray(got.scores), np.asarray(r.scores), rtol=1e-6, atol=1e-7)
 
 
@@ -68,11 +71,11 @@ def test_rank_of_the_cems_final_plan_equals_its_score(wm, ctx, goal, planned):
     the CEM's `score`; another key gives another score (the keys reach the rollout)."""
     keys, r = planned
     final = jax.vmap(lambda k: jax.random.fold_in(k, CEM.iterations))(keys)
-    cfg = P.RankConfig(sampler=S1)
-    got = P.rank(wm, ctx, goal, r.deltas[:, None], final[:, None, None], cfg, P.PixelScorer())
+    cfg = RankConfig(sampler=S1)
+    got = rank(wm, ctx, goal, r.deltas[:, None], final[:, None, None], cfg, PixelScorer())
     np.testing.assert_allclose(np.asarray(got.scores[:, 0]), np.asarray(r.score), rtol=1e-6, atol=1e-7)
     np.testing.assert_allclose(np.asarray(got.positions[:, 0]), np.asarray(r.positions), rtol=1e-6, atol=1e-7)
-    other = P.rank(wm, ctx, goal, r.deltas[:, None], jax.random.PRNGKey(99), cfg, P.PixelScorer())
+    other = rank(wm, ctx, goal, r.deltas[:, None], jax.random.PRNGKey(99), cfg, PixelScorer())
     assert np.abs(np.asarray(other.scores[:, 0]) - np.asarray(r.score)).min() > 1e-4
 
 
@@ -85,12 +88,12 @@ def test_rank_picks_the_truth_whose_prediction_is_the_goal(wm, ctx):
     pixel score of the truth is exactly 0, every other candidate's is below it."""
     cand = _candidates(1)
     truth = np.array([3, 1])
-    cfg = P.RankConfig(sampler=S1)
-    keys = P.rank_keys(jax.random.PRNGKey(5), 2, 1, 5)
+    cfg = RankConfig(sampler=S1)
+    keys = rank_keys(jax.random.PRNGKey(5), 2, 1, 5)
     rows = np.arange(2)
-    term = P.rollout_jit(wm, ctx, cand[rows, truth], 1 / 128, keys[rows, 0, truth], sampler=S1, return_all=False)
-    goal = P.decode_frames(wm, term)
-    got = P.rank(wm, ctx, goal, cand, jax.random.PRNGKey(5), cfg, P.PixelScorer())
+    term = rollout_jit(wm, ctx, cand[rows, truth], 1 / 128, keys[rows, 0, truth], sampler=S1, return_all=False)
+    goal = decode_frames(wm, term)
+    got = rank(wm, ctx, goal, cand, jax.random.PRNGKey(5), cfg, PixelScorer())
     np.testing.assert_array_equal(np.asarray(got.best), truth)
     s = np.asarray(got.scores)
     np.testing.assert_allclose(s[rows, truth], 0.0, atol=1e-6)
@@ -98,7 +101,7 @@ def test_rank_picks_the_truth_whose_prediction_is_the_goal(wm, ctx):
     assert others.max() < -1e-3
     # The pose scorer (model-free) agrees when the goal is the truth's final pose.
     pose_goal = jnp.concatenate([got.positions[rows, truth, -1], got.yaw[rows, truth][:, None]], axis=-1)
-    by_pose = P.rank(wm, ctx, pose_goal, cand, jax.random.PRNGKey(5), cfg, P.PoseScorer(yaw_weight=1.0))
+    by_pose = rank(wm, ctx, pose_goal, cand, jax.random.PRNGKey(5), cfg, PoseScorer(yaw_weight=1.0))
     np.testing.assert_array_equal(np.asarray(by_pose.best), truth)
 
 
@@ -106,19 +109,19 @@ def test_padded_candidates_chunks_and_batches_do_not_change_scores(wm, ctx, goal
     """A candidate of n < L steps padded to L with n_steps = n scores as the unpadded one; chunking
     and ranking one episode alone (with its own keys) give the same scores."""
     cand = _candidates(2, lt=2)
-    keys = P.rank_keys(jax.random.PRNGKey(6), 2, 2, 5)
-    cfg = P.RankConfig(repeats=2, sampler=S1)
-    base = P.rank(wm, ctx, goal, cand, keys, cfg, P.PixelScorer())
+    keys = rank_keys(jax.random.PRNGKey(6), 2, 2, 5)
+    cfg = RankConfig(repeats=2, sampler=S1)
+    base = rank(wm, ctx, goal, cand, keys, cfg, PixelScorer())
     padded = jnp.concatenate([cand, _candidates(3, lt=2)], axis=2)  # two junk steps after the real two
-    pad = P.rank(wm, ctx, goal, padded, keys, cfg, P.PixelScorer(), n_steps=jnp.array([2, 2]))
+    pad = rank(wm, ctx, goal, padded, keys, cfg, PixelScorer(), n_steps=jnp.array([2, 2]))
     np.testing.assert_allclose(np.asarray(pad.raw), np.asarray(base.raw), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(pad.positions[:, :, -1]), np.asarray(base.positions[:, :, -1]), rtol=1e-6)
-    chunked = P.rank(wm, ctx, goal, cand, keys, dataclasses.replace(cfg, chunk=3), P.PixelScorer())
+    chunked = rank(wm, ctx, goal, cand, keys, dataclasses.replace(cfg, chunk=3), PixelScorer())
     np.testing.assert_allclose(np.asarray(chunked.raw), np.asarray(base.raw), rtol=1e-5, atol=1e-6)
-    one = P.rank(wm, ctx[1:], goal[1:], cand[1:], keys[1:], cfg, P.PixelScorer())
+    one = rank(wm, ctx[1:], goal[1:], cand[1:], keys[1:], cfg, PixelScorer())
     np.testing.assert_allclose(np.asarray(one.raw[0]), np.asarray(base.raw[1]), rtol=1e-5, atol=1e-6)
     # the ranker compiled ahead of time is the same graph
-    ranker = P.Ranker(wm, cfg, P.PixelScorer(), ctx, goal, 5, 2)
+    ranker = Ranker(wm, cfg, PixelScorer(), ctx, goal, 5, 2)
     np.testing.assert_array_equal(np.asarray(ranker(wm, ctx, goal, cand, keys).raw), np.asarray(base.raw))
     with pytest.raises(MWMError, match="compiled for"):
         ranker(wm, ctx, goal, padded, keys)
@@ -126,9 +129,9 @@ def test_padded_candidates_chunks_and_batches_do_not_change_scores(wm, ctx, goal
 
 def test_rank_errors(wm, ctx, goal):
     with pytest.raises(MWMError, match="candidates must be"):
-        P.rank(wm, ctx, goal, jnp.zeros((2, 3, 3)), jax.random.PRNGKey(0), P.RankConfig(sampler=S1), P.PixelScorer())
+        rank(wm, ctx, goal, jnp.zeros((2, 3, 3)), jax.random.PRNGKey(0), RankConfig(sampler=S1), PixelScorer())
     with pytest.raises(MWMError, match="rollout keys"):
-        P.rank(wm, ctx, goal, _candidates(0), jax.random.split(jax.random.PRNGKey(0), 2 * 4).reshape(2, 1, 4, 2),
-               P.RankConfig(sampler=S1), P.PixelScorer())
+        rank(wm, ctx, goal, _candidates(0), jax.random.split(jax.random.PRNGKey(0), 2 * 4).reshape(2, 1, 4, 2),
+             RankConfig(sampler=S1), PixelScorer())
     with pytest.raises(MWMError, match="aggregate"):
-        P.RankConfig(aggregate="max")
+        RankConfig(aggregate="max")

@@ -19,7 +19,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mwmjax import plan as P
+from mwmjax.planning.cem import cem_plan
+from mwmjax.planning.rank import RankConfig, rank
+from mwmjax.planning.rollout import decode_frames, rollout_jit
+from mwmjax.planning.scorers import PixelScorer
 from mwmjax.serve import PlanService, ServeConfig, Server, encode_jpeg
 
 from models import SERVE_CEM
@@ -229,7 +232,7 @@ def rgb_unit(data: bytes) -> np.ndarray:
 
 def direct_plan(wm, context: list[bytes], goal: bytes, seed: int, cfg=CEM, **kw):
     ctx = wm.encode(jnp.asarray(np.stack([rgb_unit(c) for c in context])[None]))
-    return P.cem_plan(wm, ctx, jnp.asarray(rgb_unit(goal)[None]), jax.random.PRNGKey(seed), cfg, P.PixelScorer(), **kw)
+    return cem_plan(wm, ctx, jnp.asarray(rgb_unit(goal)[None]), jax.random.PRNGKey(seed), cfg, PixelScorer(), **kw)
 
 
 def assert_same_plan(served: dict, r):
@@ -271,7 +274,7 @@ def test_served_plan_equals_cem_plan_on_the_same_images(server):
 
 
 _encode = jax.jit(lambda w, x: w.encode(x))
-_decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+_decode = jax.jit(lambda w, z: decode_frames(w, z))
 
 
 def direct_rollout(wm, frames: list[bytes], actions, rel_t, seed: int, steps: int = 3) -> list[str]:
@@ -283,8 +286,8 @@ def direct_rollout(wm, frames: list[bytes], actions, rel_t, seed: int, steps: in
     rel = np.full((1, steps), np.asarray(rel_t, np.float32).reshape(-1)[-1], np.float32)
     rel[0, :n] = rel_t
     ctx = _encode(wm, jnp.asarray(np.stack([rgb_unit(f) for f in frames])[None]))
-    z = P.rollout_jit(wm, ctx, jnp.asarray(acts), jnp.asarray(rel), jax.random.PRNGKey(seed), sampler=CEM.sampler,
-                      context=CEM.context, return_all=True)
+    z = rollout_jit(wm, ctx, jnp.asarray(acts), jnp.asarray(rel), jax.random.PRNGKey(seed), sampler=CEM.sampler,
+                    context=CEM.context, return_all=True)
     return [encode_jpeg(f, 90) for f in np.asarray(_decode(wm, z))[0, :n]]
 
 
@@ -333,8 +336,8 @@ def test_preprocess_server_crops_and_resizes_like_nwm(server):
     """With preprocess=True any size is accepted and centre-cropped to 4:3, then resized: the plan
     equals cem_plan on the frames so transformed (not merely resized: the crop is tested)."""
     wm = server.service.wm
-    svc = PlanService(wm, CEM, P.PixelScorer(), ServeConfig(port=0, preprocess=True, rollout_steps=3, batch_sizes=(1,),
-                                                            rank_candidates=0))
+    svc = PlanService(wm, CEM, PixelScorer(), ServeConfig(port=0, preprocess=True, rollout_steps=3, batch_sizes=(1,),
+                                                          rank_candidates=0))
     srv = Server(svc).start()
     try:
         rng = np.random.default_rng(3)
@@ -342,7 +345,7 @@ def test_preprocess_server_crops_and_resizes_like_nwm(server):
         code, r = call(srv, "/plan", {"context": [b64(f) for f in frames[:4]], "goal": b64(frames[4]), "seed": 1})
         assert code == 200, r
         ctx = wm.encode(jnp.asarray(np.stack([nwm_preprocess(f) for f in frames[:4]])[None]))
-        want = P.cem_plan(wm, ctx, jnp.asarray(nwm_preprocess(frames[4])[None]), jax.random.PRNGKey(1), CEM, P.PixelScorer())
+        want = cem_plan(wm, ctx, jnp.asarray(nwm_preprocess(frames[4])[None]), jax.random.PRNGKey(1), CEM, PixelScorer())
         assert_same_plan(r, want)
         assert call(srv, "/health")[1]["preprocess"] is True
     finally:
@@ -385,7 +388,7 @@ def test_batched_plans_equal_the_plans_made_one_at_a_time(server):
 
 
 def test_served_rank_equals_a_direct_rank_call(server):
-    """/rank with candidates of 3 and 2 steps equals plan.rank on the decoded images with the
+    """/rank with candidates of 3 and 2 steps equals planning.rank.rank on the decoded images with the
     request's seed (the shorter padded, n_steps its length); the best is the argmax."""
     wm = server.service.wm
     frames, goal = ramp_frames(), jpeg(9)
@@ -397,8 +400,8 @@ def test_served_rank_equals_a_direct_rank_call(server):
     for i, c in enumerate(cands):
         padded[0, i, :len(c)] = c
     ctx = wm.encode(jnp.asarray(np.stack([rgb_unit(c) for c in frames])[None]))
-    want = P.rank(wm, ctx, jnp.asarray(rgb_unit(goal)[None]), padded, jax.random.PRNGKey(6), P.RankConfig.from_cem(CEM),
-                  P.PixelScorer(), n_steps=jnp.array([[3, 2, 3]]))
+    want = rank(wm, ctx, jnp.asarray(rgb_unit(goal)[None]), padded, jax.random.PRNGKey(6), RankConfig.from_cem(CEM),
+                PixelScorer(), n_steps=jnp.array([[3, 2, 3]]))
     np.testing.assert_allclose(r["scores"], np.asarray(want.scores[0]), rtol=1e-5, atol=1e-6)
     assert r["best"] == int(want.best[0]) and np.ptp(r["scores"]) > 0
     np.testing.assert_allclose(r["best_waypoints"], np.asarray(want.positions[0, r["best"], :len(cands[r["best"]])]),

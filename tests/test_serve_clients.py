@@ -21,10 +21,10 @@ import numpy as np
 import pytest
 from test_serve import call, plan_body, strict_json
 
-from mwmjax import plan as P
 from mwmjax.cli import main
 from mwmjax.errors import MWMError
 from mwmjax.model import load_model, nonfinite_count, save_model
+from mwmjax.planning.scorers import PixelScorer
 from mwmjax.serve import PlanService, ServeConfig, Server, check_host, is_loopback
 
 from models import SERVE_CEM, tiny_model
@@ -350,7 +350,7 @@ def test_the_service_refuses_a_model_with_non_finite_parameters(tmp_path):
     msg = str(w[0].message)
     assert str(path) in msg and f"{n} parameter values, in {arrays} of {total} arrays" in msg
     with pytest.raises(MWMError, match=f"refusing to serve a world model with {n} non-finite"):
-        PlanService(wm, SERVE_CEM, P.PixelScorer(), ServeConfig(batch_sizes=(1,), rank_candidates=0))
+        PlanService(wm, SERVE_CEM, PixelScorer(), ServeConfig(batch_sizes=(1,), rank_candidates=0))
     good = tmp_path / "finite.safetensors"
     save_model(good, tiny_model())
     with warnings.catch_warnings():

@@ -1,7 +1,7 @@
 """`mwm eval rollout|plan|rank|nav`: the evaluation programs (mwmjax.evaluate) from the shell.
 
-Options left out take the defaults of the dataclasses they set (`plan.CEMConfig` or
-`plan.ROBOT_CEM`, `evaluate.RolloutEvalConfig`, `evaluate.RankEvalConfig`, `evaluate.NavConfig`): each option's argparse
+Options left out take the defaults of the dataclasses they set (`planning.cem.CEMConfig` or
+`planning.cem.ROBOT_CEM`, `evaluate.RolloutEvalConfig`, `evaluate.RankEvalConfig`, `evaluate.NavConfig`): each option's argparse
 default is None, so the numbers live in one place and building the parser imports no JAX; help shows
 them (`options.link_defaults`). Each program builds its configs first (their checks run before
 anything loads), then loads the LPIPS weights, the model and the data.
@@ -65,9 +65,9 @@ def add_out_arg(p):
 
 
 def add_cem_args(p, preset: str = "benchmark"):
-    """CEM options; `preset` names the defaults: "benchmark" (plan.CEMConfig(), the paper's Table III)
-    or "robot" (plan.ROBOT_CEM: the paper's on-robot setting)."""
-    g = p.add_argument_group("CEM planner", f"defaults: the paper's {preset} setting (mwmjax.plan)")
+    """CEM options; `preset` names the defaults: "benchmark" (CEMConfig(), the paper's Table III)
+    or "robot" (ROBOT_CEM: the paper's on-robot setting)."""
+    g = p.add_argument_group("CEM planner", f"defaults: the paper's {preset} setting (mwmjax.planning.cem)")
     g.add_argument("--num-samples", type=int, help="candidate plans per CEM iteration")
     g.add_argument("--topk", type=int, help="elite candidates the sampling distribution is refit to")
     g.add_argument("--iterations", type=int, help="CEM iterations")
@@ -85,7 +85,7 @@ def add_cem_args(p, preset: str = "benchmark"):
     g.add_argument("--cem-mu", type=O.numbers(3, "DX,DY,YAW"), help="initial mean (default: the dataset's cem_mu)")
     g.add_argument("--cem-scale", type=O.numbers(3, "DX,DY,YAW"),
                    help="initial std (default: the dataset's cem_var_scale)")
-    O.link_defaults(p, "mwmjax.plan:" + ("ROBOT_CEM" if preset == "robot" else "CEMConfig"),
+    O.link_defaults(p, "mwmjax.planning.cem:" + ("ROBOT_CEM" if preset == "robot" else "CEMConfig"),
                     _shown(CEM_OPTIONS, "cem_mu", "cem_scale"))
     p.set_defaults(cem_preset=preset)
 
@@ -94,7 +94,7 @@ def cem_config(a):
     """The CEMConfig of the preset with the options given on the command line."""
     import dataclasses
 
-    from mwmjax.plan import ROBOT_CEM, CEMConfig
+    from mwmjax.planning.cem import ROBOT_CEM, CEMConfig
 
     return dataclasses.replace(ROBOT_CEM if a.cem_preset == "robot" else CEMConfig(), **O.given(a, CEM_OPTIONS))
 
@@ -134,7 +134,7 @@ def load_lpips(a):
 
 def _open_data(a, wm):
     from mwmjax.data.nwm_format import NWMFolderDataset
-    from mwmjax.plan import model_image_hw
+    from mwmjax.planning.rollout import model_image_hw
 
     return NWMFolderDataset(a.data, a.split, wm.spec, image_size=model_image_hw(wm), on_bad="skip"), wm.spec
 
@@ -256,7 +256,7 @@ def run_rollout(a) -> int:
 
 def run_plan(a) -> int:
     from mwmjax import evaluate as E
-    from mwmjax.plan import LPIPSScorer
+    from mwmjax.planning.scorers import LPIPSScorer
 
     cem = cem_config(a)
     params, cfg, src = load_lpips(a)
@@ -272,7 +272,8 @@ def run_plan(a) -> int:
 
 def run_rank(a) -> int:
     from mwmjax import evaluate as E
-    from mwmjax.plan import LPIPSScorer, RankConfig
+    from mwmjax.planning.rank import RankConfig
+    from mwmjax.planning.scorers import LPIPSScorer
 
     kw = O.given(a, RANK_OPTIONS)
     rank = RankConfig(**{k.removeprefix("rank."): kw.pop(k) for k in list(kw) if k.startswith("rank.")})
@@ -290,7 +291,7 @@ def run_nav(a) -> int:
     import dataclasses
 
     from mwmjax import evaluate as E
-    from mwmjax.plan import LPIPSScorer
+    from mwmjax.planning.scorers import LPIPSScorer
     from mwmjax.sim.world import WorldConfig
 
     nav, cem = E.NavConfig(seed=a.seed, **O.given(a, NAV_OPTIONS)), cem_config(a)

@@ -35,19 +35,20 @@ def run(a) -> int:
     import jax
 
     from mwmjax import export as X
-    from mwmjax import plan as P
     from mwmjax.errors import MWMError
+    from mwmjax.planning.rollout import model_image_hw
+    from mwmjax.planning.scorers import LPIPSScorer
 
     if a.episodes < 1:
         raise MWMError(f"--episodes must be >= 1, got {a.episodes}")
     cem = cem_config(a)
     params, cfg, _ = load_lpips(a)
     wm = load_model(a)
-    h, w = P.model_image_hw(wm)
+    h, w = model_image_hw(wm)
     e, c = a.episodes, wm.cfg.context_size
     args = (jax.ShapeDtypeStruct((e, c, h, w, 3), "float32"), jax.ShapeDtypeStruct((e, h, w, 3), "float32"),
             jax.ShapeDtypeStruct((e, 2), "uint32"))
-    exported = X.export_program(X.plan_program(wm, cem, P.LPIPSScorer(params, cfg)), args, a.platforms)
+    exported = X.export_program(X.plan_program(wm, cem, LPIPSScorer(params, cfg)), args, a.platforms)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     info = X.describe(exported, "plan", model=a.model.text, adapters=[str(p) for p in a.adapter or ()],

@@ -1,6 +1,6 @@
 """`mwm serve`: the planning / ranking / rollout HTTP service (mwmjax.serve) for a robot, batching
 the requests that arrive together. Options left out take `serve.ServeConfig`'s defaults and the
-paper's on-robot CEM setting (`plan.ROBOT_CEM`)."""
+paper's on-robot CEM setting (`planning.cem.ROBOT_CEM`)."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def register(sub):
 
 
 def run(a) -> int:
-    from mwmjax.plan import LPIPSScorer
+    from mwmjax.planning.scorers import LPIPSScorer
     from mwmjax.serve import PlanService, ServeConfig, Server, check_host
 
     kw = O.given(a, SERVE_OPTIONS)

@@ -13,7 +13,7 @@
 - `eval_plan`: the paper's Table III protocol: CEM (120 samples, 1 iteration, 3 repeats scored by
   the best, 8 steps) towards the frame 8 ahead; ATE, RPE (translation), final position and yaw
   error as NWM computes them (positions in the dataset's spacing units).
-- `eval_rank`: `plan.rank` over each sample's true trajectory and N − 1 seeded perturbations of it;
+- `eval_rank`: `planning.rank.rank` over each sample's true trajectory and N − 1 seeded perturbations of it;
   how often the truth ranks first against chance 1/N, with paired 95 % intervals.
 - `eval_nav`: image-goal navigation in the built-in world with the chosen actions really
   executed by the simulated robot: open loop (plan once, execute all L steps) and closed loop

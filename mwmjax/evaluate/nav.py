@@ -13,14 +13,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import metrics as M
-from mwmjax import plan as P
 from mwmjax.data.transforms import from_uint8
 from mwmjax.errors import MWMError
 from mwmjax.evaluate.common import encode_jit, markdown_table, summary, timed
 from mwmjax.evaluate.figures import BLUE, GREEN, RED, topdown_map, write_png
 from mwmjax.evaluate.planning import candidates_of, cem_dict
 from mwmjax.files import write_json, write_text
+from mwmjax.geometry import action_to, plan_poses, to_world, wrap_angle
 from mwmjax.model import WorldModel
+from mwmjax.planning.cem import CEMConfig, Planner
+from mwmjax.planning.rollout import decode_frames, model_image_hw
+from mwmjax.planning.scorers import as_scorer
 from mwmjax.sim.render import render_poses
 from mwmjax.sim.robot import step_batch
 from mwmjax.sim.synth import simulate_poses
@@ -90,30 +93,30 @@ def execute(world, start: np.ndarray, waypoints: np.ndarray, steps: int):
     `robot.step` per waypoint. -> (poses (E, steps + 1, 3), collided (E, steps))."""
     poses, hits = [np.asarray(start, np.float32)], []
     for j in range(steps):
-        a = P.action_to(jnp.asarray(poses[-1]), jnp.asarray(waypoints[:, j]))
+        a = action_to(jnp.asarray(poses[-1]), jnp.asarray(waypoints[:, j]))
         q, h = step_batch(world, jnp.asarray(poses[-1]), a)
         poses.append(np.asarray(q))
         hits.append(np.asarray(h))
     return np.stack(poses, 1), np.stack(hits, 1) if hits else np.zeros((len(start), 0), bool)
 
 
-def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig(), *, scorer, out_dir=None,
+def eval_nav(wm: WorldModel, world, cem: CEMConfig, nav: NavConfig = NavConfig(), *, scorer, out_dir=None,
              model_name: str = "model", log=print) -> dict:
     """Open- and closed-loop image-goal navigation in the built-in world (see the module doc);
     model_name: what the figures' titles call the model."""
     spec = wm.spec
-    hw = P.model_image_hw(wm)
+    hw = model_image_hw(wm)
     L_ = cem.len_traj
     ep = nav_episodes(world, nav, wm.cfg.context_size, L_)
     e = len(ep["start"])
-    scorer = P.as_scorer(scorer)
+    scorer = as_scorer(scorer)
     cem = dataclasses.replace(cem, keep_latents=nav.figures > 0)
     encode = encode_jit(wm)
-    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    decode = jax.jit(lambda w, z: decode_frames(w, z))
     goal_img = jnp.asarray(from_uint8(render_poses(world, ep["goal"], hw, nav.fov_deg, chunk=64)))
     ctx_img = from_uint8(render_poses(world, ep["ctx_poses"], hw, nav.fov_deg, chunk=64))
     key = jax.random.PRNGKey(nav.seed)
-    planner = P.Planner(wm, cem, scorer, encode(wm, jnp.asarray(ctx_img)), goal_img)
+    planner = Planner(wm, cem, scorer, encode(wm, jnp.asarray(ctx_img)), goal_img)
     compile_s = planner.compile_s
     results: dict = {"protocol": "nav", "episodes": e, "goals": ep["goal"], "starts": ep["start"],
                      "nav": dataclasses.asdict(nav), "cem": cem_dict(cem), "units": "metres, radians", "compile_s": compile_s,
@@ -133,8 +136,8 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
             r, dt = timed(planner, wm, ctx, goal_img, k, n_steps=jnp.full((e,), n))
             plan_s.append(dt)
             first = r if first is None else first
-            local = P.plan_poses(r.positions, r.deltas, spec.metric_waypoint_spacing)
-            wps = np.asarray(P.to_world(jnp.asarray(pose), local))
+            local = plan_poses(r.positions, r.deltas, spec.metric_waypoint_spacing)
+            wps = np.asarray(to_world(jnp.asarray(pose), local))
             planned.append(wps[:, :n])
             steps = min(every, n)
             poses, hits = execute(world, pose, wps, steps)
@@ -160,8 +163,7 @@ def eval_nav(wm: WorldModel, world, cem: P.CEMConfig, nav: NavConfig = NavConfig
             "collisions_per_episode": summary(hits.sum(1)), "episodes_with_collision": float(np.mean(hits.any(1))),
             "plans_per_episode": plans, "ms_per_plan_call": 1000 * float(np.mean(steady)),
             "ms_per_episode_plan": 1000 * float(np.mean(steady)) / e,
-            "final_yaw_error": summary(np.abs(np.arctan2(np.sin(path[:, -1, 2] - ep["goal"][:, 2]),
-                                                          np.cos(path[:, -1, 2] - ep["goal"][:, 2])))),
+            "final_yaw_error": summary(np.abs(wrap_angle(path[:, -1, 2] - ep["goal"][:, 2]))),
         }
         figs[mode] = (path, planned, first, ne)
         log(f"nav eval ({mode} loop): SR {succ}/{e}, NE {float(np.mean(ne)):.3f} m")

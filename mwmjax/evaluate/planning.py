@@ -12,13 +12,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import metrics as M
-from mwmjax import plan as P
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.data.transforms import to_uint8
 from mwmjax.evaluate.common import batches, encode_jit, markdown_table, select_rows, summary, timed
 from mwmjax.evaluate.figures import GREEN, RED, candidates_figure, trajectory_plot, write_png
 from mwmjax.files import write_json, write_text
+from mwmjax.geometry import wrap_angle
 from mwmjax.model import WorldModel
+from mwmjax.planning.cem import CEMConfig, CEMResult, Planner, plan_deltas
+from mwmjax.planning.rollout import decode_frames, plan_path
+from mwmjax.planning.scorers import as_scorer
 
 
 def plan_metrics(pred_positions, pred_yaw, gt_actions, goal_pose) -> dict:
@@ -31,10 +34,10 @@ def plan_metrics(pred_positions, pred_yaw, gt_actions, goal_pose) -> dict:
     e = np.asarray(pred_yaw, np.float64) - goal[:, 2]
     return {"ate": M.ate(gt[..., :2], pp), "rpe_trans": M.rpe(gt[..., :2], pp)[0],
             "final_pos_error": np.linalg.norm(pp[:, -1] - goal[:, :2], axis=-1),
-            "final_yaw_error": np.abs(np.arctan2(np.sin(e), np.cos(e)))}
+            "final_yaw_error": np.abs(wrap_angle(e))}
 
 
-def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int = 8, max_samples: int | None = None,
+def eval_plan(wm: WorldModel, ds, cem: CEMConfig, *, scorer, batch_size: int = 8, max_samples: int | None = None,
               seed: int = 0, figures: int = 3, out_dir=None, spec=None, model_name: str = "model", log=print) -> dict:
     """NWM's planning evaluation (Table III) on an NWM-format split (see the module doc);
     model_name: what the figures' titles call the model."""
@@ -43,9 +46,9 @@ def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int =
     skipped: list[str] = []
     rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), max_samples)
     cem = dataclasses.replace(cem, keep_latents=True)
-    scorer = P.as_scorer(scorer)
+    scorer = as_scorer(scorer)
     encode = encode_jit(wm)
-    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    decode = jax.jit(lambda w, z: decode_frames(w, z))
     per = {k: [] for k in ("ate", "rpe_trans", "final_pos_error", "final_yaw_error", "score", "positions", "yaw")}
     call_s, planner, figs = [], None, []
     key = jax.random.PRNGKey(seed)
@@ -54,7 +57,7 @@ def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int =
         goal = jnp.asarray(batch["goal"])
         k = jax.random.fold_in(key, bi)
         if planner is None:
-            planner = P.Planner(wm, cem, scorer, ctx, goal)
+            planner = Planner(wm, cem, scorer, ctx, goal)
         r, dt = timed(planner, wm, ctx, goal, k)
         call_s.append(dt)
         m = plan_metrics(r.positions[:n], r.yaw[:n], batch["actions"][:n], batch["goal_pose"][:n])
@@ -85,7 +88,7 @@ def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int =
     return results
 
 
-def cem_dict(cem: P.CEMConfig) -> dict:
+def cem_dict(cem: CEMConfig) -> dict:
     d = dataclasses.asdict(cem)
     d["sampler"] = cem.sampler.name
     return d
@@ -96,7 +99,7 @@ def score_label(scorer) -> str:
     return getattr(scorer, "label", None) or f"score ({type(scorer).__name__})"
 
 
-def candidates_of(wm, decode, r: P.CEMResult, j: int, goal: np.ndarray, cem: P.CEMConfig, scorer, title: str,
+def candidates_of(wm, decode, r: CEMResult, j: int, goal: np.ndarray, cem: CEMConfig, scorer, title: str,
                   tiles: int = 12):
     """The candidates figure of episode j of a CEM result kept with its latents, in `tiles`
     tiles: the goal image, the executed plan (select "mean": the refit mean's final rollout, a
@@ -121,12 +124,12 @@ def candidates_of(wm, decode, r: P.CEMResult, j: int, goal: np.ndarray, cem: P.C
                              elite=[i for i, o in enumerate(order) if int(o) in elite], title=title, notes=notes)
 
 
-def _plan_figures(wm, decode, r: P.CEMResult, j: int, batch: dict, cem: P.CEMConfig, spec, scorer, m: dict, title: str):
+def _plan_figures(wm, decode, r: CEMResult, j: int, batch: dict, cem: CEMConfig, spec, scorer, m: dict, title: str):
     """(candidates figure, start-frame path plot) for episode j of a CEM result; m: its plan_metrics."""
     cand = candidates_of(wm, decode, r, j, batch["goal"][j], cem, scorer, title)
     amin, amax = tuple(spec.action_min), tuple(spec.action_max)
-    d = P.plan_deltas(r.samples[j], cem.len_traj, None, amin, amax)
-    pos, _ = P.plan_path(d, None, amin, amax)
+    d = plan_deltas(r.samples[j], cem.len_traj, None, amin, amax)
+    pos, _ = plan_path(d, None, amin, amax)
     elite = np.asarray(pos)[np.asarray(r.elite[j])]
     unit = spec.metric_waypoint_spacing
     traj = trajectory_plot({"true path": batch["actions"][j][:, :2], "plan": np.asarray(r.positions[j])},

@@ -1,6 +1,6 @@
 """Ranking evaluation: can the world model tell the true trajectory from perturbed ones? On a
 held-out split, each sample's candidates are its true next `len_traj` steps and N − 1 seeded
-perturbations of them (a constant offset drawn per candidate and added to every step); `plan.rank`
+perturbations of them (a constant offset drawn per candidate and added to every step); `planning.rank.rank`
 scores each (−LPIPS of its predicted terminal frame to the true frame `len_traj` ahead) and the
 report says how often the truth ranks first, against chance 1/N, with paired 95 % intervals
 (mwmjax.stats). Writes rank.json and rank.md.
@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import plan as P
 from mwmjax import stats
 from mwmjax.data.actions import angle_difference, get_delta, normalize_data
 from mwmjax.data.samples import PlanningSamples
@@ -26,6 +25,8 @@ from mwmjax.errors import MWMError
 from mwmjax.evaluate.common import batches, encode_jit, markdown_table, select_rows, summary, timed
 from mwmjax.files import write_json, write_text
 from mwmjax.model import WorldModel
+from mwmjax.planning.rank import RankConfig, Ranker
+from mwmjax.planning.scorers import as_scorer
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +41,7 @@ class RankEvalConfig:
     batch_size: int = 8
     max_samples: int | None = None
     seed: int = 0
-    rank: P.RankConfig = P.RankConfig()
+    rank: RankConfig = RankConfig()
 
     def __post_init__(self):
         if self.num_candidates < 2 or self.len_traj < 1 or self.batch_size < 1:
@@ -73,14 +74,14 @@ def perturbed_candidates(truth, cfg: RankEvalConfig, traj: int, t: int) -> tuple
 
 def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, scorer, out_dir=None, spec=None,
               log=print) -> dict:
-    """How often `plan.rank` puts the true trajectory first among perturbed ones (module doc)."""
+    """How often `planning.rank.rank` puts the true trajectory first among perturbed ones (module doc)."""
     spec = spec or getattr(ds, "spec", None) or wm.spec
     builder = PlanningSamples(spec, context_size=wm.cfg.context_size, goal_offset=cfg.len_traj, len_traj_pred=cfg.len_traj)
     skipped: list[str] = []
     rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
     if len(rows) < 1:
         raise MWMError(f"no planning samples of {cfg.len_traj} steps in this split (trajectories too short?)")
-    scorer = P.as_scorer(scorer)
+    scorer = as_scorer(scorer)
     encode = encode_jit(wm)
     key = jax.random.PRNGKey(cfg.seed)
     per = {k: [] for k in ("hit", "truth_rank", "truth_score", "others_mean_score", "truth_index")}
@@ -93,7 +94,7 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
         ctx = encode(wm, jnp.asarray(batch["obs"]))
         goal = jnp.asarray(batch["goal"])
         if ranker is None:
-            ranker = P.Ranker(wm, cfg.rank, scorer, ctx, goal, cfg.num_candidates, cfg.len_traj)
+            ranker = Ranker(wm, cfg.rank, scorer, ctx, goal, cfg.num_candidates, cfg.len_traj)
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(done, done + cfg.batch_size))
         r, dt = timed(ranker, wm, ctx, goal, cand, keys)
         call_s.append(dt)

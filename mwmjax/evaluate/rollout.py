@@ -24,7 +24,7 @@ import numpy as np
 
 from mwmjax import distributed, stats
 from mwmjax import metrics as M
-from mwmjax import plan as P
+from mwmjax.compilation import compiled
 from mwmjax.data.actions import step_actions
 from mwmjax.data.samples import RolloutSamples
 from mwmjax.data.transforms import to_uint8
@@ -34,6 +34,15 @@ from mwmjax.evaluate.common import batches, block, encode_jit, lpips_fn, markdow
 from mwmjax.evaluate.figures import PAD, rollout_strip, rollout_video_frames, stack, titled, write_mp4, write_png
 from mwmjax.files import write_json, write_text
 from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.planning.rollout import (
+    REL_T_SCALE,
+    decode_frames,
+    rollout,
+    rollout_jit,
+    rollout_time,
+    rollout_time_jit,
+    stride_actions,
+)
 
 HORIZONS_S = (1, 2, 4, 8, 16)
 BASELINES = ("copy last frame", "mean frame")
@@ -151,7 +160,7 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
     runs = _rollout_runs(cfg, float(spec.fps))
     lp = lpips_fn(*lpips) if lpips is not None else None
     encode = encode_jit(wm)
-    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    decode = jax.jit(lambda w, z: decode_frames(w, z))
     acc = {r["name"]: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]], "ssim": [[] for _ in r["frames"]],
                        "ms": [], "compile_s": None, "pred_u8": [[] for _ in r["frames"]], "true_u8": [[] for _ in r["frames"]],
                        "strips": [], "videos": []} for r in runs}
@@ -173,14 +182,14 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
             k = jax.random.split(jax.random.fold_in(key, bi), cfg.batch_size)
             if run["mode"] == "time":
                 args = (wm, ctx, deltas, k)
-                exe, acc[name]["compile_s"] = P.compiled(P.rollout_time_jit, args, horizons=run["frames"], sampler=s)
+                exe, acc[name]["compile_s"] = compiled(rollout_time_jit, args, horizons=run["frames"], sampler=s)
                 idx = list(range(len(run["frames"])))
             else:
-                acts = (P.stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
+                acts = (stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
                     step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
                                  spec.action_max), jnp.float32))
-                args = (wm, ctx, acts, jnp.float32(run["stride"] / P.REL_T_SCALE), k)
-                exe, acc[name]["compile_s"] = P.compiled(P.rollout_jit, args, sampler=s, context=cfg.context, return_all=True)
+                args = (wm, ctx, acts, jnp.float32(run["stride"] / REL_T_SCALE), k)
+                exe, acc[name]["compile_s"] = compiled(rollout_jit, args, sampler=s, context=cfg.context, return_all=True)
                 idx = [f // run["stride"] - 1 for f in run["frames"]]
             t0 = time.perf_counter()
             z = block(exe(*args))
@@ -344,14 +353,14 @@ def rollout_markdown(results: dict) -> str:
 # ============================================================================ K models at once
 @functools.partial(jax.jit, static_argnames=("sampler", "context"))
 def _rollout_models(params, wm: WorldModel, ctx, actions, rel_t, keys, sampler: SamplerConfig, context: str):
-    """P.rollout of every model of a stacked params tree (K, ...) in one call -> (K, B, T, h, w, c)."""
-    return jax.vmap(lambda p: P.rollout(wm.replace(params=p), ctx, actions, rel_t, keys, sampler, context=context))(params)
+    """rollout of every model of a stacked params tree (K, ...) in one call -> (K, B, T, h, w, c)."""
+    return jax.vmap(lambda p: rollout(wm.replace(params=p), ctx, actions, rel_t, keys, sampler, context=context))(params)
 
 
 @functools.partial(jax.jit, static_argnames=("horizons", "sampler"))
 def _rollout_time_models(params, wm: WorldModel, ctx, deltas, keys, horizons: tuple[int, ...], sampler: SamplerConfig):
-    """P.rollout_time of every model of a stacked params tree -> (K, B, len(horizons), h, w, c)."""
-    return jax.vmap(lambda p: P.rollout_time(wm.replace(params=p), ctx, deltas, horizons, keys, sampler))(params)
+    """rollout_time of every model of a stacked params tree -> (K, B, len(horizons), h, w, c)."""
+    return jax.vmap(lambda p: rollout_time(wm.replace(params=p), ctx, deltas, horizons, keys, sampler))(params)
 
 
 def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, names=None, out_dir=None,
@@ -382,7 +391,7 @@ def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *
     runs = _rollout_runs(cfg, float(spec.fps))
     lp = lpips_fn(*lpips) if lpips is not None else None
     encode = encode_jit(wm)
-    decode = jax.jit(lambda w, z: P.decode_frames(w, z))
+    decode = jax.jit(lambda w, z: decode_frames(w, z))
     new = lambda r: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]],
                      "ssim": [[] for _ in r["frames"]], "ms": [], "compile_s": None}
     accs = [{r["name"]: new(r) for r in runs} for _ in range(k_models)]
@@ -399,14 +408,14 @@ def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *
             k = jax.random.split(jax.random.fold_in(key, bi), cfg.batch_size)  # as eval_rollout: common random numbers
             if run["mode"] == "time":
                 args = (stacked.params, wm, ctx, deltas, k)
-                exe, compile_s = P.compiled(_rollout_time_models, args, horizons=run["frames"], sampler=s)
+                exe, compile_s = compiled(_rollout_time_models, args, horizons=run["frames"], sampler=s)
                 idx = list(range(len(run["frames"])))
             else:
-                acts = (P.stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
+                acts = (stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
                     step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
                                  spec.action_max), jnp.float32))
-                args = (stacked.params, wm, ctx, acts, jnp.float32(run["stride"] / P.REL_T_SCALE), k)
-                exe, compile_s = P.compiled(_rollout_models, args, sampler=s, context=cfg.context)
+                args = (stacked.params, wm, ctx, acts, jnp.float32(run["stride"] / REL_T_SCALE), k)
+                exe, compile_s = compiled(_rollout_models, args, sampler=s, context=cfg.context)
                 idx = [f // run["stride"] - 1 for f in run["frames"]]
             t0 = time.perf_counter()
             z = block(exe(*args))
