@@ -36,7 +36,7 @@ def demo_figures(out: Path) -> None:
     models = demo.shipped_models()
     test_ds, _ = dataset(s1cfg, "test", num_traj=st.test_traj)
     world = make_world(s1cfg.data.sim.world, WorldConfig())
-    demo.evaluate_row(models["MWM"], "ddim5", test_ds, world, acc_cfg.lpips.load(), st, acc_cfg.cem, out,
+    demo.evaluate_row(models["MWM"], "ddim5", test_ds, world, acc_cfg.lpips.load(), st, out,
                       navigate=True, model_name="MWM")
     for src, dst in (("rollout_ddim_5_rollout_1fps.png", "demo_rollout.png"), ("nav_map_0.png", "demo_nav_map.png"),
                      ("nav_candidates_0.png", "demo_cem_candidates.png")):

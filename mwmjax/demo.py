@@ -38,11 +38,13 @@ from mwmjax.train.config import RunConfig, load_config
 ASSETS = shipped.ASSETS / "world64"
 # MWM is ACC + ICSD with the paper's LPIPS loss (its L2 and L1 variants are `--ablations`).
 ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"))
+# The planner of every row: CEM sized for a CPU, scored by −LPIPS to the goal image (with the row's sampler).
+DEMO_CEM = CEMConfig(num_samples=16, topk=4, iterations=1, repeats=1, aggregate="best", len_traj=8)
 
 
 @dataclasses.dataclass(frozen=True)
 class DemoSettings:
-    """The demo's evaluation sizes. The models, the data and the planner (`cem`) are the run
+    """The demo's evaluation sizes and its planner (`cem`). The models and the data are the run
     configs' (mwmjax/configs/world64_*.yaml); `overrides` ("section.key=value") change the
     Stage I and ACC configs. `vae_configs` (with `vae_steps`) train the tokenizer for `retrain`,
     each continuing from the one before; none for a pixel tokenizer."""
@@ -68,6 +70,7 @@ class DemoSettings:
     nav_rows: tuple[str, ...] = ("Stage I · DDIM 5", "MWM · DDIM 5")  # rows navigated (the success claim's)
     rollout_context: str = "pixel"  # NWM's rollout: each prediction decoded, clipped and re-encoded
     rollout_actions: str = "relative"  # Stage I's action meaning at every rollout step (as ACC trains)
+    cem: CEMConfig = DEMO_CEM
     seed: int = 0
     overrides: tuple[str, ...] = ()
 
@@ -91,11 +94,12 @@ class DemoSettings:
 QUICK = DemoSettings(
     stage1_config="demo_stage1", acc_config="demo_acc", vae_configs=(), vae_steps=(), test_traj=None,
     rollout_samples=4, rollout_batch=4, plan_samples=4, nav_episodes=4, replan_every=4, ablation_steps=3,
+    cem=dataclasses.replace(DEMO_CEM, num_samples=8, topk=3),
     overrides=("model={input_size: 16, patch_size: 2, in_channels: 12, hidden_size: 32, depth: 1, num_heads: 2, "
                "context_size: 4}",
                "data.image_size=32", "data.sim={seed: 0, num_traj: 8, traj_len: 80}", "data.num_workers=0",
                "train.steps=30", "train.warmup=5", "train.ema_decay=0.9", "acc.steps=4", "acc.batch_size=2",
-               "acc.lora.r=4", "log={every: 5, sample_every: 0, ckpt_every: 1000}", "cem.num_samples=8", "cem.topk=3"),
+               "acc.lora.r=4", "log={every: 5, sample_every: 0, ckpt_every: 1000}"),
 )
 
 
@@ -160,11 +164,11 @@ def _rollout_config(st: DemoSettings, sampler: str) -> E.RolloutEvalConfig:
                                seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
 
 
-def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: CEMConfig, out: Path,
+def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, out: Path,
                  log=print, nav: bool = True, navigate: bool = True, model_name: str = "model") -> dict:
-    """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan, and with
-    navigate also navigation SR/NE/collisions, for one model (named `model_name` in the figures)
-    and sampler."""
+    """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan (the planner
+    `st.cem` with this sampler), and with navigate also navigation SR/NE/collisions, for one model
+    (named `model_name` in the figures) and sampler."""
     ro = E.eval_rollout(wm, test_ds, _rollout_config(st, sampler), lpips=lp, out_dir=out, log=log,
                         model_name=model_name)
     run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
@@ -173,7 +177,7 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     if not nav:
         return row
     scorer = default_scorer(*lp)
-    cem = dataclasses.replace(cem, sampler=SamplerConfig.parse(sampler))
+    cem = dataclasses.replace(st.cem, sampler=SamplerConfig.parse(sampler))
     pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log, model_name=model_name)
     row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl,
@@ -422,7 +426,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
         name = f"{model_name} · {'DDIM ' + sampler[4:] if sampler.startswith('ddim') else sampler.upper()}"
         log(f"demo: evaluating {name}")
         sub = out / E.slug(name)
-        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log,
+        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, sub, log=log,
                                   navigate=name in st.nav_rows, model_name=model_name)
         for pattern, what in FIGURES.items():
             for p in sorted(sub.glob(pattern))[:1]:
@@ -432,7 +436,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     abl = (_ablations(models["Stage I"], _own_latents(acc_cfg, out / "ablations" / "acc_latents.npz"), test_ds, lp, st,
                       out / "ablations", progress, log) if ablations else None)
     res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),
-           "cem": config.to_dict(acc_cfg.cem), "world_seed": world_seed, "models": source,
+           "cem": config.to_dict(st.cem), "world_seed": world_seed, "models": source,
            "device": f"{jax.default_backend()} ({jax.device_count()} device)",
            "rows": {k: {kk: vv for kk, vv in v.items() if kk not in ("rollout", "plan", "nav")} for k, v in rows.items()},
            "details": {k: {kk: v[kk] for kk in ("rollout", "plan", "nav") if kk in v} for k, v in rows.items()},

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from mwmjax import config
 from mwmjax.errors import MWMError
 from mwmjax.model import SamplerConfig
+from mwmjax.planning.cem import CEMConfig
 from mwmjax.train.acc import ACCConfig
 from mwmjax.train.config import RunConfig, load_config
 
@@ -43,14 +44,14 @@ def test_yaml_values_reach_the_dataclasses():
     assert cfg.tokenizer.kind == "vae" and cfg.tokenizer.vae_path == "/path/to/sd-vae-ft-ema"
     assert cfg.init.nwm == "/path/to/cdit_xl_100000.pth.tar" and cfg.init.which == "ema"
     demo = load_config("demo_acc")  # a config shipped inside the package, by name
-    assert demo.cem.num_samples == 16 and demo.cem.sampler == SamplerConfig("ddim", 5) and demo.acc.lora.alpha == 4.0
+    assert demo.acc.train_steps == 5 and demo.data.sim.num_traj == 64 and demo.acc.lora.alpha == 4.0
 
 
 def test_every_field_is_settable_by_its_dotted_path():
     """A new knob needs no wiring: every leaf of the tree is reachable from YAML and --set."""
     base = RunConfig()
     paths = dict(leaves(base))
-    assert "acc.lpips_scale" in paths and "data.sim.traj_len" in paths and "cem.sampler" not in paths
+    assert "acc.lpips_scale" in paths and "data.sim.traj_len" in paths
     for path, value in paths.items():
         cfg = config.with_value(base, path, value)
         assert cfg == base, path
@@ -58,8 +59,10 @@ def test_every_field_is_settable_by_its_dotted_path():
         for k in path.split("."):
             section = section[k]
         assert section == config.to_dict(value), path
-    cfg = config.override(base, "acc.lpips_scale='[0,255]'", "cem.sampler=ddim25", "data.sim.world_seed=3")
-    assert cfg.acc.lpips_scale == "[0,255]" and cfg.cem.sampler == SamplerConfig("ddim", 25) and cfg.data.sim.world == 3
+    cfg = config.override(base, "acc.lpips_scale='[0,255]'", "data.sim.world_seed=3")
+    assert cfg.acc.lpips_scale == "[0,255]" and cfg.data.sim.world == 3
+    # a nested config with a `parse` is set by its text (the planner's sampler as "ddim25")
+    assert config.override(CEMConfig(), "sampler=ddim25").sampler == SamplerConfig("ddim", 25)
 
 
 def test_yaml_looseness_is_converted_and_nonsense_refused():

@@ -22,5 +22,3 @@ acc:
   lora: {r: 16, alpha: 4, dropout: 0.1}   # α/r = 0.25 as the paper's r 64 α 16
 lpips: {net: alex}
 log: {every: 5, sample_every: 100, ckpt_every: 50}
-# The demo's planner (every row): CEM sized for a CPU, scored by −LPIPS to the goal image.
-cem: {num_samples: 16, topk: 4, iterations: 1, repeats: 1, aggregate: best, len_traj: 8}

@@ -30,4 +30,3 @@ acc:
   lora: {r: 16, alpha: 4, dropout: 0.1}
 lpips: {net: alex}
 log: {every: 10, sample_every: 100, ckpt_every: 50}
-cem: {num_samples: 16, topk: 4, iterations: 1, repeats: 1, aggregate: best, len_traj: 8}

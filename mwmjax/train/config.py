@@ -12,7 +12,6 @@ Sections (YAML key: dataclass):
     vae        train.vae.VAETrainConfig (`mwm train vae`: the tokenizer, its architecture in `vae.arch`)
     lpips      lpips.LPIPSWeights (the ACC and VAE losses, and the planner's scorer in `mwm demo`)
     log        LogConfig
-    cem        planning.cem.CEMConfig (planning when the run is evaluated, e.g. by `mwm demo`)
 
 A setting is one field of one of these dataclasses, with its default written there only; YAML,
 `mwm train --set section.key=value` (`mwmjax.config.override`), the demo and the tests read it
@@ -33,7 +32,6 @@ from mwmjax.data import ArrayDataset, NWMFolderDataset, load_dataset_spec
 from mwmjax.data.nwm_format import ON_BAD, DatasetSpec
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSWeights
-from mwmjax.planning.cem import CEMConfig
 from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer
 from mwmjax.train.acc import ACCConfig
 from mwmjax.train.stage1 import Stage1Config
@@ -127,7 +125,6 @@ class RunConfig:
     vae: VAETrainConfig = VAETrainConfig()
     lpips: LPIPSWeights = LPIPSWeights()
     log: LogConfig = LogConfig()
-    cem: CEMConfig = CEMConfig()
 
     def __post_init__(self):
         if self.stage is not None and self.stage not in STAGES:
