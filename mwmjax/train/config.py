@@ -12,7 +12,6 @@ Sections (YAML key: dataclass):
     vae        train.vae.VAETrainConfig (`mwm train vae`: the tokenizer, its architecture in `vae.arch`)
     lpips      lpips.LPIPSWeights (the ACC and VAE losses, and the planner's scorer in `mwm demo`)
     log        LogConfig
-    cem        plan.CEMConfig (planning when the run is evaluated, e.g. by `mwm demo`)
 
 A setting is one field of one of these dataclasses, with its default written there only; YAML,
 `mwm train --set section.key=value` (`mwmjax.config.override`), the demo and the tests read it
@@ -34,7 +33,6 @@ from mwmjax.data.nwm_format import ON_BAD
 from mwmjax.dataset_spec import DatasetSpec, load_dataset_spec
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSWeights
-from mwmjax.plan import CEMConfig
 from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer
 from mwmjax.train.acc import ACCConfig
 from mwmjax.train.stage1 import Stage1Config
@@ -128,7 +126,6 @@ class RunConfig:
     vae: VAETrainConfig = VAETrainConfig()
     lpips: LPIPSWeights = LPIPSWeights()
     log: LogConfig = LogConfig()
-    cem: CEMConfig = CEMConfig()
 
     def __post_init__(self):
         if self.stage is not None and self.stage not in STAGES:
