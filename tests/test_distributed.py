@@ -131,10 +131,26 @@ def test_each_process_builds_its_rows_of_the_batches_one_process_builds():
 HEARTBEAT = 10  # seconds: the bound a dead or hung process's peers stop within (plus polling)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _ports():
+    """Free ports on 127.0.0.1, each once: from a block of 500 of this xdist worker's own (gw0,
+    gw1, ...), so the workers of one session never pick the same one, at a random place in it
+    (sessions side by side rarely meet) and checked free."""
+    import random
+
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw") or 0)
+    lo = 20000 + 500 * (worker % 40)
+    start = random.randrange(500)
+    for k in range(500):
+        port = lo + (start + k) % 500
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        yield port
+
+
+PORTS = _ports()
 
 
 def _env(devices: int) -> dict:
@@ -142,7 +158,7 @@ def _env(devices: int) -> dict:
     with `devices` host CPU devices and this checkout first on the path."""
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
     return {**os.environ, "XLA_FLAGS": " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"]),
-            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), "PYTHONUNBUFFERED": "1"}
 
 
 def _start(args, cwd, *, processes: int = 0, by: str = "flags", port: int | None = None):
@@ -154,7 +170,7 @@ def _start(args, cwd, *, processes: int = 0, by: str = "flags", port: int | None
         (cwd / "one").mkdir(parents=True, exist_ok=True)
         return [subprocess.Popen(cmd, cwd=cwd / "one", env=_env(2), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                  text=True)]
-    port = port or _free_port()
+    port = port or next(PORTS)
     procs = []
     for i in range(processes):
         env = _env(1) | {"JAX_COORDINATOR_BIND_ADDRESS": f"127.0.0.1:{port}"}  # loopback only
@@ -258,7 +274,7 @@ def _same_runs(a, b, steps):
     _same_leaves(_tree_leaves(wa.params), _tree_leaves(wb.params))
 
 
-@pytest.mark.long
+@pytest.mark.slow
 def test_two_processes_train_as_one_process_on_two_devices(tmp_path):
     """Stage I, 2 steps over two processes of one CPU device each, launched by flags, against
     one process with 2 host devices: every loss, checkpoint leaf and model tensor is equal, and
@@ -267,20 +283,22 @@ def test_two_processes_train_as_one_process_on_two_devices(tmp_path):
     _same_runs(a, b, 2)
 
 
-@pytest.mark.slow
-def test_a_two_process_resume_is_bit_identical(tmp_path):
-    """2 steps over two processes, then resumed to step 4 by two processes launched by the
-    environment, equal one process on 2 host devices training 4 steps straight, byte for byte.
-    For the resume, process 1 holds a copy of the checkpoint to read (as a host without a shared
-    folder would) and leaves it as it was. (Exact: see the module doc.)"""
-    a, b, ref = _train_two_and_one(tmp_path, 2, 4)
+@pytest.mark.long
+@pytest.mark.parametrize("steps", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_two_processes_train_and_resume_as_one_process(tmp_path, steps):
+    """`steps` steps over two processes launched by flags, then resumed to 2·steps by two
+    processes launched by the environment, equal one process on 2 host devices training 2·steps
+    straight: every loss (each row written once), checkpoint leaf and model tensor, byte for byte;
+    process 1 writes nothing. For the resume, process 1 holds a copy of the checkpoint to read (as
+    a host without a shared folder would) and leaves it as it was. (Exact: see the module doc.)"""
+    a, b, ref = _train_two_and_one(tmp_path, steps, 2 * steps)
     two = tmp_path / "two"
     shutil.copytree(a, two / "p1" / "run")
     copy = (two / "p1" / "run" / "checkpoint.safetensors").read_bytes()
-    p0, p1 = _ok(_wait(_start([*TRAIN, "--steps", "4", "--resume"], two, processes=2, by="environment")))
-    assert p0["loss"] == p1["loss"] == ref["loss"] and p0["step"] == 4
+    p0, p1 = _ok(_wait(_start([*TRAIN, "--steps", str(2 * steps), "--resume"], two, processes=2, by="environment")))
+    assert p0["loss"] == p1["loss"] == ref["loss"] and p0["step"] == 2 * steps
     assert (two / "p1" / "run" / "checkpoint.safetensors").read_bytes() == copy
-    _same_runs(a, b, 4)
+    _same_runs(a, b, 2 * steps)
 
 
 def _tree_leaves(tree):
@@ -289,24 +307,75 @@ def _tree_leaves(tree):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
 
 
+def _watch(procs):
+    """Every line each process prints (stdout and stderr), as it prints it: [[its lines] per
+    process], filled by threads reading the pipes (instead of `communicate`)."""
+    import threading
+
+    lines = [[] for _ in procs]
+    for p, into in zip(procs, lines):
+        for pipe in (p.stdout, p.stderr):
+            threading.Thread(target=lambda f=pipe, to=into: to.extend(f), daemon=True).start()
+    return lines
+
+
+@pytest.fixture(scope="module")
+def eval_files(tmp_path_factory):
+    """A folder with a tiny synthesised dataset (data/) and the tiny model (m.safetensors) of
+    tests/models.py, for the evaluations of several processes."""
+    from data_tools.synth import synthesize
+    from mwmjax.model import save_model
+    from mwmjax.sim.world import WorldConfig
+
+    from models import tiny_model
+
+    root = tmp_path_factory.mktemp("eval")
+    synthesize(root / "data", seed=1, num_traj=3, traj_len=20, image_size=32, world_config=WorldConfig(size=12))
+    save_model(root / "m.safetensors", tiny_model())
+    return root
+
+
+def _eval_in(tmp_path, eval_files):
+    """tmp_path with the evaluation files linked in (a process in tmp_path/p<i> reads ../data)."""
+    for name in ("data", "m.safetensors"):
+        (tmp_path / name).symlink_to(eval_files / name)
+    return tmp_path
+
+
+def _rank_args(samples: int = 3):
+    return ["eval", "rank", "--model", "../m.safetensors", "--data", "../data", "--split", "train",
+            "--lpips-weights", "random", "--num-candidates", "3", "--len-traj", "2", "--sampler", "ddim2",
+            "--batch-size", "1", "--max-samples", str(samples), "--out", "out"]
+
+
 @pytest.mark.long
-@pytest.mark.parametrize("how", [signal.SIGKILL, pytest.param(signal.SIGSTOP, marks=pytest.mark.slow)],
-                         ids=["killed", "hung"])
-def test_a_dead_or_hung_process_ends_the_run_within_the_heartbeat_bound(tmp_path, how):
-    """Process 1 killed (or stopped: alive, silent) while both train: process 0 exits non-zero
+@pytest.mark.parametrize("how, program", [
+    (signal.SIGKILL, "train"), (signal.SIGSTOP, "eval"), pytest.param(signal.SIGSTOP, "train", marks=pytest.mark.slow)],
+    ids=["killed", "hung", "hung-training"])
+def test_a_dead_or_hung_process_ends_the_run_within_the_heartbeat_bound(tmp_path, eval_files, how, program):
+    """Process 1 killed (or stopped: alive, silent) while both run: process 0 exits non-zero
     within the heartbeat timeout and a margin for a loaded machine, saying why, instead of
-    waiting for its peer forever."""
-    procs = _start([*TRAIN, "--steps", "100000"], tmp_path, processes=2, by="environment")
-    metrics = tmp_path / "p0" / "run" / "metrics.jsonl"
+    waiting for its peer forever. Training: process 1 is stopped once both are past their first
+    step. An evaluation (`mwm eval rank`, far quicker to compile): once process 0 has evaluated
+    a batch, so both have joined; process 0 then waits for process 1's samples (a collective)
+    until the heartbeat timeout ends it: the bound does not depend on what the processes run."""
+    if program == "train":
+        procs = _start([*TRAIN, "--steps", "100000"], tmp_path, processes=2, by="environment")
+        metrics = tmp_path / "p0" / "run" / "metrics.jsonl"
+        started = lambda: metrics.exists() and '"loss"' in metrics.read_text()  # noqa: E731
+    else:
+        procs = _start(_rank_args(samples=40), _eval_in(tmp_path, eval_files), processes=2, by="flags")
+        started = lambda: any("rank eval: batch" in line for line in lines[0])  # noqa: E731
+    lines = _watch(procs)
     try:
         deadline = time.monotonic() + 400
-        while not (metrics.exists() and '"loss"' in metrics.read_text()):  # both are past their first step
-            assert time.monotonic() < deadline and all(p.poll() is None for p in procs), _wait(procs, 5)
+        while not started():
+            assert time.monotonic() < deadline and all(p.poll() is None for p in procs), lines
             time.sleep(0.2)
         os.kill(procs[1].pid, how)
         t0 = time.monotonic()
         try:
-            _, err = procs[0].communicate(timeout=HEARTBEAT + 20)
+            procs[0].wait(timeout=HEARTBEAT + 20)
         except subprocess.TimeoutExpired:
             pytest.fail(f"process 0 still runs {HEARTBEAT + 20} s after process 1 was {how.name}ed")
         elapsed = time.monotonic() - t0
@@ -314,7 +383,9 @@ def test_a_dead_or_hung_process_ends_the_run_within_the_heartbeat_bound(tmp_path
         for p in procs:
             if p.poll() is None:
                 p.kill()
-            p.communicate()
+            p.wait()
+    time.sleep(0.5)  # the reading threads take the last lines
+    err = "".join(lines[0])
     assert procs[0].returncode != 0 and elapsed < HEARTBEAT + 20
     assert ("mwm: [process 0/2] error: the run stopped" in err  # a collective broke: our message
             or "Terminating process because the JAX distributed service detected fatal errors" in err), err[-3000:]
@@ -326,25 +397,26 @@ def _rollout_args():
             "--batch-size", "2", "--max-samples", "5", "--lpips-weights", "random", "--out", "out"]
 
 
-def test_two_processes_evaluate_the_samples_as_one_process(tmp_path, wm):
+def _evaluate_two_and_one(tmp_path, args, name):
+    """`mwm ARGS` over 2 processes (by flags) beside one process; checks that process 1 wrote
+    nothing and both wrote the same files. -> (process 0's out folder, the reference's)."""
+    results = _wait(_start(args, tmp_path, processes=2, by="flags") + _start(args, tmp_path), timeout=300)
+    for rc, _, err in results:
+        assert rc == 0, err[-3000:]
+    assert f"process 0 wrote out/{name}.json" in results[1][1] and not (tmp_path / "p1" / "out").exists()
+    two, one = tmp_path / "p0" / "out", tmp_path / "one" / "out"
+    assert _files(two) == _files(one)
+    for f in _files(one):
+        if f.endswith(".png"):
+            _same_file(two / f, one / f)
+    return two, one
+
+
+def test_two_processes_evaluate_the_samples_as_one_process(tmp_path, eval_files):
     """`mwm eval rollout` over 2 processes: 3 batches split 1 + 2, the per-sample results
     gathered in order; the report (timings apart) and the figures are those of one process,
     and process 1 writes nothing."""
-    from data_tools.synth import synthesize
-    from mwmjax.model import save_model
-    from mwmjax.sim.world import WorldConfig
-
-    synthesize(tmp_path / "data", seed=1, num_traj=3, traj_len=20, image_size=32, world_config=WorldConfig(size=12))
-    save_model(tmp_path / "m.safetensors", wm)
-    for d in ("p0", "p1", "one"):
-        (tmp_path / d).mkdir()
-    results = _wait(_start(_rollout_args(), tmp_path, processes=2, by="flags") + _start(_rollout_args(), tmp_path),
-                    timeout=300)
-    for rc, _, err in results:
-        assert rc == 0, err[-3000:]
-    assert "process 0 wrote out/rollout.json" in results[1][1] and not (tmp_path / "p1" / "out").exists()
-    two, one = tmp_path / "p0" / "out", tmp_path / "one" / "out"
-    assert _files(two) == _files(one)
+    two, one = _evaluate_two_and_one(_eval_in(tmp_path, eval_files), _rollout_args(), "rollout")
 
     def untimed(path):
         res = json.loads(path.read_text())
@@ -354,23 +426,31 @@ def test_two_processes_evaluate_the_samples_as_one_process(tmp_path, wm):
 
     a, b = untimed(two / "rollout.json"), untimed(one / "rollout.json")
     assert a == b and a["runs"]["DDIM 2 time"]["horizons"]["2s"]["lpips"]["n"] == 5
-    for f in _files(one):
-        if f.endswith(".png"):
-            _same_file(two / f, one / f)
 
 
-@pytest.mark.slow
-def test_a_two_process_sweep_is_the_one_process_sweep(tmp_path):
+def test_two_processes_rank_the_samples_as_one_process(tmp_path, eval_files):
+    """`mwm eval rank` over 2 processes: 3 batches of one sample split 1 + 2 (each sample ranked
+    with its own keys); the report (timings apart) is one process's, process 1 writes nothing."""
+    two, one = _evaluate_two_and_one(_eval_in(tmp_path, eval_files), _rank_args(), "rank")
+    a, b = (json.loads((d / "rank.json").read_text()) for d in (two, one))
+    assert a.pop("timing")["episodes_per_call"] == b.pop("timing")["episodes_per_call"] == 1
+    assert a == b and len(a["per_episode"]["hit"]) == 3
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("steps", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_a_two_process_sweep_is_the_one_process_sweep(tmp_path, steps):
     """`mwm sweep` of 2 runs over 2 processes: the ("runs", "data") mesh spans them (run 0 on
     process 0, run 1 on process 1, each process building only its run's batches), and the group
     checkpoint, every run's metrics, sample grids and model, and the table equal one process's
     on 2 host devices; process 1 writes nothing."""
-    args = ["sweep", "stage1", "--config", str(TINY), "--grid", "train.lr=3e-4,1e-3", "--steps", "2", "--out", "sw",
-            "--no-progress", "--set", "log.sample_every=2"]
+    args = ["sweep", "stage1", "--config", str(TINY), "--grid", "train.lr=3e-4,1e-3", "--steps", str(steps),
+            "--out", "sw", "--no-progress", "--set", f"log.sample_every={steps}"]
     p0, p1, ref = _ok(_wait(_start(args, tmp_path, processes=2, by="flags") + _start([*args, "--devices", "2"], tmp_path)))
     assert p0["runs"] == p1["runs"] == ref["runs"] == 2 and p0["compiles"] == 1
     two, one = tmp_path / "p0" / "sw", tmp_path / "one" / "sw"
     assert not (tmp_path / "p1" / "sw").exists() and _files(two) == _files(one)
+    assert any(f.endswith(".png") for f in _files(one))
     (la, ma), (lb, mb) = _leaves(two / "groups" / "0" / "checkpoint.safetensors"), \
         _leaves(one / "groups" / "0" / "checkpoint.safetensors")
     _same_leaves(la, lb)
@@ -384,27 +464,45 @@ def test_a_two_process_sweep_is_the_one_process_sweep(tmp_path):
     assert table(two) == table(one)
 
 
-@pytest.mark.slow
-def test_two_processes_post_train_acc_as_one_process(tmp_path):
+def _base_model(path: Path) -> Path:
+    """An untrained model of tiny_stage1.yaml's architecture at `path` (random N(0, 0.05²)
+    parameters from numpy: nothing to compile), for ACC to post-train."""
+    import jax
+    import jax.numpy as jnp
+
+    from mwmjax import cdit
+    from mwmjax.model import WorldModel, save_model
+    from mwmjax.train.config import load_config, tokenizer
+
+    cfg = load_config(TINY)
+    rng = np.random.default_rng(0)
+    shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg.model))
+    params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
+    save_model(path, WorldModel(params, cfg.model, *tokenizer(cfg), cfg.data.dataset))
+    return path
+
+
+@pytest.mark.long
+@pytest.mark.parametrize("steps", [1, pytest.param(2, marks=pytest.mark.slow)])
+def test_two_processes_post_train_acc_as_one_process(tmp_path, steps):
     """An ACC run (LoRA adapters on a frozen Stage I model, sample grids on) over 2 processes
-    equals one process on 2 host devices, adapters and grids byte for byte."""
+    launched by the environment equals one process on 2 host devices, adapters and grids byte
+    for byte; process 1 writes nothing."""
     import yaml
 
-    from mwmjax.train import loop
-
-    loop.run_stage1(TINY, tmp_path / "base", max_steps=1, progress=False)
-    cfg = yaml.safe_load(TINY.read_text()) | {"stage": "acc", "init": {"world_model": str(tmp_path / "base" /
-                                                                                        "model.safetensors")}}
+    cfg = yaml.safe_load(TINY.read_text()) | {"stage": "acc", "init": {"world_model": str(_base_model(
+        tmp_path / "base.safetensors"))}}
     cfg["data"] |= {"num_future": 3, "window": 4}
     cfg["acc"] = {"batch_size": 2, "loss": "l2", "lora": {"r": 4}}
-    cfg["log"] |= {"sample_every": 2}
+    cfg["log"] |= {"sample_every": steps}
     (tmp_path / "acc.yaml").write_text(yaml.safe_dump(cfg))
-    args = ["train", "acc", "--config", str(tmp_path / "acc.yaml"), "--out", "run", "--no-progress", "--steps", "2"]
+    args = ["train", "acc", "--config", str(tmp_path / "acc.yaml"), "--out", "run", "--no-progress", "--steps", str(steps)]
     p0, _, ref = _ok(_wait(_start(args, tmp_path, processes=2, by="environment")
                            + _start([*args, "--set", "acc.devices=2"], tmp_path)))
-    assert p0["loss"] == ref["loss"]
+    assert p0["loss"] == ref["loss"] and p0["step"] == steps
     two, one = tmp_path / "p0" / "run", tmp_path / "one" / "run"
     assert not (tmp_path / "p1" / "run").exists() and _files(two) == _files(one)
+    assert any(f.startswith("samples/") for f in _files(one))
     _same_leaves(_leaves(two / "checkpoint.safetensors")[0], _leaves(one / "checkpoint.safetensors")[0])
     for f in _files(one):
         if f.startswith(("adapter/", "samples/")):  # (model.safetensors records the config: devices differ)

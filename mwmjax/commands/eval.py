@@ -178,6 +178,7 @@ def register(sub):
     pl.add_argument("--figures", type=int, help="episodes drawn as figures")
     add_out_arg(pl)
     add_cem_args(pl, "benchmark")
+    O.add_launch_args(pl)
     O.link_defaults(pl, "mwmjax.evaluate:eval_plan", _shown(PLAN_OPTIONS, "max_samples"))
     pl.set_defaults(func=run_plan)
 
@@ -196,6 +197,7 @@ def register(sub):
     rk.add_argument("--chunk", type=int, help="candidates per model call (0 = all)")
     rk.add_argument("--context", choices=CONTEXTS, help="rollout context: latents, or decode-clip-re-encode (NWM)")
     add_out_arg(rk)
+    O.add_launch_args(rk)
     O.link_defaults(rk, "mwmjax.evaluate:RankEvalConfig", _shown(RANK_OPTIONS, "max_samples"))
     rk.set_defaults(func=run_rank)
 
@@ -255,10 +257,12 @@ def run_rollout(a) -> int:
 
 
 def run_plan(a) -> int:
+    from mwmjax import distributed
     from mwmjax import evaluate as E
     from mwmjax.plan import LPIPSScorer
 
     cem = cem_config(a)
+    O.launch(a)
     params, cfg, src = load_lpips(a)
     wm = load_model(a)
     ds, spec = _open_data(a, wm)
@@ -266,23 +270,27 @@ def run_plan(a) -> int:
                       model_name=a.model.text,
                       **O.given(a, PLAN_OPTIONS))
     res["lpips_weights"] = src
-    E.write_json(f"{a.out}/plan.json", res)
+    if distributed.is_writer():
+        E.write_json(f"{a.out}/plan.json", res)
     return _done(res, a.out, "plan")
 
 
 def run_rank(a) -> int:
+    from mwmjax import distributed
     from mwmjax import evaluate as E
     from mwmjax.plan import LPIPSScorer, RankConfig
 
     kw = O.given(a, RANK_OPTIONS)
     rank = RankConfig(**{k.removeprefix("rank."): kw.pop(k) for k in list(kw) if k.startswith("rank.")})
     rc = E.RankEvalConfig(seed=a.seed, rank=rank, **kw)
+    O.launch(a)
     params, cfg, src = load_lpips(a)
     wm = load_model(a)
     ds, spec = _open_data(a, wm)
     res = E.eval_rank(wm, ds, rc, scorer=LPIPSScorer(params, cfg), out_dir=a.out, spec=spec)
     res["lpips_weights"] = src
-    E.write_json(f"{a.out}/rank.json", res)
+    if distributed.is_writer():
+        E.write_json(f"{a.out}/rank.json", res)
     return _done(res, a.out, "rank")
 
 

@@ -1,5 +1,6 @@
 """What the evaluation programs share: sample selection and batching (split over the processes
-of a run of several, `process_batches` and `gather_parts`), timing, summaries and Markdown tables."""
+of a run of several: `process_batches`, then `gather_parts` or `gather_lists`), timing, summaries
+and Markdown tables."""
 
 from __future__ import annotations
 
@@ -70,6 +71,14 @@ def gather_parts(part):
         return next((x for x in xs if x is not None), None)
 
     return join(*distributed.gather(part))
+
+
+def gather_lists(part: dict[str, list]) -> dict[str, list]:
+    """Every process's lists (name -> what it appended over its `process_batches`, a value per
+    sample or per batch, of any type) joined in process order: the lists one process makes, on
+    every process (a collective)."""
+    parts = distributed.gather(part)
+    return {k: [v for p in parts for v in p[k]] for k in part}
 
 
 def lpips_fn(lpips_params, lpips_cfg: L.LPIPSConfig):

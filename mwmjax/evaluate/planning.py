@@ -1,6 +1,10 @@
 """Planning quality, the paper's Table III protocol: CEM towards the frame `len_traj` ahead on a
 held-out split; ATE, RPE (translation), final position and yaw errors as NWM computes them
-(positions in the dataset's spacing units). Writes plan.json, plan.md, candidates and path plots."""
+(positions in the dataset's spacing units). Writes plan.json, plan.md, candidates and path plots.
+
+Each batch of episodes is planned with its own key (`fold_in(seed key, batch index)`), so in a
+run of several processes each can plan its own run of the batches (`common.process_batches`) and
+the gathered results are one process's; process 0 writes them."""
 
 from __future__ import annotations
 
@@ -11,11 +15,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mwmjax import distributed
 from mwmjax import metrics as M
 from mwmjax import plan as P
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.data.transforms import to_uint8
-from mwmjax.evaluate.common import batches, encode_jit, markdown_table, select_rows, summary, timed
+from mwmjax.evaluate.common import (
+    encode_jit,
+    gather_lists,
+    markdown_table,
+    process_batches,
+    select_rows,
+    summary,
+    timed,
+)
 from mwmjax.evaluate.figures import GREEN, RED, candidates_figure, trajectory_plot, write_png
 from mwmjax.files import write_json, write_text
 from mwmjax.model import WorldModel
@@ -47,34 +60,39 @@ def eval_plan(wm: WorldModel, ds, cem: P.CEMConfig, *, scorer, batch_size: int =
     encode = encode_jit(wm)
     decode = jax.jit(lambda w, z: P.decode_frames(w, z))
     per = {k: [] for k in ("ate", "rpe_trans", "final_pos_error", "final_yaw_error", "score", "positions", "yaw")}
-    call_s, planner, figs = [], None, []
+    planner, mine = None, {"call_s": [], "compile_s": [], "figs": []}
     key = jax.random.PRNGKey(seed)
-    for bi, (batch, n) in enumerate(batches(ds, builder, rows, batch_size)):
+    for bi, batch, n in process_batches(ds, builder, rows, batch_size):  # this process's share
         ctx = encode(wm, jnp.asarray(batch["obs"]))
         goal = jnp.asarray(batch["goal"])
         k = jax.random.fold_in(key, bi)
         if planner is None:
             planner = P.Planner(wm, cem, scorer, ctx, goal)
+            mine["compile_s"].append(planner.compile_s)
         r, dt = timed(planner, wm, ctx, goal, k)
-        call_s.append(dt)
+        mine["call_s"].append(dt)
         m = plan_metrics(r.positions[:n], r.yaw[:n], batch["actions"][:n], batch["goal_pose"][:n])
         for name, v in m.items():
             per[name] += np.asarray(v).tolist()
         per["score"] += np.asarray(r.score[:n]).tolist()
         per["positions"] += np.asarray(r.positions[:n]).tolist()
         per["yaw"] += np.asarray(r.yaw[:n]).tolist()
-        for j in range(min(figures - len(figs), n)):
-            figs.append(_plan_figures(wm, decode, r, j, batch, cem, spec, scorer, {k: v[j] for k, v in m.items()},
-                                      f"{model_name} | CEM with {cem.sampler.name} | plan {cem.len_traj} steps "
-                                      f"({cem.len_traj / spec.fps:g} s) | episode {len(figs) + 1}"))
-        log(f"plan eval: batch {bi + 1}/{-(-len(rows) // batch_size)}")
-    steady = call_s
+        first = bi * batch_size  # the episodes before this batch (every earlier batch is full)
+        for j in range(max(0, min(figures - first, n))):  # the first `figures` episodes are drawn
+            mine["figs"].append(_plan_figures(
+                wm, decode, r, j, batch, cem, spec, scorer, {k: v[j] for k, v in m.items()},
+                f"{model_name} | CEM with {cem.sampler.name} | plan {cem.len_traj} steps ({cem.len_traj / spec.fps:g} s) "
+                f"| episode {first + j + 1}"))
+        log(f"{distributed.tag()}plan eval: batch {bi + 1}/{-(-len(rows) // batch_size)}")
+    every = gather_lists(per | mine)  # every process's, in the order of the batches
+    per = {k: every[k] for k in per}
+    steady, figs = every["call_s"], every["figs"]
     results = {"protocol": "plan", "dataset": spec.name, "num_episodes": int(len(rows)), "skipped": skipped,
                "units": "xy in dataset spacing units (NWM's), yaw in radians", "cem": cem_dict(cem),
                "metrics": {k: summary(v) for k, v in per.items() if k not in ("positions", "yaw")}, "per_episode": per,
-               "timing": {"compile_s": planner.compile_s, "ms_per_plan_call": 1000 * float(np.mean(steady)),
+               "timing": {"compile_s": every["compile_s"][0], "ms_per_plan_call": 1000 * float(np.mean(steady)),
                           "episodes_per_call": batch_size, "ms_per_episode": 1000 * float(np.mean(steady)) / batch_size}}
-    if out_dir is not None:
+    if out_dir is not None and distributed.is_writer():
         out = Path(out_dir)
         results["figures"] = []
         for i, (cand, traj) in enumerate(figs):

@@ -7,7 +7,9 @@ report says how often the truth ranks first, against chance 1/N, with paired 95 
 
 The candidates are fixed by (seed, trajectory, time) alone, and each sample has its own key, so a
 sample's result does not depend on the batch it is in; the truth sits at a seeded position, so a
-tie is never resolved in its favour."""
+tie is never resolved in its favour. In a run of several processes each ranks its own run of the
+batches (`common.process_batches`) and the gathered results are one process's; process 0 writes
+them."""
 
 from __future__ import annotations
 
@@ -18,12 +20,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mwmjax import distributed, stats
 from mwmjax import plan as P
-from mwmjax import stats
 from mwmjax.data.actions import angle_difference, get_delta, normalize_data
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.errors import MWMError
-from mwmjax.evaluate.common import batches, encode_jit, markdown_table, select_rows, summary, timed
+from mwmjax.evaluate.common import (
+    encode_jit,
+    gather_lists,
+    markdown_table,
+    process_batches,
+    select_rows,
+    summary,
+    timed,
+)
 from mwmjax.files import write_json, write_text
 from mwmjax.model import WorldModel
 
@@ -84,8 +94,8 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
     encode = encode_jit(wm)
     key = jax.random.PRNGKey(cfg.seed)
     per = {k: [] for k in ("hit", "truth_rank", "truth_score", "others_mean_score", "truth_index")}
-    call_s, ranker, done = [], None, 0
-    for bi, (batch, n) in enumerate(batches(ds, builder, rows, cfg.batch_size)):
+    ranker, mine = None, {"call_s": [], "compile_s": []}
+    for bi, batch, n in process_batches(ds, builder, rows, cfg.batch_size):  # this process's share
         made = [perturbed_candidates(true_deltas(a, spec), cfg, tr, t)
                 for a, tr, t in zip(batch["actions"], batch["traj"], batch["t"])]
         cand = jnp.asarray(np.stack([c for c, _ in made]))
@@ -94,9 +104,11 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
         goal = jnp.asarray(batch["goal"])
         if ranker is None:
             ranker = P.Ranker(wm, cfg.rank, scorer, ctx, goal, cfg.num_candidates, cfg.len_traj)
+            mine["compile_s"].append(ranker.compile_s)
+        done = bi * cfg.batch_size  # the samples before this batch (every earlier batch is full)
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(done, done + cfg.batch_size))
         r, dt = timed(ranker, wm, ctx, goal, cand, keys)
-        call_s.append(dt)
+        mine["call_s"].append(dt)
         s = np.asarray(r.scores)[:n]
         ts = s[np.arange(n), at[:n]]
         others = np.where(np.arange(cfg.num_candidates)[None] == at[:n, None], np.nan, s)
@@ -105,17 +117,18 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
         per["truth_score"] += ts.tolist()
         per["others_mean_score"] += np.nanmean(others, axis=1).tolist()
         per["truth_index"] += at[:n].tolist()
-        done += n
-        log(f"rank eval: batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
+        log(f"{distributed.tag()}rank eval: batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
+    every = gather_lists(per | mine)  # every process's, in the order of the batches
+    per = {k: every[k] for k in per}
     chance = 1.0 / cfg.num_candidates
     results = {"protocol": "rank", "dataset": spec.name, "num_episodes": int(len(rows)), "skipped": skipped,
                "num_candidates": cfg.num_candidates, "perturb": list(cfg.perturb), "len_traj": cfg.len_traj,
                "seed": cfg.seed, "rank": {**dataclasses.asdict(cfg.rank), "sampler": cfg.rank.sampler.name},
                "top1": summary(per["hit"]), "chance": chance, "mean_truth_rank": summary(per["truth_rank"]),
                "per_episode": per, "claims": _claims(per, chance),
-               "timing": {"compile_s": ranker.compile_s, "ms_per_rank_call": 1000 * float(np.mean(call_s)),
+               "timing": {"compile_s": every["compile_s"][0], "ms_per_rank_call": 1000 * float(np.mean(every["call_s"])),
                           "episodes_per_call": cfg.batch_size}}
-    if out_dir is not None:
+    if out_dir is not None and distributed.is_writer():
         write_json(Path(out_dir) / "rank.json", results)
         write_text(Path(out_dir) / "rank.md", rank_markdown(results))
     return results
