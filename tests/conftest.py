@@ -72,3 +72,35 @@ def plan_service():
 
     return PlanService(tiny_model(), SERVE_CEM, P.PixelScorer(), ServeConfig(
         port=0, max_body_bytes=200_000, rollout_steps=3, queue_size=1, batch_sizes=(1, 4), rank_candidates=4))
+
+
+
+@pytest.fixture
+def as_process_0_of_2():
+    """run(fn) -> what fn() returns as process 0 of a run of 2 processes, in this one process:
+    fn runs first as process 1 until its first `distributed.gather` (its share of the work,
+    kept), then as process 0, whose gather gets [its own value, process 1's]. For programs with
+    one gather (the evaluations: the samples split, the results joined)."""
+    from mwmjax import distributed
+
+    class Gathered(Exception):
+        pass
+
+    def run(fn):
+        shares = []
+
+        def keep(value):
+            shares.append(value)
+            raise Gathered
+
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(distributed, "process_count", lambda: 2)
+            mp.setattr(distributed, "process_index", lambda: 1)
+            mp.setattr(distributed, "gather", keep)
+            with pytest.raises(Gathered):
+                fn()
+            mp.setattr(distributed, "process_index", lambda: 0)
+            mp.setattr(distributed, "gather", lambda value: [value, shares[0]])
+            return fn()
+
+    return run

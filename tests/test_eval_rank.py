@@ -81,6 +81,17 @@ def test_eval_rank_is_batch_independent_and_self_consistent(ds, tmp_path):
     assert "truth ranked first" in (tmp_path / "rank.md").read_text()
 
 
+def test_eval_rank_split_over_two_processes_is_the_one_process_eval(ds, as_process_0_of_2):
+    """Process 0 of 2 ranks batch 0 of 3, process 1 batches 1 and 2 (each sample with its own
+    keys): the gathered results are one process's (timings apart)."""
+    wm = tiny_model()
+    cfg = dataclasses.replace(CFG, batch_size=1, max_samples=3)
+    run = lambda: E.eval_rank(wm, ds, cfg, scorer=P.PixelScorer(), spec=SIM, log=lambda *_: None)  # noqa: E731
+    two, one = as_process_0_of_2(run), run()
+    assert two.pop("timing")["episodes_per_call"] == one.pop("timing")["episodes_per_call"] == 1
+    assert two == one and len(one["per_episode"]["hit"]) == 3
+
+
 def test_mwm_eval_rank_command(tmp_path):
     from data_tools.synth import synthesize
     from mwmjax.cli import main

@@ -201,6 +201,21 @@ def test_eval_plan(wm, ds, tmp_path):
     assert {"plan.json", "plan.md", "plan_candidates_0.png", "plan_paths_0.png"} <= files
 
 
+def test_eval_plan_split_over_two_processes_is_the_one_process_eval(wm, ds, tmp_path, as_process_0_of_2):
+    """Process 0 of 2 plans batch 0 of 3, process 1 batches 1 and 2 (each with its batch's key)
+    and draws episode 2's figures: the gathered results and process 0's figures are one
+    process's (timings apart)."""
+    def run(out):
+        return E.eval_plan(wm, ds, CEM, scorer=P.PixelScorer(), batch_size=1, max_samples=3, figures=2,
+                           out_dir=out, spec=SIM, log=lambda *_: None)
+
+    two, one = as_process_0_of_2(lambda: run(tmp_path / "two")), run(tmp_path / "one")
+    assert two.pop("timing")["episodes_per_call"] == one.pop("timing")["episodes_per_call"] == 1
+    assert two == one and len(one["per_episode"]["ate"]) == 3 and len(one["figures"]) == 4
+    for f in one["figures"]:
+        assert (tmp_path / "two" / f).read_bytes() == (tmp_path / "one" / f).read_bytes(), f
+
+
 def test_execute_follows_a_true_path_exactly():
     world = make_world(0, WCFG)
     ep = E.nav_episodes(world, E.NavConfig(episodes=2, traj_len=24), 4, 4)
