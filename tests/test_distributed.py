@@ -99,6 +99,17 @@ def test_launch_flags_are_checked_when_parsed(tmp_path, capsys, args, words):
         assert words in capsys.readouterr().err
 
 
+def test_eval_nav_refuses_a_run_of_several_processes(tmp_path, capsys, monkeypatch):
+    """`mwm eval nav` runs as one process: started as one of several (here by the environment),
+    it says so before anything loads, instead of every process writing the same report."""
+    for var, value in {"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "0"}.items():
+        monkeypatch.setenv(var, value)
+    (tmp_path / "m.safetensors").write_bytes(b"")  # never read
+    assert main(["eval", "nav", "--model", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / "nav")]) == 2
+    assert "`mwm eval nav` runs as one process" in capsys.readouterr().err
+    assert not (tmp_path / "nav").exists()
+
+
 # ------------------------------------------------------------------ the pieces, in one process
 def test_each_process_builds_its_rows_of_the_batches_one_process_builds():
     """Two processes' iterators, each building its half of every batch, give the batches of one

@@ -297,11 +297,17 @@ def run_rank(a) -> int:
 def run_nav(a) -> int:
     import dataclasses
 
+    from mwmjax import distributed
     from mwmjax import evaluate as E
+    from mwmjax.errors import MWMError
     from mwmjax.plan import LPIPSScorer
     from mwmjax.sim.world import WorldConfig
 
     nav, cem = E.NavConfig(seed=a.seed, **O.given(a, NAV_OPTIONS)), cem_config(a)
+    if distributed.plan(distributed.Launch()) is not None:  # each process would run every episode and write
+        raise MWMError("`mwm eval nav` runs as one process (it plans all its episodes in one batch; "
+                       "docs/distributed.md): start it once, without JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES "
+                       "and JAX_PROCESS_ID, and not under a launcher of several tasks")
     world_cfg = WorldConfig(**O.given(a, {"world_size": "size"}))
     if a.synth_data:
         from mwmjax.sim.synth import load_world
