@@ -166,9 +166,14 @@ PORTS = _ports()
 
 def _env(devices: int) -> dict:
     """This test process's environment (its XLA flags and compile cache, tests/conftest.py)
-    with `devices` host CPU devices and this checkout first on the path."""
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f]
-    return {**os.environ, "XLA_FLAGS": " ".join(flags + [f"--xla_force_host_platform_device_count={devices}"]),
+    with `devices` host CPU devices, LLVM's optimisation level 0 and this checkout first on the
+    path. (These processes compile a training step or an evaluation and run it once or twice:
+    compiling is nearly all their time, and level 0 takes a quarter less of it than level 1.
+    Every process compared compiles at the same level.)"""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "device_count" not in f
+             and "xla_backend_optimization_level" not in f]
+    flags += [f"--xla_force_host_platform_device_count={devices}", "--xla_backend_optimization_level=0"]
+    return {**os.environ, "XLA_FLAGS": " ".join(flags),
             "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), "PYTHONUNBUFFERED": "1"}
 
 
