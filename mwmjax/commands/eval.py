@@ -178,6 +178,7 @@ def register(sub):
     pl.add_argument("--figures", type=int, help="episodes drawn as figures")
     add_out_arg(pl)
     add_cem_args(pl, "benchmark")
+    O.add_launch_args(pl)
     O.link_defaults(pl, "mwmjax.evaluate:eval_plan", _shown(PLAN_OPTIONS, "max_samples"))
     pl.set_defaults(func=run_plan)
 
@@ -196,6 +197,7 @@ def register(sub):
     rk.add_argument("--chunk", type=int, help="candidates per model call (0 = all)")
     rk.add_argument("--context", choices=CONTEXTS, help="rollout context: latents, or decode-clip-re-encode (NWM)")
     add_out_arg(rk)
+    O.add_launch_args(rk)
     O.link_defaults(rk, "mwmjax.evaluate:RankEvalConfig", _shown(RANK_OPTIONS, "max_samples"))
     rk.set_defaults(func=run_rank)
 
@@ -255,10 +257,12 @@ def run_rollout(a) -> int:
 
 
 def run_plan(a) -> int:
+    from mwmjax import distributed
     from mwmjax import evaluate as E
     from mwmjax.planning.scorers import LPIPSScorer
 
     cem = cem_config(a)
+    O.launch(a)
     params, cfg, src = load_lpips(a)
     wm = load_model(a)
     ds, spec = _open_data(a, wm)
@@ -266,11 +270,13 @@ def run_plan(a) -> int:
                       model_name=a.model.text,
                       **O.given(a, PLAN_OPTIONS))
     res["lpips_weights"] = src
-    E.write_json(f"{a.out}/plan.json", res)
+    if distributed.is_writer():
+        E.write_json(f"{a.out}/plan.json", res)
     return _done(res, a.out, "plan")
 
 
 def run_rank(a) -> int:
+    from mwmjax import distributed
     from mwmjax import evaluate as E
     from mwmjax.planning.rank import RankConfig
     from mwmjax.planning.scorers import LPIPSScorer
@@ -278,23 +284,31 @@ def run_rank(a) -> int:
     kw = O.given(a, RANK_OPTIONS)
     rank = RankConfig(**{k.removeprefix("rank."): kw.pop(k) for k in list(kw) if k.startswith("rank.")})
     rc = E.RankEvalConfig(seed=a.seed, rank=rank, **kw)
+    O.launch(a)
     params, cfg, src = load_lpips(a)
     wm = load_model(a)
     ds, spec = _open_data(a, wm)
     res = E.eval_rank(wm, ds, rc, scorer=LPIPSScorer(params, cfg), out_dir=a.out, spec=spec)
     res["lpips_weights"] = src
-    E.write_json(f"{a.out}/rank.json", res)
+    if distributed.is_writer():
+        E.write_json(f"{a.out}/rank.json", res)
     return _done(res, a.out, "rank")
 
 
 def run_nav(a) -> int:
     import dataclasses
 
+    from mwmjax import distributed
     from mwmjax import evaluate as E
+    from mwmjax.errors import MWMError
     from mwmjax.planning.scorers import LPIPSScorer
     from mwmjax.sim.world import WorldConfig
 
     nav, cem = E.NavConfig(seed=a.seed, **O.given(a, NAV_OPTIONS)), cem_config(a)
+    if distributed.plan(distributed.Launch()) is not None:  # each process would run every episode and write
+        raise MWMError("`mwm eval nav` runs as one process (it plans all its episodes in one batch; "
+                       "docs/distributed.md): start it once, without JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES "
+                       "and JAX_PROCESS_ID, and not under a launcher of several tasks")
     world_cfg = WorldConfig(**O.given(a, {"world_size": "size"}))
     if a.synth_data:
         from mwmjax.sim.synth import load_world
