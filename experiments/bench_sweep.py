@@ -67,13 +67,13 @@ def _problem(model: str, runs: int, use_acc: bool):
         shared = acc.Frozen(params, None, init_lpips(jax.random.PRNGKey(1), lc))
         states = [acc.init_state(k, params, cfg) for k in keys]
         batches = [_batch(k, ctx, acc_b, 8, True) for k in keys]
-        hypers = [acc.ACCHypers.of(dataclasses.replace(cfg, lr=float(lr))) for lr in lrs]
+        hypers = [dataclasses.replace(cfg, lr=float(lr)).hypers() for lr in lrs]
         return acc.acc_step, setup, shared, states, batches, hypers, acc.make_acc_step
     cfg = stage1.Stage1Config(batch_size=b, lr=3e-4, clip_norm=10.0, ema_decay=0.995)  # the demo's Stage I
     setup = stage1.Stage1Setup(mcfg, tok, cfg)
     states = [stage1.init_state(cdit.init(k, mcfg)) for k in keys]
     batches = [_batch(k, ctx, b, g, False) for k in keys]
-    hypers = [stage1.Stage1Hypers.of(dataclasses.replace(cfg, lr=float(lr))) for lr in lrs]
+    hypers = [dataclasses.replace(cfg, lr=float(lr)).hypers() for lr in lrs]
     return stage1.train_step, setup, None, states, batches, hypers, stage1.make_train_step
 
 
@@ -94,7 +94,7 @@ def end_to_end(runs: int, steps: int) -> None:
         t_sweep = time.perf_counter() - t0
         t0 = time.perf_counter()
         for r in sweep.plan(cfg, grid, 1):
-            loop.run_stage1(r.cfg, Path(tmp) / r.name, max_steps=steps, progress=False)
+            loop.train("stage1", r.cfg, Path(tmp) / r.name, max_steps=steps, progress=False)
         t_seq = time.perf_counter() - t0
     print(f"backend: {jax.default_backend()}; tiny_stage1.yaml, {runs} runs × {steps} steps, wall clock in all\n")
     print("| way | compilations | seconds | run-steps/s |")

@@ -26,6 +26,7 @@ from mwmjax import checkpoints  # noqa: E402
 from mwmjax import evaluate as E  # noqa: E402
 from mwmjax.errors import MWMError  # noqa: E402
 from mwmjax.model import WorldModel, load_model  # noqa: E402
+from mwmjax.tokenizer import resolve_tokenizer  # noqa: E402
 from mwmjax.train import config as C  # noqa: E402
 
 
@@ -38,7 +39,7 @@ def world_model(path) -> tuple[WorldModel, str]:
     if meta.get("stage") != "stage1":
         raise MWMError(f"{path} holds a {meta.get('stage')!r} checkpoint; pass a Stage I run folder or a model file")
     rc = C.load_config(meta["config"])
-    tok_params, tok_cfg = C.tokenizer(rc)
+    tok_params, tok_cfg = resolve_tokenizer(rc.tokenizer)
     ema = jax.tree_util.tree_map(jnp.asarray, tree["state"]["ema"])
     return WorldModel(ema, rc.model, tok_params, tok_cfg, C.dataset_spec(rc)), f"{path} (EMA at step {meta['step']})"
 

@@ -115,15 +115,15 @@ def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict
         if i:  # each phase continues from the one before
             vc = with_value(vc, "vae.init", runs[f"vae{i - 1}"])
         log(f"demo: tokenizer phase {i + 1} of {len(st.vae_configs)} ({name}, {steps or vc.vae.steps} steps)")
-        runs[f"vae{i}"] = loop.run_vae(vc, out / f"vae{i}", max_steps=steps, progress=progress)["model"]
+        runs[f"vae{i}"] = loop.train("vae", vc, out / f"vae{i}", max_steps=steps, progress=progress)["model"]
     s1, ac = _own_latents(s1, out / "stage1_latents.npz"), _own_latents(ac, out / "acc_latents.npz")
     if st.vae_configs:  # Stage I embeds this tokenizer in its model file; ACC uses the model's
         s1 = with_value(s1, "tokenizer.vae_path", runs[f"vae{len(st.vae_configs) - 1}"])
     log(f"demo: Stage I training ({s1.train.steps} steps in the config, running {st.stage1_steps or 'all'})")
-    r1 = loop.run_stage1(s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
+    r1 = loop.train("stage1", s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
     log("demo: ACC + ICSD post-training (LPIPS loss)")
-    r2 = loop.run_acc(with_value(ac, "init.world_model", r1["model"]), out / "acc", max_steps=st.acc_steps,
-                      progress=progress)
+    r2 = loop.train("acc", with_value(ac, "init.world_model", r1["model"]), out / "acc", max_steps=st.acc_steps,
+                    progress=progress)
     runs.update(stage1=str(out / "stage1"), acc=str(out / "acc"))
     return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "_runs": runs}
 

@@ -151,8 +151,8 @@ def test_info_prints_architecture_tokenizer_dataset_training_and_checksums(tmp_p
 
 def test_a_run_config_takes_a_shipped_name_as_its_base():
     from mwmjax.config import override
-    from mwmjax.train import loop
+    from mwmjax.train.builders import base_model
     from mwmjax.train.config import load_config
 
     cfg = override(load_config("world64_acc"), "init.world_model=world64:stage1")
-    assert_bit_equal(loop._base_model(cfg), load_model(W64)[0])
+    assert_bit_equal(base_model(cfg.init, cfg.model, cfg.tokenizer, cfg.data.dataset), load_model(W64)[0])

@@ -392,7 +392,7 @@ def test_two_processes_post_train_acc_as_one_process(tmp_path):
 
     from mwmjax.train import loop
 
-    loop.run_stage1(TINY, tmp_path / "base", max_steps=1, progress=False)
+    loop.train("stage1", TINY, tmp_path / "base", max_steps=1, progress=False)
     cfg = yaml.safe_load(TINY.read_text()) | {"stage": "acc", "init": {"world_model": str(tmp_path / "base" /
                                                                                         "model.safetensors")}}
     cfg["data"] |= {"num_future": 3, "window": 4}

@@ -232,7 +232,7 @@ def test_a_sweep_freezes_the_diverged_run_and_the_others_go_on(tmp_path):
     assert table[3e-4]["n"] == 1 and table[3e-4]["diverged"] == []
     assert "diverged" in (out / "sweep.md").read_text()
     # the stacked run equals the same run alone (the diverged neighbour changed nothing)
-    solo = loop.run_stage1(override(base, "train.lr=3e-4"), tmp_path / "solo", max_steps=4, progress=False)
+    solo = loop.train("stage1", override(base, "train.lr=3e-4"), tmp_path / "solo", max_steps=4, progress=False)
     assert math.isclose(good["final"]["loss"], solo["last"]["loss"], rel_tol=1e-5)
 
 

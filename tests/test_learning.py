@@ -93,7 +93,7 @@ def test_stage1_step_reports_its_metrics_and_reads_every_setting_from_hypers(sta
     new, m = step(state, batch, key, None)
     assert set(m) == {"loss", "mse", "vb", "grad_norm", "lr"} and float(m["lr"]) == pytest.approx(S1.lr)
     assert float(m["grad_norm"]) > 0 and float(m["mse"]) > 0
-    h = stage1.Stage1Hypers.of(S1)
+    h = S1.hypers()
     assert _same(step(state, batch, key, None, h)[0], new)  # the config's own values: the same update
     still, m0 = step(state, batch, key, None, dataclasses.replace(h, lr=np.float32(0.0)))
     assert float(m0["lr"]) == 0.0 and _same(still["params"], state["params"])
@@ -142,10 +142,10 @@ def test_compiled_steps_donate_the_training_state_not_the_batch():
 
 
 def test_stage1_hypers_carry_each_setting_in_its_own_field():
-    h = stage1.Stage1Hypers.of(stage1.Stage1Config(lr=1e-3, weight_decay=0.02, clip_norm=None, ema_decay=0.99))
+    h = stage1.Stage1Config(lr=1e-3, weight_decay=0.02, clip_norm=None, ema_decay=0.99).hypers()
     assert (h.lr, h.weight_decay, h.clip_norm, h.ema_decay) == (np.float32(1e-3), np.float32(0.02), np.inf, np.float32(0.99))
     assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.ema_decay))
-    assert stage1.Stage1Hypers.of(stage1.Stage1Config(clip_norm=3.0)).clip_norm == np.float32(3.0)
+    assert stage1.Stage1Config(clip_norm=3.0).hypers().clip_norm == np.float32(3.0)
 
 
 def test_learning_rate_scales_the_base_it_is_given():
@@ -273,7 +273,7 @@ def test_acc_step_reports_its_metrics_and_reads_every_setting_from_hypers(demo_a
     new, m = step(state, batch, key, frozen)
     assert set(m) == {"loss", "latent_mse", "k", "grad_norm", "lr"} and float(m["lr"]) == pytest.approx(c.lr)
     assert float(m["grad_norm"]) > 0 and float(m["latent_mse"]) > 0
-    h = acc.ACCHypers.of(c)
+    h = c.hypers()
     assert _same(step(state, batch, key, frozen, h)[0]["lora"], new["lora"])
     still, m0 = step(state, batch, key, frozen, dataclasses.replace(h, lr=np.float32(0.0)))
     assert float(m0["lr"]) == 0.0 and _same(still["lora"], state["lora"])
@@ -287,10 +287,10 @@ def test_acc_step_reports_its_metrics_and_reads_every_setting_from_hypers(demo_a
 
 def test_acc_hypers_carry_each_setting_in_its_own_field():
     c = acc.ACCConfig(lr=1e-3, weight_decay=0.02, clip_norm=5.0, lora=lora.LoRAConfig(r=8, alpha=2))
-    h = acc.ACCHypers.of(c)
+    h = c.hypers()
     assert (h.lr, h.weight_decay, h.clip_norm, h.lora_scale) == (np.float32(1e-3), np.float32(0.02), 5.0, np.float32(0.25))
     assert all(isinstance(v, np.float32) for v in (h.lr, h.weight_decay, h.clip_norm, h.lora_scale))
-    assert acc.ACCHypers.of(dataclasses.replace(c, clip_norm=None)).clip_norm == np.inf  # no clipping
+    assert dataclasses.replace(c, clip_norm=None).hypers().clip_norm == np.inf  # no clipping
 
 
 # ============================================================================ the truncation index

@@ -124,7 +124,7 @@ def test_stage1_sweep_runs_are_the_solo_runs(tmp_path):
     assert [t["n"] for t in written["table"]] == [2, 2] and "± " in (tmp_path / "sw" / "sweep.md").read_text()
     for r in summary["runs"][1:3]:  # one differs from run 0 by its seed, the other by its learning rate
         solo = tmp_path / f"solo_{r['name']}"
-        loop.run_stage1(override(cfg, f"train.lr={r['overrides']['train.lr']}", f"seed={r['seed']}"), solo,
+        loop.train("stage1", override(cfg, f"train.lr={r['overrides']['train.lr']}", f"seed={r['seed']}"), solo,
                         max_steps=STEPS, progress=False)
         _assert_same_run(tmp_path / "sw" / "runs" / r["name"], solo)
         assert r["final"]["loss"] == _rows(tmp_path / "sw" / "runs" / r["name"])[-1]["loss"]
@@ -180,7 +180,7 @@ def test_sweep_resume_is_exact(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def base_model(tmp_path_factory):
     d = tmp_path_factory.mktemp("base")
-    loop.run_stage1(TINY, d, max_steps=2, progress=False)
+    loop.train("stage1", TINY, d, max_steps=2, progress=False)
     return d / "model.safetensors"
 
 
@@ -198,7 +198,7 @@ def test_acc_sweep_runs_are_the_solo_runs(tmp_path, base_model):
     assert s["compiles"] == 1 and len(s["runs"]) == 4
     for r in (s["runs"][1], s["runs"][2]):
         solo = tmp_path / f"solo_{r['name']}"
-        loop.run_acc(override(cfg, f"acc.lora.alpha={r['overrides']['acc.lora.alpha']}", f"seed={r['seed']}"), solo,
+        loop.train("acc", override(cfg, f"acc.lora.alpha={r['overrides']['acc.lora.alpha']}", f"seed={r['seed']}"), solo,
                      progress=False)
         _assert_same_run(tmp_path / "sw" / "runs" / r["name"], solo, metrics=("loss", "latent_mse", "k", "grad_norm"))
         assert (tmp_path / "sw" / "runs" / r["name"] / "adapter" / "adapter_config.json").exists()

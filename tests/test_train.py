@@ -34,9 +34,9 @@ def _state(run):
 @pytest.mark.long
 def test_resume_is_bit_for_bit(tmp_path):
     straight, split = tmp_path / "straight", tmp_path / "split"
-    loop.run_stage1(TINY, straight, max_steps=6, progress=False)
-    loop.run_stage1(TINY, split, max_steps=3, progress=False)
-    loop.run_stage1(TINY, split, max_steps=6, resume=True, progress=False)
+    loop.train("stage1", TINY, straight, max_steps=6, progress=False)
+    loop.train("stage1", TINY, split, max_steps=3, progress=False)
+    loop.train("stage1", TINY, split, max_steps=6, resume=True, progress=False)
     assert len(_losses(straight)) == 6
     assert _losses(split) == _losses(straight)
     (a, meta_a), (b, meta_b) = _state(straight), _state(split)
@@ -53,7 +53,7 @@ def test_sigterm_checkpoints_the_step_and_resume_continues_bit_for_bit(tmp_path,
     """A preempted job (SIGTERM) finishes its step, writes a checkpoint off the ckpt_every grid and
     stops with an error naming --resume; resuming ends where the uninterrupted run ends."""
     straight, split = tmp_path / "straight", tmp_path / "split"
-    loop.run_stage1(TINY, straight, max_steps=6, progress=False)
+    loop.train("stage1", TINY, straight, max_steps=6, progress=False)
     write = loop.append_jsonl
 
     def preempt(path, row):
@@ -64,11 +64,11 @@ def test_sigterm_checkpoints_the_step_and_resume_continues_bit_for_bit(tmp_path,
     monkeypatch.setattr(loop, "append_jsonl", preempt)
     before = signal.getsignal(signal.SIGTERM)
     with pytest.raises(MWMError, match=r"stopped by SIGTERM after step 3 of 6.*--resume"):
-        loop.run_stage1(TINY, split, max_steps=6, progress=False)
+        loop.train("stage1", TINY, split, max_steps=6, progress=False)
     monkeypatch.setattr(loop, "append_jsonl", write)
     assert signal.getsignal(signal.SIGTERM) is before  # the handler is gone with the run
     assert _state(split)[1]["step"] == 3  # ckpt_every is 10: this checkpoint is the stop's
-    loop.run_stage1(TINY, split, max_steps=6, resume=True, progress=False)
+    loop.train("stage1", TINY, split, max_steps=6, resume=True, progress=False)
     assert _losses(split) == _losses(straight)
     a, b = _state(straight)[0], _state(split)[0]
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
@@ -77,56 +77,56 @@ def test_sigterm_checkpoints_the_step_and_resume_continues_bit_for_bit(tmp_path,
 
 def test_bad_checkpoints_are_refused(tmp_path):
     run = tmp_path / "run"
-    loop.run_stage1(TINY, run, max_steps=2, progress=False)
+    loop.train("stage1", TINY, run, max_steps=2, progress=False)
     cfg = override(load_config(TINY), "train.lr=1.0")
     with pytest.raises(MWMError, match="different config"):
-        loop.run_stage1(cfg, run, max_steps=4, resume=True, progress=False)
+        loop.train("stage1", cfg, run, max_steps=4, resume=True, progress=False)
     with pytest.raises(MWMError, match="stage1"):
-        loop.run_acc(override(with_value(load_config(TINY), "init.world_model", str(run / "model.safetensors")),
+        loop.train("acc", override(with_value(load_config(TINY), "init.world_model", str(run / "model.safetensors")),
                               "acc.loss=l2", "acc.steps=2"), run, resume=True, progress=False)
     ck = run / "checkpoint.safetensors"
     good = ck.read_bytes()
     ck.write_bytes(good[: len(good) // 2])
     with pytest.raises(MWMError, match="corrupt"):
-        loop.run_stage1(TINY, run, max_steps=4, resume=True, progress=False)
+        loop.train("stage1", TINY, run, max_steps=4, resume=True, progress=False)
     with pytest.raises(MWMError, match="no checkpoint"):
-        loop.run_stage1(TINY, tmp_path / "empty", resume=True, progress=False)
+        loop.train("stage1", TINY, tmp_path / "empty", resume=True, progress=False)
 
 
 def test_resume_fills_in_config_fields_added_since_the_checkpoint(tmp_path):
     """A checkpoint whose saved config lacks a field (written before the field existed) resumes
     when the run uses that field's default; a saved config this version cannot read is refused."""
     run = tmp_path / "run"
-    loop.run_stage1(TINY, run, max_steps=2, progress=False)
+    loop.train("stage1", TINY, run, max_steps=2, progress=False)
     ck = run / "checkpoint.safetensors"
     tree, meta = load_tree(ck)
     del meta["config"]["train"]["fsdp"]  # as a version without the field wrote it
     save_tree(ck, tree, metadata=meta)
-    loop.run_stage1(TINY, run, max_steps=3, resume=True, progress=False)
+    loop.train("stage1", TINY, run, max_steps=3, resume=True, progress=False)
     assert _state(run)[1]["step"] == 3
     with pytest.raises(MWMError, match="different config"):  # a missing field whose default the run does not use
-        loop.run_stage1(override(load_config(TINY), "train.fsdp=true"), run, max_steps=4, resume=True, progress=False)
+        loop.train("stage1", override(load_config(TINY), "train.fsdp=true"), run, max_steps=4, resume=True, progress=False)
     tree, meta = load_tree(ck)
     meta["config"]["train"]["no_such_field"] = 1
     save_tree(ck, tree, metadata=meta)
     with pytest.raises(MWMError, match="cannot read"):
-        loop.run_stage1(TINY, run, max_steps=4, resume=True, progress=False)
+        loop.train("stage1", TINY, run, max_steps=4, resume=True, progress=False)
 
 
 @pytest.mark.long
 def test_acc_runner_end_to_end_and_resume(tmp_path):
     base = tmp_path / "base"
-    loop.run_stage1(TINY, base, max_steps=2, progress=False)
+    loop.train("stage1", TINY, base, max_steps=2, progress=False)
     cfg = with_value(load_config(TINY), "init.world_model", str(base / "model.safetensors"))
     cfg = override(cfg, "data.num_future=3", "data.window=4", "acc.batch_size=2", "acc.steps=4", "acc.loss=l2",
                    "acc.lr=1e-3", "acc.lora.r=4", "acc.lora.alpha=4", "acc.lora.dropout=0.1", "log.every=1",
                    "log.ckpt_every=2", "log.sample_every=4")
     straight, split = tmp_path / "acc", tmp_path / "acc_split"
-    out = loop.run_acc(cfg, straight, progress=False)
+    out = loop.train("acc", cfg, straight, progress=False)
     assert out["step"] == 4 and np.isfinite(out["last"]["loss"])
     assert (straight / "adapter" / "adapter_model.safetensors").exists() and (straight / "samples" / "step_000004.png").exists()
-    loop.run_acc(cfg, split, max_steps=2, progress=False)
-    loop.run_acc(cfg, split, resume=True, progress=False)
+    loop.train("acc", cfg, split, max_steps=2, progress=False)
+    loop.train("acc", cfg, split, resume=True, progress=False)
     assert _losses(split) == _losses(straight)
     merged, extra = load_model(straight / "model.safetensors")
     backbone, _ = load_model(base / "model.safetensors")
@@ -158,7 +158,7 @@ cfg = load_config(sys.argv[1])
 outs = {}
 for devices, fsdp in ((1, False), (4, False), (4, True)):
     c = override(cfg, f"train.devices={devices}", f"train.fsdp={fsdp}")
-    r = loop.run_stage1(c, sys.argv[2] + f"/d{devices}{fsdp}", max_steps=3, progress=False)
+    r = loop.train("stage1", c, sys.argv[2] + f"/d{devices}{fsdp}", max_steps=3, progress=False)
     outs[(devices, fsdp)] = jax.tree_util.tree_leaves(jax.device_get(r["state"]["params"]))
 for k in ((4, False), (4, True)):
     for a, b in zip(outs[(1, False)], outs[k]):
@@ -185,17 +185,17 @@ def test_pre_encoded_latents_train_exactly_as_images(tmp_path):
 
     cache = tmp_path / "latents.npz"
     plain, cached = tmp_path / "plain", tmp_path / "cached"
-    loop.run_stage1(TINY, plain, max_steps=3, progress=False)
+    loop.train("stage1", TINY, plain, max_steps=3, progress=False)
     cfg = override(load_config(TINY), f"data.latents={cache}", "log.sample_every=3")
-    loop.run_stage1(cfg, cached, max_steps=3, progress=False)
+    loop.train("stage1", cfg, cached, max_steps=3, progress=False)
     np.testing.assert_allclose(_losses(cached), _losses(plain), rtol=1e-5)
     assert (cached / "samples" / "step_000003.png").exists()
     lds, tag = load_latents(cache)
     assert lds.latent_shape == (16, 16, 3) and tag["tokenizer"]["pool"] == 2
     stamp = cache.stat().st_mtime_ns
-    loop.run_stage1(cfg, tmp_path / "again", max_steps=1, progress=False)
+    loop.train("stage1", cfg, tmp_path / "again", max_steps=1, progress=False)
     assert cache.stat().st_mtime_ns == stamp  # reused
-    loop.run_stage1(override(cfg, "tokenizer.scale=0.5"), tmp_path / "other", max_steps=1, progress=False)
+    loop.train("stage1", override(cfg, "tokenizer.scale=0.5"), tmp_path / "other", max_steps=1, progress=False)
     assert cache.stat().st_mtime_ns != stamp and load_latents(cache)[1]["tokenizer"]["scale"] == 0.5
 
     acc_cfg = override(with_value(load_config(TINY), "init.world_model", str(plain / "model.safetensors")),
@@ -203,8 +203,8 @@ def test_pre_encoded_latents_train_exactly_as_images(tmp_path):
                        "acc.lora.r=4", "log.every=1")
     # (with the LPIPS loss the targets would differ by design: from latents they are the decoded
     # latents, as MWM's code compares, instead of the full-resolution frames)
-    loop.run_acc(acc_cfg, tmp_path / "acc_plain", progress=False)
-    loop.run_acc(override(acc_cfg, f"data.latents={tmp_path / 'acc_latents.npz'}"), tmp_path / "acc_cached", progress=False)
+    loop.train("acc", acc_cfg, tmp_path / "acc_plain", progress=False)
+    loop.train("acc", override(acc_cfg, f"data.latents={tmp_path / 'acc_latents.npz'}"), tmp_path / "acc_cached", progress=False)
     np.testing.assert_allclose(_losses(tmp_path / "acc_cached"), _losses(tmp_path / "acc_plain"), rtol=1e-4)
 
 
@@ -214,7 +214,7 @@ def test_eval_script_reads_a_runs_ema_while_it_trains(tmp_path):
     from experiments.eval_vs_copy import world_model
 
     run = tmp_path / "run"
-    loop.run_stage1(TINY, run, max_steps=2, progress=False)
+    loop.train("stage1", TINY, run, max_steps=2, progress=False)
     from_run, what = world_model(run)
     saved, _ = load_model(run / "model.safetensors")
     assert "EMA at step 2" in what and from_run.cfg == saved.cfg and from_run.spec == saved.spec

@@ -86,7 +86,7 @@ def test_run_vae_end_to_end_writes_a_diffusers_folder_load_vae_reads(tmp_path):
             "vae": {"arch": {"block_out_channels": [8, 8], "layers_per_block": 1, "norm_num_groups": 4},
                     "batch_size": 2, "steps": 4, "crop": 16, "lr": 1e-3, "warmup": 1, "lpips_weight": 0.0,
                     "fit_frames": 16, "eval_frames": 8}}
-    out = loop.run_vae(base, tmp_path / "a", progress=False)
+    out = loop.train("vae", base, tmp_path / "a", progress=False)
     folder = Path(out["model"])
     params, cfg = vae.load_vae(folder)
     assert cfg.block_out_channels == (8, 8) and cfg.shift_factor is not None and cfg.scaling_factor > 0
@@ -102,9 +102,9 @@ def test_run_vae_end_to_end_writes_a_diffusers_folder_load_vae_reads(tmp_path):
 
     # phase 2 continues from the folder on whole frames; 1 step, checkpoint, resume for the 2nd
     phase2 = {**base, "vae": {**base["vae"], "init": str(folder), "crop": None, "steps": 2}}
-    full = loop.run_vae(phase2, tmp_path / "b", progress=False)
-    loop.run_vae(phase2, tmp_path / "c", max_steps=1, progress=False)
-    resumed = loop.run_vae(phase2, tmp_path / "c", resume=True, progress=False)
+    full = loop.train("vae", phase2, tmp_path / "b", progress=False)
+    loop.train("vae", phase2, tmp_path / "c", max_steps=1, progress=False)
+    resumed = loop.train("vae", phase2, tmp_path / "c", resume=True, progress=False)
     for a, b in zip(jax.tree_util.tree_leaves(full["state"]["params"]), jax.tree_util.tree_leaves(resumed["state"]["params"])):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 

@@ -6,13 +6,16 @@ import json
 
 from mwmjax.commands import options as O
 from mwmjax.commands.train import CONFIG_HELP, add_run_flags
+from mwmjax.train.stages import STAGES
 
 
 def register(sub):
     p = sub.add_parser("sweep", help="train a grid of settings x seeds as stacked runs, one compiled step per group")
     ssub = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
-    for stage, help_ in (("stage1", "Stage I runs"), ("acc", "ACC + ICSD post-training runs")):
-        q = ssub.add_parser(stage, help=help_)
+    for stage, entry in STAGES.items():
+        if entry.sweep is None:
+            continue
+        q = ssub.add_parser(stage, help=entry.sweep)
         q.add_argument("--config", required=True, metavar="CONFIG", help="base " + CONFIG_HELP)
         q.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
                        help="a setting and its values; several --grid make the product, e.g. train.lr=3e-4,1e-3")

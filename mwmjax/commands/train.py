@@ -5,6 +5,7 @@ from __future__ import annotations
 from importlib import resources
 
 from mwmjax.commands import options as O
+from mwmjax.train.stages import STAGES
 
 CONFIG_HELP = ("run config: a YAML file (see experiments/configs/) or a shipped one by name ("
                + ", ".join(sorted(p.name[:-5] for p in (resources.files("mwmjax") / "configs").iterdir()
@@ -16,10 +17,8 @@ SET_HELP = ("override a config value (YAML syntax), e.g. acc.lr=1e-4 or acc.lora
 def register(sub):
     p = sub.add_parser("train", help="Stage I pretraining, Stage II ACC + ICSD post-training, or the VAE tokenizer")
     tsub = p.add_subparsers(dest="stage", metavar="STAGE", required=True)
-    for stage, help_ in (("stage1", "teacher-forced diffusion pretraining of the CDiT"),
-                         ("acc", "ACC + ICSD post-training of LoRA adapters on a frozen base model"),
-                         ("vae", "an SD-VAE-architecture tokenizer (L1 + LPIPS + KL), written as a diffusers folder")):
-        q = tsub.add_parser(stage, help=help_)
+    for stage, entry in STAGES.items():
+        q = tsub.add_parser(stage, help=entry.summary)
         q.add_argument("--config", required=True, metavar="CONFIG", help=CONFIG_HELP)
         q.add_argument("--out", type=O.out_dir, required=True,
                        help="run directory (checkpoints, metrics.jsonl, samples/, model)")
@@ -47,9 +46,7 @@ def add_run_flags(q, stop: str, events: str) -> None:
 
 def flag_settings(args) -> list[str]:
     """`--on-nonfinite` (in the stage's config section) and `--log` as `--set` values; none for flags not given."""
-    from mwmjax.train.loop import SECTIONS
-
-    out = [] if args.on_nonfinite is None else [f"{SECTIONS[args.stage]}.on_nonfinite={args.on_nonfinite}"]
+    out = [] if args.on_nonfinite is None else [f"{STAGES[args.stage].section}.on_nonfinite={args.on_nonfinite}"]
     return out + [f"log.{sink}=true" for sink in dict.fromkeys(args.log)]
 
 
@@ -66,8 +63,7 @@ def run(args) -> int:
         raise MWMError(f"{args.config} is a {cfg.stage!r} config; run it with `mwm train {cfg.stage}`")
     cfg = override(cfg, *args.set, *flag_settings(args))
     O.launch(args)
-    fn = {"stage1": loop.run_stage1, "acc": loop.run_acc, "vae": loop.run_vae}[args.stage]
-    out = fn(cfg, args.out, resume=args.resume, max_steps=args.steps, progress=not args.no_progress)
+    out = loop.train(args.stage, cfg, args.out, resume=args.resume, max_steps=args.steps, progress=not args.no_progress)
     tag = {"process": distributed.process_index()} if distributed.process_count() > 1 else {}
     print(json_text({**tag, "step": out["step"], "model": out["model"], "compile_s": round(out["compile_s"], 2),
                      **{k: round(v, 6) for k, v in out["last"].items()}}))

@@ -20,7 +20,7 @@ Batch: obs_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H,
 or target_latents (B, N, h, w, c) (decoded through the tokenizer, as the reference does);
 actions (B, N, 3); rel_t (B, N).
 
-The step reads its float settings from `ACCHypers` (traced: learning rate, weight decay, clip
+The step reads its float settings as traced values (`ACCConfig.hypers()`: learning rate, weight decay, clip
 norm, the LoRA scale α/r), so one compiled step serves any of their values and
 `mwmjax.train.sweep` vmaps it over runs. The truncation subset changes the schedule's length, so
 it is a program choice (a sweep over it compiles one step per subset).
@@ -32,17 +32,17 @@ The step's inputs come in three bundles: `ACCSetup` (the static configs it is co
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mwmjax import cdit, lora, optim
 from mwmjax import diffusion as D
 from mwmjax.lpips import LPIPSConfig, lpips
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 from mwmjax.train import guard
+from mwmjax.train.stage import Hypers
 
 CONTEXT_STATES = ("ic", "x0")
 LOSSES = ("lpips", "l1", "l2")
@@ -88,6 +88,10 @@ class ACCConfig:
     def adamw(self) -> optim.AdamWConfig:
         return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
 
+    def hypers(self) -> Hypers:
+        """The settings the step reads as traced values: lr, weight decay, clip norm, the LoRA scale α/r."""
+        return Hypers.of(self, lora_scale=self.lora.scale)
+
     def schedule(self) -> D.Schedule:
         """The truncation subset's schedule (k indexes it)."""
         if self.subset == "reference":
@@ -107,27 +111,6 @@ class ACCSetup:
     tokenizer: TokenizerConfig
     acc: ACCConfig
     lpips: LPIPSConfig = LPIPSConfig()
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class ACCHypers:
-    """The ACC settings the step reads as traced values: () float32 each ((K,) stacked in a
-    sweep). clip_norm is read only when acc.clip_norm is set; lora_scale is α/r (r, a shape, is
-    static). `PATHS`: the config key each field follows."""
-
-    lr: Any
-    weight_decay: Any
-    clip_norm: Any
-    lora_scale: Any
-
-    PATHS: ClassVar[dict[str, str]] = {"lr": "acc.lr", "weight_decay": "acc.weight_decay",
-                                       "clip_norm": "acc.clip_norm", "lora_scale": "acc.lora.alpha"}
-
-    @staticmethod
-    def of(cfg: ACCConfig) -> ACCHypers:
-        f = lambda v: np.float32(np.inf if v is None else v)
-        return ACCHypers(f(cfg.lr), f(cfg.weight_decay), f(cfg.clip_norm), f(cfg.lora.scale))
 
 
 @jax.tree_util.register_dataclass
@@ -253,12 +236,12 @@ def truncation_index(key: jax.Array, num_steps: int) -> jax.Array:
 
 
 def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: ACCSetup,
-             hypers: ACCHypers | None = None) -> tuple[dict, dict]:
+             hypers: Hypers | None = None) -> tuple[dict, dict]:
     """One ACC + ICSD update of the LoRA adapters. The truncation index, start noises and
-    dropout masks come from key; hypers: the float settings (None: `ACCHypers.of(setup.acc)`,
+    dropout masks come from key; hypers: the float settings (None: `setup.acc.hypers()`,
     folded in as constants)."""
     cfg = setup.acc
-    h = ACCHypers.of(cfg) if hypers is None else hypers
+    h = cfg.hypers() if hypers is None else hypers
     s = cfg.schedule()
     kk, kn, kd = jax.random.split(key, 3)
     ctx, targets, target_latents = prepare_batch(batch, frozen.tok_params, setup.tokenizer)

@@ -34,7 +34,7 @@ from mwmjax.data.nwm_format import ON_BAD, DatasetSpec
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSWeights
 from mwmjax.plan import CEMConfig
-from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer
+from mwmjax.tokenizer import TokenizerConfig
 from mwmjax.train.acc import ACCConfig
 from mwmjax.train.stage1 import Stage1Config
 from mwmjax.train.vae import VAETrainConfig
@@ -156,11 +156,6 @@ def load_config(source) -> RunConfig:
     if not path.exists():
         raise MWMError(f"config {path} does not exist (see experiments/configs/ and mwmjax/configs/)")
     return config.load_yaml(RunConfig, path)
-
-
-def tokenizer(cfg: RunConfig):
-    """-> (tok_params, TokenizerConfig), the VAE read from its folder if the config names one."""
-    return resolve_tokenizer(cfg.tokenizer)
 
 
 def dataset_spec(cfg: RunConfig) -> DatasetSpec:

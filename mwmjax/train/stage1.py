@@ -1,7 +1,7 @@
 """Stage I: teacher-forced diffusion pretraining of the CDiT, one jitted step.
 
-The step reads its float settings from `Stage1Hypers` (traced values, built from the config by
-`Stage1Hypers.of`), so one compiled step serves any learning rate, weight decay, clip norm or EMA
+The step reads its float settings as traced values (`Stage1Config.hypers()`, a
+`mwmjax.train.stage.Hypers`), so one compiled step serves any learning rate, weight decay, clip norm or EMA
 decay, and `mwmjax.train.sweep` runs K of them as the same step under `jax.vmap`.
 
 Batch layout as NWM: each observation carries `ctx` context frames and G goals; the goals are
@@ -13,16 +13,16 @@ flattened into the batch, each paired with its observation's context.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, ClassVar
+from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mwmjax import cdit, optim
 from mwmjax import diffusion as D
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_encode
 from mwmjax.train import guard
+from mwmjax.train.stage import Hypers
 
 LR_SCHEDULES = ("constant", "warmup_constant", "warmup_cosine")
 
@@ -54,26 +54,9 @@ class Stage1Config:
     def adamw(self) -> optim.AdamWConfig:
         return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
 
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Stage1Hypers:
-    """The Stage I settings the step reads as traced values: () float32 each ((K,) stacked in a
-    sweep). clip_norm is read only when train.clip_norm is set (None, no clipping, is a program
-    choice). `PATHS`: the config key of each field."""
-
-    lr: Any  # the base learning rate the schedule scales
-    weight_decay: Any
-    clip_norm: Any
-    ema_decay: Any
-
-    PATHS: ClassVar[dict[str, str]] = {"lr": "train.lr", "weight_decay": "train.weight_decay",
-                                       "clip_norm": "train.clip_norm", "ema_decay": "train.ema_decay"}
-
-    @staticmethod
-    def of(cfg: Stage1Config) -> Stage1Hypers:
-        f = lambda v: np.float32(np.inf if v is None else v)
-        return Stage1Hypers(f(cfg.lr), f(cfg.weight_decay), f(cfg.clip_norm), f(cfg.ema_decay))
+    def hypers(self) -> Hypers:
+        """The settings the step reads as traced values: lr, weight decay, clip norm, EMA decay."""
+        return Hypers.of(self, ema_decay=self.ema_decay)
 
 
 def learning_rate(cfg, step, base_lr=None):
@@ -135,11 +118,11 @@ class Stage1Setup:
 
 
 def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup: Stage1Setup,
-               hypers: Stage1Hypers | None = None) -> tuple[dict, dict]:
+               hypers: Hypers | None = None) -> tuple[dict, dict]:
     """One Stage I update (jit it with `setup` static: `make_train_step`). hypers: the float
-    settings (None: `Stage1Hypers.of(setup.train)`, folded in as constants)."""
+    settings (None: `setup.train.hypers()`, folded in as constants)."""
     train_cfg = setup.train
-    h = Stage1Hypers.of(train_cfg) if hypers is None else hypers
+    h = train_cfg.hypers() if hypers is None else hypers
     schedule = D.make_schedule(None, train_cfg.num_diffusion_steps)
     kenc, kloss = jax.random.split(key)
     # images go through the VAE as a posterior draw, as the reference's `latent_dist.sample()`

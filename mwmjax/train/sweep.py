@@ -4,12 +4,12 @@ together by one `jax.vmap`-ed, jitted step.
 A sweep is a base run config, a grid of settings (the product of every `--grid KEY=V1,V2`) and
 N seeds (the config's seed + 0..N−1). Run k of a sweep is **the same run** as `mwm train` with
 its overrides: its own initial state from its seed, its own `BatchIterator` (the same data
-order), the same per-step keys `fold_in(PRNGKey(seed), step)` and the same step function —
-Stage I's `stage1.train_step` or ACC's `acc.acc_step`, which read their float settings
-(`Stage1Hypers`, `ACCHypers`: learning rate, weight decay, clip norm, EMA decay, LoRA α/r) as
-traced inputs. A solo run passes its own hypers unbatched; a sweep stacks them and vmaps the
-step over the run axis, so its numbers equal the solo runs' to float tolerance (vmap may change
-the order of float sums).
+order), the same per-step keys `fold_in(PRNGKey(seed), step)`, the same step function —
+its stage's update (mwmjax.train.stages), which reads its float settings (`stage.Hypers`:
+learning rate, weight decay, clip norm, EMA decay, LoRA α/r) as traced inputs — and the same
+driver (`loop.drive`). A solo run is a group of one, its hypers unbatched; a sweep group stacks
+them and vmaps the step over the run axis (`Stacked`), so its numbers equal the solo runs' to
+float tolerance (vmap may change the order of float sums).
 
 Settings that change shapes or the program (model width, LoRA rank, loss kind, context state,
 the ACC truncation subset — a different schedule length —, whether to clip at all, the data, the
@@ -42,7 +42,6 @@ import dataclasses
 import itertools
 import json
 import math
-import time
 from pathlib import Path
 from typing import Any
 
@@ -51,16 +50,15 @@ import numpy as np
 import yaml
 
 from mwmjax import config, distributed
-from mwmjax.data import BatchIterator
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
 from mwmjax.stats import t_quantile
-from mwmjax.train import acc, checkpoint, guard, loop, parallel, stage1
+from mwmjax.train import checkpoint, loop, parallel
 from mwmjax.train.config import RunConfig, load_config
 from mwmjax.train.sinks import read_jsonl
+from mwmjax.train.stage import Stage
+from mwmjax.train.stages import STAGES
 
-# stage -> (its Trainable builder, its traced settings)
-STAGES = {"stage1": (loop.stage1_trainable, stage1.Stage1Hypers), "acc": (loop.acc_trainable, acc.ACCHypers)}
 NOT_TABLED = ("step", "steps_per_s", "lr", "k", "skipped")  # bookkeeping, not results
 TRACE_COUNT: collections.Counter = collections.Counter()  # stacked-step traces (= compilations)
 
@@ -122,8 +120,9 @@ def _program(stage: str, cfg: RunConfig) -> str:
     clipping happens at all stays, as it changes the program)."""
     d = config.to_dict(cfg)
     del d["seed"]
-    for path in STAGES[stage][1].PATHS.values():
-        *head, leaf = path.split(".")
+    section = STAGES[stage].section
+    for path in getattr(cfg, section).hypers().paths():
+        *head, leaf = f"{section}.{path}".split(".")
         node = d
         for k in head:
             node = node[k]
@@ -168,123 +167,85 @@ def _step_keys(keys, step: int):
     return jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, step)
 
 
-def _fingerprint(runs: list[SweepRun]) -> dict:
-    """What a group checkpoint must match to be resumed: every run's config."""
-    return {"runs": [config.to_dict(r.cfg) for r in runs]}
+class Stacked:
+    """A sweep group's K runs on a leading axis, stepped by `stacked_step`; one checkpoint for
+    the group in `gdir` (its stacked state, keys and every run's iterator position). mesh: None
+    (one device) or a ("runs", "data") mesh (`parallel.runs_mesh`)."""
 
+    lead = 1  # the batch axis of a stacked device batch
 
-def _start(tr, runs: list[SweepRun], its: list, gdir: Path, tag: str, resume: bool):
-    """-> (stacked state, stacked base keys (K, 2), step): the group's checkpoint (its iterators
-    moved to their saved positions) when resuming and one exists, else each run's fresh state."""
-    if resume and (gdir / checkpoint.FILENAME).exists():
-        state, keys, step, it_states = checkpoint.load(
-            gdir, stage=tag, config=_fingerprint(runs), check_keys=("runs",),
-            complete=lambda saved: {"runs": [config.to_dict(load_config(c)) for c in saved.get("runs", [])]})
-        for it, s in zip(its, it_states["runs"]):
-            it.load_state_dict(s)
-        return state, keys, step
-    keys = [jax.random.PRNGKey(r.cfg.seed) for r in runs]
-    return stack([tr.fresh(k) for k in keys]), stack(keys), 0
+    def __init__(self, stage: Stage, k: int, mesh, gdir: Path, gi: int):
+        self.stage, self.k, self.mesh, self.dir, self.tag = stage, k, mesh, gdir, f"sweep-{stage.name}"
+        self.label, self.resume_with = f"sweep {stage.name} group {gi}", "`mwm sweep ... --resume` (bit for bit)"
+        self._step = stacked_step(stage.update, stage.setup)
+
+    @staticmethod
+    def _fingerprint(members: list[loop.Member]) -> dict:
+        """What a group checkpoint must match to be resumed: every run's config."""
+        return {"runs": [m.record for m in members]}
+
+    def start(self, members: list[loop.Member], its: list, resume: bool):
+        """The group's checkpoint (its iterators moved to their saved positions) when resuming and
+        one exists, else each run's fresh state."""
+        if resume and (self.dir / checkpoint.FILENAME).exists():
+            state, keys, step, it_states = checkpoint.load(
+                self.dir, stage=self.tag, config=self._fingerprint(members), check_keys=("runs",),
+                complete=lambda saved: {"runs": [loop.full_config(c) for c in saved.get("runs", [])]})
+            for it, s in zip(its, it_states["runs"]):
+                it.load_state_dict(s)
+            return state, keys, step
+        keys = [jax.random.PRNGKey(m.seed) for m in members]
+        return stack([self.stage.fresh(k) for k in keys]), stack(keys), 0
+
+    def save(self, step: int, state, keys, its: list, members: list[loop.Member]) -> None:
+        checkpoint.save(self.dir, stage=self.tag, step=step, state=state, key=keys,
+                        iterator_state={"runs": [it.state_dict() for it in its]}, config=self._fingerprint(members))
+
+    def _batch_sharding(self):
+        return parallel.runs_sharding(self.mesh, batch=True)
+
+    def rows(self, batch_size: int):
+        """This process's block of every stacked batch: its runs, and its rows of each."""
+        if self.mesh is None:
+            return range(self.k), None
+        mine, rows = parallel.local_block(self._batch_sharding(), (self.k, batch_size))
+        return range(self.k)[mine], rows
+
+    def _place(self, tree):
+        return jax.device_put(tree) if self.mesh is None else parallel.shard_runs(tree, self.mesh)
+
+    def place(self, state, keys, hypers: list, shared):
+        if self.mesh is not None:
+            shared = parallel.put_tree(shared, parallel.param_shardings(shared, self.mesh))
+        return self._place(state), self._place(keys), self._place(stack(hypers)), shared
+
+    def batch(self, hbs: list) -> dict:
+        local = [i for i, hb in enumerate(hbs) if hb is not None]
+        batch = {k: np.stack([hbs[i][k] for i in local]) for k in hbs[local[0]] if k not in ("traj", "t")}
+        if self.mesh is None:
+            return jax.device_put(batch)
+        return parallel.shard_local(batch, self._batch_sharding(), (self.k, self.stage.batch_size))
+
+    def step(self, state, batch, keys, step: int, hypers, shared):
+        return self._step(state, batch, self._place(_step_keys(keys, step)), hypers, shared)
+
+    @staticmethod
+    def view(tree, i: int):
+        return unstack(tree, i)
 
 
 def _train_group(stage: str, runs: list[SweepRun], out: Path, gi: int, *, resume: bool, max_steps, devices,
                  progress: bool) -> dict[str, dict]:
-    """Train one group's runs as one stacked state and write each run's outputs: the loop of
-    `loop._drive` with K iterators, K keys and per-run metrics rows. A run whose step was not
-    finite (under on_nonfinite "stop") freezes at its last finite state, gets a `diverged` row
-    and no model. Returns {diverged run's name: {"step", "what"}}."""
-    build, _ = STAGES[stage]
+    """Train one group's runs as one stacked state (`loop.drive`) and write each run's outputs.
+    Returns {diverged run's name: {"step", "what"}}."""
+    entry = STAGES[stage]
     cfg0 = runs[0].cfg  # the group's runs differ from it only in seed and traced settings
-    tr = build(cfg0)
-    run = tr.run if max_steps is None else dataclasses.replace(tr.run, total=min(tr.run.total, max_steps))
-    gdir, tag, lg = out / "groups" / str(gi), f"sweep-{stage}", cfg0.log
-    dirs = [out / "runs" / r.name for r in runs]
-    writer, who = distributed.is_writer(), distributed.tag()
-    for d in dirs if writer else ():
-        d.mkdir(parents=True, exist_ok=True)
-    mesh = parallel.runs_mesh(devices, len(runs), run.batch_size)
-    # this process's block of every stacked batch: its runs, and its rows of each
-    mine, rows = ((slice(None), None) if mesh is None else
-                  parallel.local_block(parallel.runs_sharding(mesh, batch=True), (len(runs), run.batch_size)))
-    local = range(len(runs))[mine]
-    its = [BatchIterator(run.dataset, run.builder, run.batch_size, seed=r.cfg.seed, num_workers=cfg0.data.num_workers,
-                         rows=rows) for r in runs]
-    emit = [loop.MetricsLog(d, lg.tensorboard) for d in dirs]
-    skip = getattr(cfg0, loop.SECTIONS[stage]).on_nonfinite == "skip"
-    diverged: dict[int, dict] = {}
-    try:
-        with loop.stop_requests() as signals:
-            state, keys, step = _start(tr, runs, its, gdir, tag, resume)
-            hypers, shared = stack([tr.hypers_of(r.cfg) for r in runs]), tr.shared
-            if mesh is None:
-                place = place_batch = jax.device_put
-            else:
-                place = lambda tree: parallel.shard_runs(tree, mesh)
-                place_batch = lambda tree: parallel.shard_local(tree, parallel.runs_sharding(mesh, batch=True),
-                                                                (len(runs), run.batch_size))
-                shared = parallel.put_tree(shared, parallel.param_shardings(shared, mesh))
-            state, keys, hypers = place(state), place(keys), place(hypers)
-            fn = stacked_step(tr.update, tr.setup)
-            bar = loop.progress_bar(run.total, step, f"sweep {stage} group {gi}", progress and writer)
-            t0, n0 = time.perf_counter(), step
-
-            def mark(record):  # runs whose guard stopped them (mwmjax.train.guard): frozen, reported once
-                for i in np.flatnonzero(np.asarray(record["first"]) >= 0) if not skip else ():
-                    if i not in diverged:
-                        diverged[i] = {"step": int(record["first"][i]), "what": guard.describe(record["what"][i])}
-                        emit[i]({"step": step, "diverged": diverged[i]})
-                        bar.write(f"{who}sweep {stage}: run {runs[i].name} diverged: its {diverged[i]['what']} became "
-                                  f"non-finite at step {diverged[i]['step']}; it stays frozen there, the others go on")
-
-            while step < run.total and len(diverged) < len(runs):
-                hbs = [run.prepare(next(it)) if i in local else it.skip() for i, it in enumerate(its)]
-                batch = {k: np.stack([hbs[i][k] for i in local]) for k in hbs[local[0]] if k not in ("traj", "t")}
-                batch = place_batch(batch)
-                state, m = fn(state, batch, place(_step_keys(keys, step)), hypers, shared)
-                step += 1
-                logs = step % lg.every == 0 or step == run.total
-                grid = lg.sample_every and (step % lg.sample_every == 0 or step == run.total)
-                if logs or grid:  # the device is read here anyway
-                    record = distributed.to_host(state["guard"])
-                    mark(record)
-                live = [i for i in range(len(runs)) if i not in diverged]
-                if logs:
-                    m = distributed.to_host(m)
-                    rate = (step - n0) / max(time.perf_counter() - t0, 1e-9)  # steps of the group (and of each run)
-                    for i in live:
-                        skipped = {"skipped": int(record["skipped"][i])} if skip else {}
-                        emit[i]({"step": step, **{n: float(v[i]) for n, v in m.items()}, **skipped, "steps_per_s": rate})
-                    if live:
-                        bar.set_postfix(loss=f"{float(np.mean(m['loss'][live])):.4f}", it_s=f"{rate:.2f}")
-                bar.update(1)
-                if grid:
-                    gs, gb = loop.grid_inputs(state, None, batch, lead=1)
-                    for i in live if writer else ():
-                        hb = hbs[i] if gb is None else unstack(gb, i)
-                        loop.write_grid(dirs[i] / "samples" / f"step_{step:06d}.png", run.grid(unstack(gs, i), hb, step),
-                                        f"{stage} | {runs[i].name} | step {step}", run.caption)
-                stop = distributed.any_process(signals)  # a signal up to here stops after this step, every process alike
-                if step % lg.ckpt_every == 0 or step == run.total or stop or len(diverged) == len(runs):
-                    if not (logs or grid):
-                        mark(distributed.to_host(state["guard"]))
-                    checkpoint.save(gdir, stage=tag, step=step, state=state, key=keys,
-                                    iterator_state={"runs": [it.state_dict() for it in its]}, config=_fingerprint(runs))
-                if stop and step < run.total:
-                    bar.close()
-                    by = signals[0] if signals else "a signal to another process"
-                    raise MWMError(f"sweep group {gi} stopped by {by} after step {step} of {run.total}; its "
-                                   f"checkpoint in {gdir} holds it: continue with `mwm sweep ... --resume` (bit for bit)")
-            mark(distributed.to_host(state["guard"]))  # a resumed group may have nothing left to run
-            bar.close()
-    finally:
-        for closable in its + emit:
-            closable.close()
-    host = distributed.to_host(state)
-    for i, (r, d) in enumerate(zip(runs, dirs)):
-        if i not in diverged and writer:
-            tr.finish(r.cfg, unstack(host, i), d, step)
-    distributed.barrier(f"sweep group {gi} written")
-    return {runs[i].name: v for i, v in diverged.items()}
+    st = entry.build(cfg0).capped(max_steps)
+    members = [loop.Member(r.name, r.cfg.seed, out / "runs" / r.name, getattr(r.cfg, entry.section),
+                           config.to_dict(r.cfg)) for r in runs]
+    form = Stacked(st, len(runs), parallel.runs_mesh(devices, len(runs), st.batch_size), out / "groups" / str(gi), gi)
+    done = loop.drive(st, members, form, cfg0.log, cfg0.data.num_workers, resume=resume, progress=progress)
+    return {runs[i].name: v for i, v in done.diverged.items()}
 
 
 def _final(run_dir: Path, required: bool = True) -> dict | None:
@@ -359,18 +320,20 @@ def run_sweep(stage: str, base, grid: dict[str, list] | list[dict], seeds: int, 
     base: a RunConfig, YAML path or mapping; grid: {dotted key: [values]} (their product) or a
     list of {dotted key: value} settings (`points`); devices: the mesh
     size (None: the config's train.devices / acc.devices; 0: all). Returns the sweep.json summary."""
-    if stage not in STAGES:
-        raise MWMError(f"mwm sweep trains {' or '.join(STAGES)}, not {stage!r}")
+    swept = [s for s, e in STAGES.items() if e.sweep]
+    if stage not in swept:
+        raise MWMError(f"mwm sweep trains {' or '.join(swept)}, not {stage!r}")
     base = load_config(base)
-    if stage == "stage1" and base.train.fsdp:
-        raise MWMError("a sweep shards whole runs over devices, not parameters: set train.fsdp=false")
+    section = getattr(base, STAGES[stage].section)
+    if getattr(section, "fsdp", False):
+        raise MWMError(f"a sweep shards whole runs over devices, not parameters: set {STAGES[stage].section}.fsdp=false")
     out = Path(out)
     if not resume and ((out / "groups").exists() or (out / "sweep.json").exists()):
         raise MWMError(f"{out} already holds a sweep: pass --resume to continue it, or choose another --out")
     runs = plan(base, grid, seeds)
     groups = group_runs(stage, runs)
     if devices is None:
-        devices = base.train.devices if stage == "stage1" else base.acc.devices
+        devices = section.devices
     traces = TRACE_COUNT["step"]
     diverged: dict[str, dict] = {}
     for gi, members in enumerate(groups):

@@ -64,6 +64,10 @@ class VAETrainConfig:
     def adamw(self) -> optim.AdamWConfig:
         return optim.AdamWConfig(lr=self.lr, weight_decay=self.weight_decay, clip_norm=self.clip_norm)
 
+    def hypers(self) -> None:
+        """None: the VAE step folds its settings in as constants (it trains one run at a time)."""
+        return None
+
 
 def kl_divergence(mean: jax.Array, logvar: jax.Array) -> jax.Array:
     """KL(N(mean, exp(logvar)) ‖ N(0, I)) summed over all but the batch axis -> (B,)."""
@@ -96,6 +100,21 @@ def train_step(state: dict, images, key, lpips_params, *, vae_cfg: vae.VAEConfig
     params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], tc.adamw, lr=lr)
     metrics = {"loss": loss, **aux, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
     return guard.apply(state, {"params": params, "opt": opt}, loss, stats["grad_norm"], params, tc.on_nonfinite), metrics
+
+
+@dataclasses.dataclass(frozen=True)
+class VAESetup:
+    """The static configs a compiled VAE step is specialised on."""
+
+    arch: vae.VAEConfig
+    train: VAETrainConfig
+    lpips: LPIPSConfig
+
+
+def vae_step(state: dict, batch: dict, key, lpips_params, setup: VAESetup, hypers=None) -> tuple[dict, dict]:
+    """`train_step` as a stage's update (mwmjax.train.stage): batch {"images": (B, H, W, 3)}; no traced settings."""
+    return train_step(state, batch["images"], key, lpips_params, vae_cfg=setup.arch, tc=setup.train,
+                      lpips_cfg=setup.lpips)
 
 
 def make_train_step(vae_cfg: vae.VAEConfig, tc: VAETrainConfig, lpips_cfg: LPIPSConfig, donate: bool = True):
