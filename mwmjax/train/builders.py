@@ -24,7 +24,7 @@ from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
 from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer, tokenizer_encode
 from mwmjax.train import acc, stage1
 from mwmjax.train.config import DataConfig, InitConfig, RunConfig, dataset
-from mwmjax.train.stage import Stage
+from mwmjax.train.stage import Stage, identity
 
 
 def grid_rows(wm: WorldModel, obs, actions, rel_t, truth, key, steps: int, n: int = 4):
@@ -51,10 +51,6 @@ def _model_grid(world_model: Callable, truth_key: str, steps: int) -> Callable:
     return grid
 
 
-def _identity(batch: dict) -> dict:
-    return batch
-
-
 def initial_params(init: InitConfig, model_cfg: cdit.CDiTConfig, key):
     """The CDiT's starting parameters: NWM's checkpoint, an earlier run's world model or fresh ones from key."""
     if init.nwm:
@@ -75,7 +71,7 @@ def latent_cache(data: DataConfig, ds, tok_params, tok_cfg: TokenizerConfig, log
     the tokenizer, its weights and the data settings are unchanged) and the host-batch map that
     names its fields, or ds itself when no cache is configured."""
     if not data.latents:
-        return ds, _identity
+        return ds, identity
     weights = None
     if tok_cfg.vae_path:
         files = sorted(Path(tok_cfg.vae_path).glob("*")) if Path(tok_cfg.vae_path).is_dir() else [Path(tok_cfg.vae_path)]

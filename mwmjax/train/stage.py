@@ -51,7 +51,8 @@ class Hypers:
         return [p for name, p in self.PATHS.items() if getattr(self, name) is not None]
 
 
-def _identity(batch: dict) -> dict:
+def identity(batch: dict) -> dict:
+    """A host batch as it is: the `prepare` of a stage whose update takes the batch the iterator builds."""
     return batch
 
 
@@ -72,7 +73,7 @@ class Stage:
     grid: Callable  # (state, host batch, step) -> image rows for samples/step_XXXXXX.png
     finish: Callable  # (section, config record, host state, run_dir, step) -> outputs ({"model": path, ...})
     caption: str = ""  # what the sample grid's columns are, under its title
-    prepare: Callable = _identity  # host batch -> the batch `update` takes
+    prepare: Callable = identity  # host batch -> the batch `update` takes
     world_model: Callable | None = None  # state -> WorldModel, for the evaluation hook
     devices: int = 1  # data-parallel devices of each process (0: all)
     fsdp: bool = False  # also shard the state's large leaves over the devices
