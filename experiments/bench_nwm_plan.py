@@ -46,7 +46,7 @@ import numpy as np
 from mwmjax import lpips as L
 from mwmjax import plan as P
 from mwmjax.checkpoints import diffusers
-from mwmjax.model import SamplerConfig
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.tokenizer import tokenizer_decode, tokenizer_encode
 
 # `python experiments/bench_nwm_plan.py` puts experiments/ on sys.path, not the repository root

@@ -31,7 +31,8 @@ import numpy as np
 from mwmjax import cdit
 from mwmjax import lpips as L
 from mwmjax import plan as P
-from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.diffusion import SamplerConfig
+from mwmjax.model import WorldModel, load_model
 from mwmjax.tokenizer import TokenizerConfig, pixel_tokenizer
 
 DEMO_MODEL = "mwmjax/assets/demo/stage1.safetensors"

@@ -24,7 +24,8 @@ import numpy as np
 
 from mwmjax import cdit
 from mwmjax import plan as P
-from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.diffusion import SamplerConfig
+from mwmjax.model import WorldModel, load_model
 from mwmjax.serve.config import ServeConfig
 from mwmjax.serve.server import Server
 from mwmjax.serve.service import PlanService

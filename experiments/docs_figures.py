@@ -24,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from mwmjax import evaluate as E  # noqa: E402
 from mwmjax.demo.run import DemoSettings, evaluate_row, shipped_models  # noqa: E402
+from mwmjax.diffusion import SamplerConfig  # noqa: E402
 from mwmjax.sim.world import WorldConfig, make_world  # noqa: E402
 from mwmjax.train.config import dataset  # noqa: E402
 
@@ -36,7 +37,7 @@ def demo_figures(out: Path) -> None:
     models = shipped_models()
     test_ds, _ = dataset(s1cfg, "test", num_traj=st.test_traj)
     world = make_world(s1cfg.data.sim.world, WorldConfig())
-    evaluate_row(models["MWM"], "ddim5", test_ds, world, acc_cfg.lpips.load(), st, acc_cfg.cem, out,
+    evaluate_row(models["MWM"], SamplerConfig("ddim", 5), test_ds, world, acc_cfg.lpips.load(), st, acc_cfg.cem, out,
              navigate=True, model_name="MWM")
     for src, dst in (("rollout_ddim_5_rollout_1fps.png", "demo_rollout.png"), ("nav_map_0.png", "demo_nav_map.png"),
                      ("nav_candidates_0.png", "demo_cem_candidates.png")):
@@ -47,7 +48,8 @@ def world64_figures(out: Path) -> None:
     s1cfg, _ = DemoSettings().configs()
     wm = shipped_models()["Stage I"]
     test_ds, _ = dataset(s1cfg, "test")
-    cfg = E.RolloutEvalConfig(samplers=("ddim25",), modes=("rollout",), rollout_fps=(1,), horizons_s=(1, 2, 4, 8, 16),
+    cfg = E.RolloutEvalConfig(samplers=(SamplerConfig("ddim", 25),), modes=("rollout",), rollout_fps=(1,),
+                              horizons_s=(1, 2, 4, 8, 16),
                               num_future=64, batch_size=16, max_samples=64, strips=3, context="pixel",
                               actions="relative", video=True)
     E.eval_rollout(wm, test_ds, cfg, lpips=s1cfg.lpips.load(), out_dir=out, model_name="Stage I (world64)")

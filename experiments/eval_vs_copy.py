@@ -24,6 +24,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from mwmjax import checkpoints  # noqa: E402
 from mwmjax import evaluate as E  # noqa: E402
+from mwmjax.diffusion import SamplerConfig  # noqa: E402
 from mwmjax.errors import MWMError  # noqa: E402
 from mwmjax.model import WorldModel, load_model  # noqa: E402
 from mwmjax.train import config as C  # noqa: E402
@@ -66,7 +67,8 @@ def main(argv=None) -> dict:
     wm, what = world_model(a.model)
     print(f"evaluating {what}")
     lp = cfg.lpips.load()
-    ev = E.RolloutEvalConfig(samplers=tuple(a.samplers.split(",")), modes=("rollout",), rollout_fps=(1,),
+    ev = E.RolloutEvalConfig(samplers=tuple(map(SamplerConfig.parse, a.samplers.split(","))), modes=("rollout",),
+                             rollout_fps=(1,),
                              horizons_s=tuple(float(h) for h in a.horizons.split(",")), num_future=a.num_future,
                              batch_size=a.batch_size, max_samples=a.samples, seed=a.seed, strips=3,
                              context=a.context, actions=a.actions)

@@ -27,7 +27,8 @@ from experiments import bench_cdit, bench_plan, bench_train  # noqa: E402
 from mwmjax import cdit  # noqa: E402
 from mwmjax import plan as P  # noqa: E402
 from mwmjax.checkpoints.nwm import load_nwm  # noqa: E402
-from mwmjax.model import SamplerConfig, WorldModel  # noqa: E402
+from mwmjax.diffusion import SamplerConfig  # noqa: E402
+from mwmjax.model import WorldModel  # noqa: E402
 from mwmjax.tokenizer import pixel_tokenizer  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures"

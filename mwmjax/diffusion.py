@@ -14,6 +14,7 @@ model's `predict`, the planner's rollouts and ACC's truncated chains all call it
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from typing import NamedTuple
@@ -21,6 +22,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from mwmjax.errors import MWMError
 
 Denoiser = Callable[[jax.Array, jax.Array], jax.Array]
 
@@ -132,6 +135,89 @@ def make_schedule(respacing: str | None = "250", num_steps: int = 1000) -> Sched
     """The process NWM's `create_diffusion(respacing)` builds; None/"" means all `num_steps`."""
     return schedule_from_steps(kept_steps(respacing, num_steps), num_steps)
 
+
+
+def trailing_steps(k: int, num_steps: int = 1000) -> list[int]:
+    """K original steps spaced evenly down from the last one (Lin et al. 2024, "trailing"):
+    k = 1 -> [999], k = 2 -> [499, 999], k = 5 -> [199, 399, 599, 799, 999]. NWM's respacing of
+    k = 1 keeps only step 0 (the model at t = 0 on pure noise); here the first step always starts
+    from t = num_steps − 1, so even one step is a sampler."""
+    if not 1 <= k <= num_steps:
+        raise MWMError(f"trailing spacing needs 1 <= steps <= {num_steps}, got {k}")
+    return sorted(int(round(t)) - 1 for t in np.arange(num_steps, 0, -num_steps / k))
+
+
+SAMPLER_KINDS = ("ddim", "ddpm")
+SPACINGS = ("nwm", "trailing")
+
+
+@dataclasses.dataclass(frozen=True)
+class SamplerConfig:
+    """How a prediction is sampled: kind "ddim" (with η) or "ddpm", over `steps` steps kept by
+    `spacing`: "nwm" is NWM's respacing str(steps), evenly from step 0 to 999 (DDIM 5 keeps 0, 250,
+    500, 749, 999), which for one step keeps step 0 alone; "trailing" keeps steps ending at 999 and
+    none at 0 (`trailing_steps`), so "ddim1-trailing" is a true one-step sampler. Hashable, so it is a
+    static argument of jit.
+
+    The text form, read by `parse` (the command line's only sampler parser) and written by `text`:
+    "ddim5", "ddpm250", "ddim10:0.5" (η 0.5), "ddim1-trailing"."""
+
+    kind: str = "ddim"
+    steps: int = 5
+    eta: float = 0.0
+    spacing: str = "nwm"
+
+    def __post_init__(self):
+        if self.kind not in SAMPLER_KINDS:
+            raise MWMError(f"sampler kind must be one of {SAMPLER_KINDS}, got {self.kind!r}")
+        if self.steps < 1:
+            raise MWMError(f"sampler steps must be >= 1, got {self.steps}")
+        if self.spacing not in SPACINGS:
+            raise MWMError(f"sampler spacing must be one of {SPACINGS}, got {self.spacing!r}")
+
+    @property
+    def name(self) -> str:
+        """For tables and figures: "DDIM 5", "DDIM 1 (trailing)"."""
+        return f"{self.kind.upper()} {self.steps}" + (" (trailing)" if self.spacing == "trailing" else "") + \
+            (f" η {self.eta:g}" if self.eta else "")
+
+    @property
+    def text(self) -> str:
+        """The form `parse` reads, also the key of a sampler's results in metrics files."""
+        return f"{self.kind}{self.steps}" + ("-trailing" if self.spacing == "trailing" else "") + \
+            (f":{self.eta:g}" if self.eta else "")
+
+    @property
+    def noisy(self) -> bool:
+        """Whether a step draws fresh noise (DDPM, or DDIM with η > 0); deterministic DDIM draws none."""
+        return self.kind == "ddpm" or self.eta != 0.0
+
+    def kept(self, num_steps: int = 1000) -> list[int]:
+        """The original diffusion steps the sampler visits, ascending."""
+        if self.spacing == "trailing":
+            return trailing_steps(self.steps, num_steps)
+        return kept_steps(str(self.steps), num_steps)
+
+    def schedule(self, num_steps: int = 1000) -> Schedule:
+        return schedule_from_steps(self.kept(num_steps), num_steps)
+
+    @staticmethod
+    def parse(text: str) -> SamplerConfig:
+        t = text.strip().lower().replace(" ", "")
+        eta = 0.0
+        if ":" in t:
+            t, e = t.split(":", 1)
+            try:
+                eta = float(e)
+            except ValueError:
+                raise MWMError(f"cannot parse sampler {text!r}: η after ':' must be a number") from None
+        spacing = "nwm"
+        if t.endswith("-trailing"):
+            t, spacing = t[: -len("-trailing")], "trailing"
+        for kind in SAMPLER_KINDS:
+            if t.startswith(kind) and t[len(kind):].isdigit():
+                return SamplerConfig(kind, int(t[len(kind):]), eta, spacing)
+        raise MWMError(f"cannot parse sampler {text!r}: use e.g. ddim5, ddim25, ddpm250, ddim10:0.5, ddim1-trailing")
 
 # ---------------------------------------------------------------------------- one-step maths
 def _at(arr: jax.Array, i, x: jax.Array) -> jax.Array:

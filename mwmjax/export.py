@@ -33,9 +33,10 @@ import jax.numpy as jnp
 
 from mwmjax import nn, optim
 from mwmjax import plan as P
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.files import write_bytes, write_json
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 
 PLATFORMS = ("cpu", "cuda", "tpu")
 PLAN_OUTPUTS = ("deltas", "positions", "yaw", "score", "best_score", "history_best")

@@ -22,50 +22,11 @@ import numpy as np
 from mwmjax import cdit, config, nn
 from mwmjax import diffusion as D
 from mwmjax.dataset_spec import DatasetSpec, load_dataset_spec
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError, damaged
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 
 FORMAT = "mwmjax-world-model-v1"
-
-
-@dataclasses.dataclass(frozen=True)
-class SamplerConfig:
-    """kind "ddim" (η) or "ddpm" over `steps` respaced steps (NWM's respacing str(steps))."""
-
-    kind: str = "ddim"
-    steps: int = 5
-    eta: float = 0.0
-
-    def __post_init__(self):
-        if self.kind not in ("ddim", "ddpm"):
-            raise MWMError(f"sampler kind must be 'ddim' or 'ddpm', got {self.kind!r}")
-        if self.steps < 1:
-            raise MWMError(f"sampler steps must be >= 1, got {self.steps}")
-
-    @property
-    def name(self) -> str:
-        return f"{self.kind.upper()} {self.steps}"
-
-    @property
-    def text(self) -> str:
-        """The form `parse` reads: "ddim5", "ddim10:0.5"."""
-        return f"{self.kind}{self.steps}" + (f":{self.eta:g}" if self.eta else "")
-
-    def schedule(self) -> D.Schedule:
-        return D.make_schedule(str(self.steps))
-
-    @staticmethod
-    def parse(text: str) -> SamplerConfig:
-        """"ddim5", "ddim25", "ddpm250", "ddim10:0.5" (η after a colon)."""
-        t = text.strip().lower().replace(" ", "")
-        eta = 0.0
-        if ":" in t:
-            t, e = t.split(":", 1)
-            eta = float(e)
-        for kind in ("ddim", "ddpm"):
-            if t.startswith(kind) and t[len(kind):].isdigit():
-                return SamplerConfig(kind, int(t[len(kind):]), eta)
-        raise MWMError(f"cannot parse sampler {text!r}: use e.g. ddim5, ddim25, ddpm250")
 
 
 @jax.tree_util.register_dataclass
@@ -121,8 +82,7 @@ class WorldModel:
         shape = (x_cond.shape[0],) + x_cond.shape[2:]
         k0, k1 = jax.random.split(key)
         x_T = jax.random.normal(k0, shape, jnp.float32)
-        noisy = sampler.kind == "ddpm" or sampler.eta != 0.0
-        noise = jax.random.normal(k1, (s.num_steps,) + shape) if noisy else None
+        noise = jax.random.normal(k1, (s.num_steps,) + shape) if sampler.noisy else None
         return D.sample(self.denoiser(x_cond, y, rel_t), s, x_T, kind=sampler.kind, eta=sampler.eta, noise=noise)
 
 

@@ -48,8 +48,9 @@ import jax.numpy as jnp
 from mwmjax import diffusion as D
 from mwmjax import lpips as L
 from mwmjax.data.actions import cem_deltas, get_action
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 
 REL_T_SCALE = 128.0  # NWM's fixed relative-time divisor
 CONTEXT_MODES = ("latent", "pixel")
@@ -87,9 +88,8 @@ def sample_rows(fn, sampler: SamplerConfig, keys, shape, schedule: D.Schedule | 
 
     Draw 0 of row b is its x_T, draw 1 + j the noise of loop step j (the top step first)."""
     s = sampler.schedule() if schedule is None else schedule
-    noisy = sampler.kind == "ddpm" or sampler.eta != 0.0
     return D.sample(fn, s, D.row_normals(keys, 0, shape), kind=sampler.kind, eta=sampler.eta,
-                    noise=D.row_noise(keys, shape) if noisy else None)
+                    noise=D.row_noise(keys, shape) if sampler.noisy else None)
 
 
 def _broadcast_rel_t(rel_t, b: int, t: int) -> jax.Array:

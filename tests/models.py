@@ -9,8 +9,9 @@ import numpy as np
 
 from mwmjax import cdit
 from mwmjax import plan as P
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.lpips import LPIPSConfig, init_lpips
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 from mwmjax.tokenizer import pixel_tokenizer
 
 

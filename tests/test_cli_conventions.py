@@ -76,7 +76,7 @@ def test_defaults_shown_are_the_libraries():
              ("mwm serve", "--batch-sizes"): ",".join(map(str, ServeConfig().batch_sizes)),
              ("mwm serve", "--max-body-mb"): ServeConfig().max_body_bytes / 2**20,
              ("mwm eval nav", "--episodes"): NavConfig().episodes,
-             ("mwm eval rollout", "--samplers"): ",".join(RolloutEvalConfig().samplers),
+             ("mwm eval rollout", "--samplers"): ",".join(s.text for s in RolloutEvalConfig().samplers),
              ("mwm eval plan", "--sampler"): "ddim5"}
     assert CEMConfig().iterations != ROBOT_CEM.iterations  # the two presets are told apart
     for key, value in cases.items():

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mwmjax import config
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig
 from mwmjax.train.acc import ACCConfig
 from mwmjax.train.config import RunConfig, load_config
 

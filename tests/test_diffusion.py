@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from mwmjax import cdit
 from mwmjax import diffusion as D
 from mwmjax.checkpoints.nwm import load_nwm
+from mwmjax.errors import MWMError
 
 RESPACINGS = ["250", "25", "5", "ddim10", "10,15,20"]
 
@@ -339,3 +340,56 @@ def test_p_mean_variance_reports_the_models_eps_and_its_x0():
     np.testing.assert_array_equal(pm["eps"], out[..., :3])
     np.testing.assert_allclose(pm["pred_xstart"], D.predict_xstart(s, x, i, out[..., :3]), rtol=1e-6)
     assert set(pm) == {"mean", "log_variance", "pred_xstart", "eps"}
+
+
+def test_trailing_spacing_starts_at_the_last_step_and_nwm_spacing_of_one_is_step_zero():
+    from mwmjax.diffusion import SamplerConfig
+
+    assert D.trailing_steps(1) == [999] and D.trailing_steps(2) == [499, 999]
+    assert D.trailing_steps(5) == [199, 399, 599, 799, 999] and D.trailing_steps(1000) == list(range(1000))
+    assert SamplerConfig("ddim", 1).kept() == [0]  # NWM's "1": not a sampler
+    assert SamplerConfig("ddim", 5).kept() == [0, 250, 500, 749, 999]
+    with pytest.raises(MWMError, match="trailing"):
+        D.trailing_steps(0)
+
+
+def test_the_one_step_sampler_calls_the_model_once_at_t_999_and_returns_its_x0():
+    from mwmjax.diffusion import SamplerConfig
+
+    sampler = SamplerConfig.parse("ddim1-trailing")
+    s = sampler.schedule()
+    seen = []
+    x_T = jnp.ones((2, 4, 4, 1))
+    eps = 0.3 * jnp.ones_like(x_T)
+
+    def fn(x, t):
+        jax.debug.callback(lambda t: seen.append(np.asarray(t)), t)
+        return eps
+
+    out = jax.block_until_ready(D.sample(fn, s, x_T, kind="ddim"))
+    assert s.num_steps == 1 and len(seen) == 1 and seen[0].tolist() == [999, 999]
+    # one DDIM step to ᾱ_prev = 1 is x̂0 = (x_T − √(1−ᾱ) ε) / √ᾱ at ᾱ = ᾱ_999
+    ab = float(np.cumprod(1 - D.linear_betas(1000))[999])
+    np.testing.assert_allclose(np.asarray(out), (1.0 - np.sqrt(1 - ab) * 0.3) / np.sqrt(ab), rtol=1e-4)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(["ddim", "ddpm"]), st.integers(1, 1000), st.sampled_from([0.0, 0.5, 1.0]),
+       st.sampled_from(["nwm", "trailing"]))
+def test_a_sampler_reads_back_from_its_text_and_knows_whether_it_draws_noise(kind, steps, eta, spacing):
+    from mwmjax.diffusion import SamplerConfig
+
+    s = SamplerConfig(kind, steps, eta, spacing)
+    assert SamplerConfig.parse(s.text) == s
+    assert s.noisy == (kind == "ddpm" or eta != 0.0)
+    assert (s.name == f"{kind.upper()} {steps}") == (spacing == "nwm" and eta == 0.0)
+
+
+def test_bad_sampler_texts_are_named():
+    from mwmjax.diffusion import SamplerConfig
+
+    for bad, words in (("ddim", "ddim1-trailing"), ("dpm5", "ddim5"), ("ddim5:x", "η"), ("ddim5-leading", "ddim5")):
+        with pytest.raises(MWMError, match=words):
+            SamplerConfig.parse(bad)
+    with pytest.raises(MWMError, match="spacing"):
+        SamplerConfig("ddim", 5, spacing="leading")

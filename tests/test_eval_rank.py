@@ -17,8 +17,9 @@ from mwmjax.data.actions import get_action
 from mwmjax.data.nwm_format import ArrayDataset
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.dataset_spec import load_dataset_spec
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig, save_model
+from mwmjax.model import save_model
 from mwmjax.sim.world import WorldConfig
 
 from models import tiny_model

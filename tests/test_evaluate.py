@@ -18,9 +18,10 @@ from mwmjax import stats
 from mwmjax.data.nwm_format import ArrayDataset
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.dataset_spec import load_dataset_spec
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig
-from mwmjax.model import SamplerConfig, save_model
+from mwmjax.model import save_model
 from mwmjax.sim.world import WorldConfig, make_world
 
 from models import random_lpips
@@ -65,7 +66,7 @@ def test_plan_metrics_on_known_cases():
 # ============================================================================ the programs
 def test_eval_rollout(wm, ds, tmp_path):
     lp = (random_lpips(), LPIPSConfig())
-    cfg = E.RolloutEvalConfig(samplers=("ddim2",), modes=("rollout", "time"), rollout_fps=(1,), horizons_s=(1, 2, 16),
+    cfg = E.RolloutEvalConfig(samplers=(SamplerConfig("ddim", 2),), modes=("rollout", "time"), rollout_fps=(1,), horizons_s=(1, 2, 16),
                               num_future=8, batch_size=2, max_samples=3, strips=2)
     r = E.eval_rollout(wm, ds, cfg, lpips=lp, out_dir=tmp_path, spec=SIM)
     assert r["num_samples"] == 3
@@ -84,7 +85,7 @@ def test_eval_rollout(wm, ds, tmp_path):
     assert json.loads((tmp_path / "rollout.json").read_text())["runs"]["DDIM 2 time"]["horizons"]["2s"]["frames"] == 8
     assert "| DDIM 2 time |" in (tmp_path / "rollout.md").read_text()
     with pytest.raises(MWMError, match="multiple"):
-        E.eval_rollout(wm, ds, E.RolloutEvalConfig(samplers=("ddim2",), rollout_fps=(3,), num_future=8), spec=SIM)
+        E.eval_rollout(wm, ds, E.RolloutEvalConfig(samplers=(SamplerConfig("ddim", 2),), rollout_fps=(3,), num_future=8), spec=SIM)
 
 
 def test_eval_rollout_baselines_on_the_same_samples(wm, ds, tmp_path):
@@ -95,7 +96,7 @@ def test_eval_rollout_baselines_on_the_same_samples(wm, ds, tmp_path):
     from mwmjax.evaluate.common import select_rows
 
     lp = (random_lpips(), LPIPSConfig())
-    cfg = E.RolloutEvalConfig(samplers=("ddim2",), modes=("rollout",), horizons_s=(1, 2), num_future=8, batch_size=2,
+    cfg = E.RolloutEvalConfig(samplers=(SamplerConfig("ddim", 2),), modes=("rollout",), horizons_s=(1, 2), num_future=8, batch_size=2,
                               max_samples=3, strips=0)
     r = E.eval_rollout(wm, ds, cfg, lpips=lp, out_dir=tmp_path, spec=SIM)
     b = RolloutSamples(SIM, context_size=wm.cfg.context_size, num_future=8)
@@ -130,7 +131,7 @@ def test_eval_rollout_video(wm, ds, tmp_path):
     from mwmjax.evaluate.common import lpips_fn, select_rows
 
     lp = (random_lpips(), LPIPSConfig())
-    cfg = E.RolloutEvalConfig(samplers=("ddim2",), modes=("rollout",), horizons_s=(2,), num_future=12, batch_size=2,
+    cfg = E.RolloutEvalConfig(samplers=(SamplerConfig("ddim", 2),), modes=("rollout",), horizons_s=(2,), num_future=12, batch_size=2,
                               max_samples=3, strips=2, video=True)
     r = E.eval_rollout(wm, ds, cfg, lpips=lp, out_dir=tmp_path, spec=SIM, model_name="tiny")
     run = r["runs"]["DDIM 2 rollout 1fps"]
@@ -165,7 +166,7 @@ def test_eval_rollout_relative_actions(wm, ds):
     """"relative" feeds each stride's pose in the previous stride's frame (Stage I's meaning):
     the first step's action is NWM's summed delta, so the 1 s predictions agree and the 2 s ones
     do not."""
-    kw = dict(samplers=("ddim2",), modes=("rollout",), horizons_s=(1, 2), num_future=8, batch_size=2, max_samples=2,
+    kw = dict(samplers=(SamplerConfig("ddim", 2),), modes=("rollout",), horizons_s=(1, 2), num_future=8, batch_size=2, max_samples=2,
               strips=0, baselines=False)
     nwm = E.eval_rollout(wm, ds, E.RolloutEvalConfig(**kw), spec=SIM)["runs"]["DDIM 2 rollout 1fps"]["horizons"]
     rel = E.eval_rollout(wm, ds, E.RolloutEvalConfig(actions="relative", **kw), spec=SIM)["runs"]["DDIM 2 rollout 1fps"]

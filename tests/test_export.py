@@ -16,9 +16,10 @@ from mwmjax import cdit, nn
 from mwmjax import export as X
 from mwmjax import plan as P
 from mwmjax.cli import main
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, init_lpips
-from mwmjax.model import SamplerConfig, save_model
+from mwmjax.model import save_model
 from mwmjax.tokenizer import pixel_tokenizer
 from mwmjax.train import stage1
 

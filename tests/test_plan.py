@@ -18,9 +18,9 @@ from hypothesis import strategies as st
 from mwmjax import diffusion as D
 from mwmjax import plan as P
 from mwmjax.data import actions as A
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, lpips
-from mwmjax.model import SamplerConfig
 from mwmjax.sim.robot import world_displacement
 
 from models import random_lpips

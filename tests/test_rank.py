@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from mwmjax import plan as P
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig
 
 S1 = SamplerConfig("ddim", 2)
 CEM = P.CEMConfig(num_samples=6, topk=2, iterations=2, repeats=2, len_traj=3, sampler=S1, mu=(0.2, 0.0, 0.0),

@@ -21,6 +21,7 @@ from mwmjax.cli import main
 from mwmjax.commands.sweep import parse_grid
 from mwmjax.config import override, with_value
 from mwmjax.data import ArrayDataset
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.evaluate import RolloutEvalConfig, eval_rollout, eval_rollout_models
 from mwmjax.lpips import LPIPSConfig
@@ -264,7 +265,7 @@ def test_eval_rollout_models_equals_separate_evaluations():
     `eval_rollout` calls: per-sample values of every run, mode and horizon."""
     frames, poses = synth_arrays(0, 3, 24, image_size=32, world_config=WorldConfig(size=12))
     ds = ArrayDataset(frames, poses)
-    cfg = RolloutEvalConfig(samplers=("ddim2",), modes=("rollout", "time"), rollout_fps=(1,), horizons_s=(1, 2),
+    cfg = RolloutEvalConfig(samplers=(SamplerConfig("ddim", 2),), modes=("rollout", "time"), rollout_fps=(1,), horizons_s=(1, 2),
                             num_future=8, batch_size=2, max_samples=3, mean_frames=8)
     wms = [tiny_model(seed) for seed in (0, 1, 2)]
     lp = (random_lpips(0), LPIPSConfig())

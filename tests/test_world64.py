@@ -12,7 +12,8 @@ import pytest
 
 from mwmjax.data.samples import Stage1Samples
 from mwmjax.demo.run import shipped_models
-from mwmjax.model import SamplerConfig, load_model
+from mwmjax.diffusion import SamplerConfig
+from mwmjax.model import load_model
 from mwmjax.train.config import dataset, load_config
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -191,18 +191,15 @@ adapter_dir = value_type("DIR", "adapter")(shipped.check_adapter)
 @value_type("SAMPLER")
 def sampler(text):
     """"ddim5", "ddim25", "ddpm250", "ddim10:0.5" -> SamplerConfig."""
-    from mwmjax.model import SamplerConfig
+    from mwmjax.diffusion import SamplerConfig
 
     return SamplerConfig.parse(text)
 
 
 @value_type("SAMPLER,...", "list")
 def samplers(text):
-    """A comma list of samplers, each checked -> tuple of their texts."""
-    items = listed()(text)
-    for s in items:
-        sampler(s)
-    return items
+    """A comma list of samplers -> tuple of SamplerConfig."""
+    return tuple(sampler(s) for s in listed()(text))
 
 
 @value_type("DATASET")

@@ -19,14 +19,15 @@ from mwmjax import plan as P
 from mwmjax.config import override, with_value
 from mwmjax.demo.claims import COPY, MEAN, claims
 from mwmjax.demo.report import FIGURES, report_markdown
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json, write_text
-from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.model import WorldModel, load_model
 from mwmjax.train.config import RunConfig, load_config
 
 ASSETS = shipped.ASSETS / "world64"
 # MWM is ACC + ICSD with the paper's LPIPS loss (its L2 and L1 variants are `--ablations`).
-ROWS = (("Stage I", "ddim25"), ("Stage I", "ddim5"), ("MWM", "ddim5"))
+ROWS = (("Stage I", SamplerConfig("ddim", 25)), ("Stage I", SamplerConfig("ddim", 5)), ("MWM", SamplerConfig("ddim", 5)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,14 +143,14 @@ def baseline_rows(rollout: dict) -> dict:
     return {COPY: _rollout_row(rollout["runs"]["copy last frame"]), MEAN: _rollout_row(rollout["runs"]["mean frame"])}
 
 
-def _rollout_config(st: DemoSettings, sampler: str) -> E.RolloutEvalConfig:
+def _rollout_config(st: DemoSettings, sampler: SamplerConfig) -> E.RolloutEvalConfig:
     """The demo's rollout evaluation: 1-fps rollouts scored at st.horizons on st.rollout_samples."""
     return E.RolloutEvalConfig(samplers=(sampler,), modes=("rollout",), rollout_fps=(1,), horizons_s=st.horizons,
                                num_future=st.num_future, batch_size=st.rollout_batch, max_samples=st.rollout_samples,
                                seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
 
 
-def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
+def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st: DemoSettings, cem: P.CEMConfig, out: Path,
                  log=print, nav: bool = True, navigate: bool = True, model_name: str = "model") -> dict:
     """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan, and with
     navigate also navigation SR/NE/collisions, for one model (named `model_name` in the figures)
@@ -162,7 +163,7 @@ def evaluate_row(wm: WorldModel, sampler: str, test_ds, world, lp, st: DemoSetti
     if not nav:
         return row
     scorer = P.default_scorer(*lp)
-    cem = dataclasses.replace(cem, sampler=SamplerConfig.parse(sampler))
+    cem = dataclasses.replace(cem, sampler=sampler)
     pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log, model_name=model_name)
     row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl,
@@ -225,7 +226,7 @@ def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettin
                          resume=(sw_dir / "groups").exists(), progress=progress)
     runs = sw["runs"]  # point-major, seeds within
     wms = [base] + [load_model(r["model"])[0] for r in runs]
-    results = E.eval_rollout_models(wms, test_ds, _rollout_config(st, "ddim5"), lpips=lp,
+    results = E.eval_rollout_models(wms, test_ds, _rollout_config(st, SamplerConfig("ddim", 5)), lpips=lp,
                                     names=["Stage I only"] + [r["name"] for r in runs], out_dir=out / "eval", log=log)
     lpips_of = [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
     res = {"Stage I only": {"lpips": lpips_of[0], "ci95": None, "seeds": 1, "runs": []}}
@@ -268,7 +269,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     world = make_world(world_seed, WorldConfig())
     rows, figures, captions = {}, [], {}
     for model_name, sampler in ROWS:
-        name = f"{model_name} · {'DDIM ' + sampler[4:] if sampler.startswith('ddim') else sampler.upper()}"
+        name = f"{model_name} · {sampler.name}"
         log(f"demo: evaluating {name}")
         sub = out / E.slug(name)
         rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, acc_cfg.cem, sub, log=log,

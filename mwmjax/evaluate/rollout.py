@@ -28,13 +28,14 @@ from mwmjax import plan as P
 from mwmjax.data.actions import step_actions
 from mwmjax.data.samples import RolloutSamples
 from mwmjax.data.transforms import to_uint8
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.evaluate import common
 from mwmjax.evaluate.common import batches, block, encode_jit, lpips_fn, markdown_table, select_rows, slug, summary
 from mwmjax.evaluate.figures import PAD, rollout_strip, rollout_video_frames, stack, titled, write_mp4, write_png
 from mwmjax.files import write_json, write_text
 from mwmjax.inception import FID_WEIGHTS_NAME, fid_from_images, fid_unavailable
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 
 HORIZONS_S = (1, 2, 4, 8, 16)
 BASELINES = ("copy last frame", "mean frame")
@@ -43,12 +44,12 @@ ROLLOUT_ACTIONS = ("nwm", "relative")
 
 @dataclasses.dataclass(frozen=True)
 class RolloutEvalConfig:
-    """samplers: e.g. ("ddim25", "ddim5", "ddpm250"); modes: "rollout" and/or "time";
+    """samplers: the `SamplerConfig`s compared (default DDIM 25, DDIM 5, DDPM 250); modes: "rollout" and/or "time";
     rollout_fps: frame rates of rollout mode (NWM: 1 and 4); horizons_s: seconds (frames =
     seconds · data fps; horizons beyond num_future are dropped); strips: samples drawn per run
     (the first ones); video: also an MP4 of each strip's rollout, every step of rollout mode."""
 
-    samplers: tuple[str, ...] = ("ddim25", "ddim5", "ddpm250")
+    samplers: tuple[SamplerConfig, ...] = (SamplerConfig("ddim", 25), SamplerConfig("ddim", 5), SamplerConfig("ddpm", 250))
     modes: tuple[str, ...] = ("rollout", "time")
     rollout_fps: tuple[int, ...] = (1,)
     horizons_s: tuple[float, ...] = HORIZONS_S
@@ -68,7 +69,9 @@ class RolloutEvalConfig:
             if m not in ("rollout", "time"):
                 raise MWMError(f"rollout eval mode must be 'rollout' or 'time', got {m!r}")
         for s in self.samplers:
-            SamplerConfig.parse(s)
+            if not isinstance(s, SamplerConfig):
+                raise MWMError(f"rollout eval samplers must be SamplerConfig values (SamplerConfig.parse reads "
+                               f"'ddim5'), got {s!r}")
         if self.batch_size < 1:
             raise MWMError(f"batch_size must be >= 1, got {self.batch_size}")
         if self.actions not in ROLLOUT_ACTIONS:
@@ -81,8 +84,7 @@ class RolloutEvalConfig:
 def _rollout_runs(cfg: RolloutEvalConfig, fps: float) -> list[dict]:
     """Every (sampler, mode, fps) run with its model-step stride and horizon indices."""
     runs = []
-    for sname in cfg.samplers:
-        sampler = SamplerConfig.parse(sname)
+    for sampler in cfg.samplers:
         for mode in cfg.modes:
             if mode == "time":
                 frames = [int(round(h * fps)) for h in cfg.horizons_s]

@@ -41,9 +41,10 @@ from mwmjax.compilation import CompileTimer
 from mwmjax.data import AccSamples, BatchIterator, FrameSamples, Stage1Samples
 from mwmjax.data.latents import RENAME, cached_latents, encode_dataset, latent_batch
 from mwmjax.data.transforms import to_uint8
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json
-from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
+from mwmjax.model import WorldModel, load_model, save_model
 from mwmjax.tokenizer import tokenizer_encode
 from mwmjax.train import acc, checkpoint, guard, parallel, stage1
 from mwmjax.train.config import RunConfig, dataset, load_config, tokenizer
