@@ -22,10 +22,10 @@ ROOT = "mwmjax"
 MAX_LINES = 600
 # Modules over MAX_LINES while they are being split; each entry must be over it (so the list
 # cannot outlive the split), and the list ends empty.
-TOO_LONG_UNTIL_SPLIT = {"mwmjax/plan.py"}
-# (module, private name of another module it uses) while the planning split is under way; each
-# entry must still occur, and the list ends empty.
-PRIVATE_UNTIL_SPLIT = {("mwmjax.export", "mwmjax.plan._cem_core")}
+TOO_LONG_UNTIL_SPLIT: set[str] = set()
+# (module, private name of another module it uses) while a split is under way; each entry must
+# still occur, and the list ends empty.
+PRIVATE_UNTIL_SPLIT: set[tuple[str, str]] = set()
 
 # Lowest first. A module is placed by its longest matching prefix; the package root places only
 # itself, so every other module must be listed.
@@ -40,7 +40,7 @@ LAYERS = [
                                    "mwmjax.checkpoints.numpy_pickle", "mwmjax.sim"]),
     ("models", ["mwmjax.cdit", "mwmjax.vae", "mwmjax.lpips", "mwmjax.tokenizer", "mwmjax.lora", "mwmjax.model",
                 "mwmjax.checkpoints"]),
-    ("training, planning, evaluation", ["mwmjax.train", "mwmjax.plan", "mwmjax.evaluate", "mwmjax.metrics", "mwmjax.inception",
+    ("training, planning, evaluation", ["mwmjax.train", "mwmjax.planning", "mwmjax.evaluate", "mwmjax.metrics", "mwmjax.inception",
                                         "mwmjax.weights"]),
     ("programs", ["mwmjax.demo", "mwmjax.serve", "mwmjax.export"]),
     ("command line", ["mwmjax.cli", "mwmjax.commands"]),
@@ -258,10 +258,10 @@ def test_checker_finds_long_modules_private_uses_and_dynamic_imports(tmp_path):
     assert "has 12 lines: take it off the list" in size_problems({"a.py": 12}, {"a.py"})[0]
     assert "no longer exists" in size_problems({}, {"a.py"})[0]
     f = tmp_path / "m.py"
-    f.write_text("from mwmjax.plan import _cem_core, CEMConfig\nfrom mwmjax import __version__, plan as P\n"
+    f.write_text("from mwmjax.planning.cem import _cem_core, CEMConfig\nfrom mwmjax.planning import __doc__, cem as P\n"
                  "import mwmjax.cdit as C\nP._cem_jit(C._self_attention, P.__doc__, P.cem_plan)\nimport os\nos._exit\n")
-    assert sorted(private_uses(f)) == [("mwmjax.cdit._self_attention", 4), ("mwmjax.plan._cem_core", 1),
-                                       ("mwmjax.plan._cem_jit", 4)]
+    assert sorted(private_uses(f)) == [("mwmjax.cdit._self_attention", 4), ("mwmjax.planning.cem._cem_core", 1),
+                                       ("mwmjax.planning.cem._cem_jit", 4)]
     f.write_text("import importlib\nimportlib.import_module('mwmjax.serve')\n__import__('data_tools.ingest')\n"
                  "name = 'x'\nimportlib.import_module(name)\n")
     assert sorted(imports(f)) == [("data_tools.ingest", 3), ("importlib", 1), ("mwmjax.serve", 2)]

@@ -18,8 +18,8 @@ from email.policy import HTTP
 
 import numpy as np
 
-from mwmjax import plan as P
 from mwmjax.data.transforms import decode_bgr, encode_image, preprocess_bgr, to_uint8, to_unit_range
+from mwmjax.planning.rollout import REL_T_SCALE
 from mwmjax.serve.config import ServeConfig
 
 
@@ -184,7 +184,7 @@ class RequestParser:
         t = self.cfg.rollout_steps
         if a.ndim != 2 or a.shape[1] != 3 or not 1 <= len(a) <= t or not np.all(np.isfinite(a)):
             raise RequestError(400, f"'actions' must be 1..{t} finite [dx, dy, dyaw] triples, got shape {a.shape}")
-        rel = _json_field(fields, "rel_t", 1.0 / P.REL_T_SCALE)
+        rel = _json_field(fields, "rel_t", 1.0 / REL_T_SCALE)
         try:
             r = np.broadcast_to(np.asarray(rel, np.float32), (len(a),))
         except (TypeError, ValueError):
