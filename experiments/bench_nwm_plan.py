@@ -45,7 +45,7 @@ import numpy as np
 
 from mwmjax import lpips as L
 from mwmjax.checkpoints import diffusers
-from mwmjax.model import SamplerConfig
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.planning.cem import CEMConfig, Planner
 from mwmjax.planning.rollout import decode_frames
 from mwmjax.planning.scorers import LPIPSScorer

@@ -31,7 +31,8 @@ import numpy as np
 from mwmjax import cdit
 from mwmjax import lpips as L
 from mwmjax.compilation import TraceCounter
-from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.diffusion import SamplerConfig
+from mwmjax.model import WorldModel, load_model
 from mwmjax.planning.cem import CEMConfig, Planner, cem_plan, plan_inputs
 from mwmjax.planning.rollout import decode_frames, episode_keys, model_image_hw
 from mwmjax.planning.scorers import LPIPSScorer, default_scorer

@@ -23,7 +23,8 @@ import jax
 import numpy as np
 
 from mwmjax import cdit
-from mwmjax.model import SamplerConfig, WorldModel, load_model
+from mwmjax.diffusion import SamplerConfig
+from mwmjax.model import WorldModel, load_model
 from mwmjax.planning.cem import CEMConfig
 from mwmjax.planning.scorers import PixelScorer, default_scorer
 from mwmjax.serve.config import ServeConfig

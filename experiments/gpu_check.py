@@ -26,7 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from experiments import bench_cdit, bench_plan, bench_train  # noqa: E402
 from mwmjax import cdit  # noqa: E402
 from mwmjax.checkpoints.nwm import load_nwm  # noqa: E402
-from mwmjax.model import SamplerConfig, WorldModel  # noqa: E402
+from mwmjax.diffusion import SamplerConfig  # noqa: E402
+from mwmjax.model import WorldModel  # noqa: E402
 from mwmjax.planning.cem import CEMConfig, Planner  # noqa: E402
 from mwmjax.planning.rollout import model_image_hw  # noqa: E402
 from mwmjax.planning.scorers import LPIPSScorer  # noqa: E402

@@ -32,9 +32,10 @@ import jax
 import jax.numpy as jnp
 
 from mwmjax import nn, optim
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.files import write_bytes, write_json
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 from mwmjax.planning.cem import CEMConfig, cem_core, initial_distribution
 from mwmjax.planning.rollout import rollout
 from mwmjax.planning.scorers import as_scorer

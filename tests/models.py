@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mwmjax import cdit
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.lpips import LPIPSConfig, init_lpips
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 from mwmjax.planning.cem import CEMConfig
 from mwmjax.tokenizer import pixel_tokenizer
 

@@ -15,9 +15,10 @@ import pytest
 from mwmjax import cdit, nn
 from mwmjax import export as X
 from mwmjax.cli import main
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.lpips import LPIPSConfig, init_lpips
-from mwmjax.model import SamplerConfig, save_model
+from mwmjax.model import save_model
 from mwmjax.planning.cem import cem_plan
 from mwmjax.planning.rollout import rollout
 from mwmjax.planning.scorers import LPIPSScorer

@@ -18,10 +18,10 @@ from hypothesis import strategies as st
 from mwmjax import diffusion as D
 from mwmjax.compilation import TraceCounter
 from mwmjax.data import actions as A
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.geometry import action_to, plan_poses, to_world
 from mwmjax.lpips import LPIPSConfig, lpips
-from mwmjax.model import SamplerConfig
 from mwmjax.planning.cem import CEMConfig, Planner, cem_plan, initial_distribution, plan_deltas
 from mwmjax.planning.rollout import (
     REL_T_SCALE,

@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig
 from mwmjax.planning.cem import CEMConfig, cem_plan, plan_deltas
 from mwmjax.planning.rank import RankConfig, Ranker, rank, rank_keys
 from mwmjax.planning.rollout import decode_frames, rollout_jit

@@ -29,8 +29,9 @@ import jax.numpy as jnp
 from mwmjax import diffusion as D
 from mwmjax.compilation import Program, abstract, compiled
 from mwmjax.data.actions import cem_deltas
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 from mwmjax.planning.rollout import (
     CONTEXT_MODES,
     action_bounds,

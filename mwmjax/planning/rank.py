@@ -11,8 +11,9 @@ import jax
 import jax.numpy as jnp
 
 from mwmjax.compilation import Program, abstract, compiled
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.model import SamplerConfig, WorldModel
+from mwmjax.model import WorldModel
 from mwmjax.planning.cem import CEMConfig
 from mwmjax.planning.rollout import (
     CONTEXT_MODES,

@@ -19,9 +19,10 @@ from mwmjax import cdit, config, distributed
 from mwmjax.checkpoints.peft import save_peft
 from mwmjax.data import AccSamples, FrameSamples, Stage1Samples
 from mwmjax.data.latents import RENAME, cached_latents, encode_dataset, latent_batch
+from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.files import write_json
-from mwmjax.model import SamplerConfig, WorldModel, load_model, save_model
+from mwmjax.model import WorldModel, load_model, save_model
 from mwmjax.tokenizer import TokenizerConfig, resolve_tokenizer, tokenizer_encode
 from mwmjax.train import acc, stage1
 from mwmjax.train.config import DataConfig, InitConfig, RunConfig, dataset
