@@ -142,14 +142,11 @@ def test_retrain_chain_passes_each_stage_the_one_before(tmp_path, monkeypatch):
     calls = []
     toy = str(shipped.ASSETS / "demo" / "stage1.safetensors")
 
-    def record(kind):
-        def run(cfg, run_dir, *, max_steps=None, progress=True):
-            calls.append((kind, cfg, Path(run_dir), max_steps))
-            return {"model": str(Path(run_dir) / "vae") if kind == "vae" else toy}
-        return run
+    def record(kind, cfg, run_dir, *, max_steps=None, progress=True):
+        calls.append((kind, cfg, Path(run_dir), max_steps))
+        return {"model": str(Path(run_dir) / "vae") if kind == "vae" else toy}
 
-    for kind in ("vae", "stage1", "acc"):
-        monkeypatch.setattr(loop, f"run_{kind}", record(kind))
+    monkeypatch.setattr(loop, "train", record)
     st = dataclasses.replace(demo_run.DemoSettings(), stage1_steps=7, acc_steps=3)
     out = tmp_path / "train"
     m = demo_run.train_models(out, st, progress=False, log=lambda *a: None)

@@ -489,13 +489,14 @@ def _base_model(path: Path) -> Path:
 
     from mwmjax import cdit
     from mwmjax.model import WorldModel, save_model
-    from mwmjax.train.config import load_config, tokenizer
+    from mwmjax.tokenizer import resolve_tokenizer
+    from mwmjax.train.config import load_config
 
     cfg = load_config(TINY)
     rng = np.random.default_rng(0)
     shapes = jax.eval_shape(lambda: cdit.init(jax.random.PRNGKey(0), cfg.model))
     params = jax.tree_util.tree_map(lambda s: jnp.asarray(rng.normal(0, 0.05, s.shape), jnp.float32), shapes)
-    save_model(path, WorldModel(params, cfg.model, *tokenizer(cfg), cfg.data.dataset))
+    save_model(path, WorldModel(params, cfg.model, *resolve_tokenizer(cfg.tokenizer), cfg.data.dataset))
     return path
 
 

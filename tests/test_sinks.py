@@ -8,7 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -99,11 +99,14 @@ def test_curves_collect_every_number_by_step():
 
 @settings(max_examples=60, deadline=None)
 @given(st.floats(-1e6, 1e6), st.floats(1e-3, 1e6))
+@example(lo=-5.960464477539063e-08, width=201.0)  # a bound a float's noise below a tick
 def test_nice_ticks_cover_the_range_with_round_equal_steps(lo, width):
     hi = lo + width
     t = charts.nice_ticks(lo, hi)
-    assert t[0] <= lo + 1e-9 * max(1, abs(lo)) and t[-1] >= hi - 1e-9 * max(1, abs(hi))
     steps = np.diff(t)
+    # covered up to 1e-9 of a tick spacing (plus float rounding of the ticks themselves)
+    slack = 1e-9 * steps[0] + 1e-12 * max(1, abs(lo), abs(hi))
+    assert t[0] <= lo + slack and t[-1] >= hi - slack
     assert np.allclose(steps, steps[0], rtol=1e-6)
     mant = steps[0] / 10 ** math.floor(math.log10(steps[0]))
     assert min(abs(mant - m) for m in (1, 2, 5, 10)) < 1e-6

@@ -17,7 +17,8 @@ FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX
 
 
 def nice_ticks(lo: float, hi: float, n: int = 5) -> list[float]:
-    """About n round values (1, 2 or 5 × 10^k apart) covering [lo, hi]."""
+    """About n round values (1, 2 or 5 × 10^k apart) covering [lo, hi] up to 1e-9 of their spacing
+    (a bound within that of a tick is on it: float noise in the data adds no tick)."""
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError(f"tick range must be finite, got [{lo}, {hi}]")
     if hi <= lo:
