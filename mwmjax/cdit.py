@@ -284,6 +284,12 @@ def apply(params: dict, cfg: CDiTConfig, x, t, y, x_cond, rel_t, ctx_noise=None)
     return unpatchify(out, p, cfg.out_channels).astype(jnp.float32)
 
 
+def inference_noise(cfg: CDiTConfig):
+    """The context-noise level a model is told when its context is its own rollout (WorldModel,
+    ACC): cfg.context_noise_infer for a context-noise model, None (no such input) otherwise."""
+    return jnp.float32(cfg.context_noise_infer) if cfg.context_noise else None
+
+
 def forward_flops(cfg: CDiTConfig, batch: int = 1) -> float:
     """Analytic FLOPs (2 per multiply-add) of one forward pass: matmuls and attention only."""
     h, n, ctx = cfg.hidden_size, cfg.num_tokens, cfg.context_size

@@ -61,7 +61,7 @@ class WorldModel:
     def denoiser(self, x_cond, y, rel_t):
         """fn(x_t, t) for the diffusion samplers. x_cond (B, ctx, h, w, c), y (B, 3), rel_t (B,).
         A model with context-noise conditioning is told `cfg.context_noise_infer` (no noise is added)."""
-        level = jnp.float32(self.cfg.context_noise_infer) if self.cfg.context_noise else None
+        level = cdit.inference_noise(self.cfg)
         return lambda x, t: cdit.apply(self.params, self.cfg, x, t, y, x_cond, rel_t, level)
 
     def encode(self, images, key=None):

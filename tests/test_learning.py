@@ -312,3 +312,53 @@ def test_truncation_index_is_uniform_over_the_subset(num_steps):
     assert np.all(np.abs(counts - expected) < 5 * sd), counts
     chi2 = float(np.sum((counts - expected) ** 2 / expected))
     assert chi2 < CHI2_1E4[num_steps - 1], (chi2, counts)
+
+
+# ============================================================================ Stage I aids
+def test_context_noise_draws_one_level_per_example_within_its_bound():
+    x = jnp.zeros((64, 2, 4, 4, 3))
+    noisy, level = stage1.noise_context(jax.random.PRNGKey(0), x, 0.5)
+    level = np.asarray(level)
+    assert level.shape == (64,) and level.min() >= 0 and level.max() <= 0.5 and level.std() > 0.05
+    std = np.asarray(noisy).reshape(64, -1).std(axis=1)  # each example's noise has its own std
+    np.testing.assert_allclose(std, level, rtol=0.35, atol=0.01)
+    same, zero = stage1.noise_context(jax.random.PRNGKey(0), x + 1.0, 0.0)
+    np.testing.assert_array_equal(np.asarray(same), 1.0)
+    np.testing.assert_array_equal(np.asarray(zero), 0.0)
+
+
+def test_a_context_noise_run_trains_the_level_embedding_and_needs_a_model_that_has_one(stage1_run):
+    mc = dataclasses.replace(MC, context_noise=True)
+    cfg = dataclasses.replace(S1, context_noise_max=0.5)
+    with pytest.raises(Exception, match="model.context_noise: true"):
+        stage1.Stage1Setup(MC, pixel_tokenizer(), cfg)
+    with pytest.raises(Exception, match="context_noise_max must be >= 0"):
+        dataclasses.replace(S1, context_noise_max=-0.1)
+    params = cdit.init(jax.random.PRNGKey(0), mc)
+    params = {**params, "final_layer": jax.tree_util.tree_map(lambda a: a + 0.01, params["final_layer"])}
+    state = stage1.init_state(params)
+    batch = stage1_run["batch"]
+    noisy = stage1.make_train_step(stage1.Stage1Setup(mc, pixel_tokenizer(), cfg), donate=False)
+    clean = stage1.make_train_step(stage1.Stage1Setup(mc, pixel_tokenizer(), S1), donate=False)
+    key = jax.random.PRNGKey(5)
+    (a, ma), (_, mb) = noisy(state, batch, key, None), clean(state, batch, key, None)
+    assert np.isfinite(float(ma["loss"])) and float(ma["loss"]) != float(mb["loss"])
+    moved = lambda s: max(float(np.abs(np.asarray(x) - np.asarray(y)).max()) for x, y in zip(  # noqa: E731
+        jax.tree_util.tree_leaves(s["params"]["ctx_noise_embedder"]),
+        jax.tree_util.tree_leaves(state["params"]["ctx_noise_embedder"])))
+    assert moved(a) > 0  # the embedding of the level is trained
+
+
+def test_ema_warmup_follows_the_parameters_early_and_the_configured_decay_late(stage1_run):
+    """With warm-up the decay after n updates is min(d, (1 + n)/(10 + n)): 2/11 after the first."""
+    assert float(stage1.ema_decay_at(0.999, 1, True)) == pytest.approx(2 / 11)
+    assert float(stage1.ema_decay_at(0.999, 10**6, True)) == pytest.approx(0.999)
+    assert stage1.ema_decay_at(0.999, 1, False) == 0.999
+    cfg = dataclasses.replace(S1, ema_warmup=True, ema_decay=0.999)
+    step = stage1.make_train_step(stage1.Stage1Setup(MC, pixel_tokenizer(), cfg), donate=False)
+    state, _ = stage1_run["first"]
+    state = {**state, "ema": jax.tree_util.tree_map(lambda p: p + 1.0, state["params"])}
+    new, _ = step(state, stage1_run["batch"], jax.random.PRNGKey(3), None)
+    d = min(0.999, (1 + int(new["opt"].step)) / (10 + int(new["opt"].step)))
+    for e0, p1, e1 in zip(*(jax.tree_util.tree_leaves(t) for t in (state["ema"], new["params"], new["ema"]))):
+        np.testing.assert_allclose(np.asarray(e1), d * np.asarray(e0) + (1 - d) * np.asarray(p1), rtol=0, atol=1e-6)

@@ -184,7 +184,8 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
             """fn(x, t); with a key, a fresh dropout mask per call (folded with the timestep)."""
             def fn(x, t):
                 kt = None if key is None else jax.random.fold_in(key, t[0])
-                return cdit.apply(lora.inject(frozen.params, adapters, cfg.lora, kt, lora_scale), model_cfg, x, t, y, context, r)
+                return cdit.apply(lora.inject(frozen.params, adapters, cfg.lora, kt, lora_scale), model_cfg, x, t, y, context, r,
+                                  cdit.inference_noise(model_cfg))
             return fn
 
         dk = None if dropout_key is None else jax.random.fold_in(dropout_key, tau)

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from mwmjax import cdit, optim
 from mwmjax import diffusion as D
+from mwmjax.errors import MWMError
 from mwmjax.tokenizer import TokenizerConfig, tokenizer_encode
 from mwmjax.train import guard
 from mwmjax.train.stage import Hypers
@@ -44,11 +45,20 @@ class Stage1Config:
     devices: int = 1  # data-parallel devices (0: all)
     fsdp: bool = False  # also shard parameters and optimiser moments over the devices
     on_nonfinite: str = "stop"  # a non-finite step: "stop" the run | "skip" the update (mwmjax.train.guard)
+    # GameNGen's context-noise augmentation: each example's context latents get Gaussian noise of a
+    # std drawn from U[0, context_noise_max], and the model is told the std (needs model.context_noise).
+    # A model trained so learns to distrust a context as its own imperfect rollouts are. 0: off (NWM).
+    context_noise_max: float = 0.0
+    # EMA decay min(ema_decay, (1 + n) / (10 + n)) after n updates, so that a short run's EMA is not
+    # dominated by the initial weights (with 0.9999, the initial weights keep e^-1 of the EMA after 10k steps).
+    ema_warmup: bool = False
 
     def __post_init__(self):
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         guard.check_mode(self.on_nonfinite, "train")
+        if not self.context_noise_max >= 0:
+            raise MWMError(f"train.context_noise_max must be >= 0, got {self.context_noise_max}")
 
     @property
     def adamw(self) -> optim.AdamWConfig:
@@ -97,13 +107,31 @@ def flatten_goals(ctx, goals, actions, rel_t):
     return x_cond, goals.reshape((b * g,) + goals.shape[2:]), actions.reshape(b * g, 3), rel_t.reshape(b * g)
 
 
-def loss_fn(params, model_cfg: cdit.CDiTConfig, schedule: D.Schedule, x_cond, x_start, y, rel_t, key):
-    """Mean Stage I loss over the flattened batch and its per-term metrics."""
+def noise_context(key, x_cond, max_level: float):
+    """x_cond (N, ctx, h, w, c) -> (x_cond + σ·ε, σ (N,)), one σ ~ U[0, max_level] per example."""
+    ks, ke = jax.random.split(key)
+    level = jax.random.uniform(ks, (x_cond.shape[0],), jnp.float32, 0.0, max_level)
+    noisy = x_cond + level.reshape((-1,) + (1,) * (x_cond.ndim - 1)).astype(x_cond.dtype) * jax.random.normal(
+        ke, x_cond.shape, x_cond.dtype)
+    return noisy, level
+
+
+def ema_decay_at(decay, updates, warmup: bool):
+    """The EMA decay after `updates` optimiser updates: `decay`, or with warm-up min(decay, (1 + n) / (10 + n))."""
+    if not warmup:
+        return decay
+    n = jnp.asarray(updates, jnp.float32)
+    return jnp.minimum(decay, (1.0 + n) / (10.0 + n))
+
+
+def loss_fn(params, model_cfg: cdit.CDiTConfig, schedule: D.Schedule, x_cond, x_start, y, rel_t, key, ctx_noise=None):
+    """Mean Stage I loss over the flattened batch and its per-term metrics. ctx_noise: (N,) the std
+    of the noise in x_cond (context-noise models only)."""
     kt, kn = jax.random.split(key)
     n = x_start.shape[0]
     i = jax.random.randint(kt, (n,), 0, schedule.num_steps)
     noise = jax.random.normal(kn, x_start.shape, x_start.dtype)
-    fn = lambda x, t: cdit.apply(params, model_cfg, x, t, y, x_cond, rel_t)
+    fn = lambda x, t: cdit.apply(params, model_cfg, x, t, y, x_cond, rel_t, ctx_noise)
     terms = D.training_losses(fn, schedule, x_start, i, noise)
     return jnp.mean(terms["loss"]), {"mse": jnp.mean(terms["mse"]), "vb": jnp.mean(terms["vb"])}
 
@@ -115,6 +143,11 @@ class Stage1Setup:
     model: cdit.CDiTConfig
     tokenizer: TokenizerConfig
     train: Stage1Config
+
+    def __post_init__(self):
+        if self.train.context_noise_max > 0 and not self.model.context_noise:
+            raise MWMError(f"train.context_noise_max={self.train.context_noise_max} needs a model that embeds the "
+                           "noise level: set model.context_noise: true (or train.context_noise_max: 0)")
 
 
 def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup: Stage1Setup,
@@ -128,13 +161,17 @@ def train_step(state: dict, batch: dict, key: jax.Array, tok_params: Any, setup:
     # images go through the VAE as a posterior draw, as the reference's `latent_dist.sample()`
     ctx, goals = encode_batch(batch, tok_params, setup.tokenizer, kenc)
     x_cond, x_start, y, rel_t = flatten_goals(ctx, goals, batch["actions"], batch["rel_t"])
+    level = None
+    if train_cfg.context_noise_max > 0:  # a static choice: runs without it draw exactly the keys they always did
+        kloss, knoise = jax.random.split(kloss)
+        x_cond, level = noise_context(knoise, x_cond, train_cfg.context_noise_max)
     (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-        state["params"], setup.model, schedule, x_cond, x_start, y, rel_t, kloss
+        state["params"], setup.model, schedule, x_cond, x_start, y, rel_t, kloss, level
     )
     lr = learning_rate(train_cfg, state["opt"].step, h.lr)
     params, opt, stats = optim.adamw_update(grads, state["opt"], state["params"], train_cfg.adamw, lr=lr,
                                             weight_decay=h.weight_decay, clip_norm=h.clip_norm)
-    ema = optim.ema_update(state["ema"], params, h.ema_decay)
+    ema = optim.ema_update(state["ema"], params, ema_decay_at(h.ema_decay, opt.step, train_cfg.ema_warmup))
     metrics = {"loss": loss, **aux, "grad_norm": stats["grad_norm"], "lr": stats["lr"]}
     new = {"params": params, "ema": ema, "opt": opt}
     return guard.apply(state, new, loss, stats["grad_norm"], params, train_cfg.on_nonfinite), metrics
