@@ -148,6 +148,19 @@ def _score(acc: dict, hi: int, pred, truth, n: int, lp) -> None:
         acc["lpips"][hi] += np.asarray(lp(a, b))[:n].tolist()
 
 
+def _setup(wm: WorldModel, ds, cfg: RolloutEvalConfig, spec, lpips):
+    """What both evaluations start from: the dataset spec, the sample builder, the skipped-data
+    messages it fills, the selected sample rows, the runs, the LPIPS function (or None) and the
+    compiled encoder and decoder of `wm`."""
+    spec = spec or getattr(ds, "spec", None) or wm.spec
+    builder = RolloutSamples(spec, context_size=wm.cfg.context_size, num_future=cfg.num_future)
+    skipped: list[str] = []
+    rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
+    lp = lpips_fn(*lpips) if lpips is not None else None
+    decode = jax.jit(lambda w, z: decode_frames(w, z))
+    return spec, builder, skipped, rows, _rollout_runs(cfg, float(spec.fps)), lp, encode_jit(wm), decode
+
+
 def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, inception=None,
                  out_dir=None, spec=None, model_name: str = "model", log=print) -> dict:
     """Rollout and time-mode prediction quality per horizon and sampler (see the module doc).
@@ -156,14 +169,7 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
     (LPIPS reported unavailable); inception: FID Inception params or None (FID unavailable);
     model_name: what the figures' titles call the model. Returns the results dict (also written
     to out_dir/rollout.{json,md}, PNG strips and, with cfg.video, MP4s)."""
-    spec = spec or getattr(ds, "spec", None) or wm.spec
-    builder = RolloutSamples(spec, context_size=wm.cfg.context_size, num_future=cfg.num_future)
-    skipped: list[str] = []
-    rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
-    runs = _rollout_runs(cfg, float(spec.fps))
-    lp = lpips_fn(*lpips) if lpips is not None else None
-    encode = encode_jit(wm)
-    decode = jax.jit(lambda w, z: decode_frames(w, z))
+    spec, builder, skipped, rows, runs, lp, encode, decode = _setup(wm, ds, cfg, spec, lpips)
     acc = {r["name"]: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]], "ssim": [[] for _ in r["frames"]],
                        "ms": [], "compile_s": None, "pred_u8": [[] for _ in r["frames"]], "true_u8": [[] for _ in r["frames"]],
                        "strips": [], "videos": []} for r in runs}
@@ -387,14 +393,7 @@ def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *
     if len(names) != k_models:
         raise MWMError(f"eval_rollout_models: {len(names)} names for {k_models} models")
     wm = wms[0]
-    spec = spec or getattr(ds, "spec", None) or wm.spec
-    builder = RolloutSamples(spec, context_size=wm.cfg.context_size, num_future=cfg.num_future)
-    skipped: list[str] = []
-    rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
-    runs = _rollout_runs(cfg, float(spec.fps))
-    lp = lpips_fn(*lpips) if lpips is not None else None
-    encode = encode_jit(wm)
-    decode = jax.jit(lambda w, z: decode_frames(w, z))
+    spec, builder, skipped, rows, runs, lp, encode, decode = _setup(wm, ds, cfg, spec, lpips)
     new = lambda r: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]],
                      "ssim": [[] for _ in r["frames"]], "ms": [], "compile_s": None}
     accs = [{r["name"]: new(r) for r in runs} for _ in range(k_models)]
