@@ -51,7 +51,23 @@ def enable_cache(directory: Path) -> Path:
     return directory
 
 
-class CompileTimer:
+class _EventListener:
+    """A context manager that hears JAX's duration events (`jax.monitoring`) while it is open;
+    a subclass says what to do with each in `_listen(event, duration, **attributes)`."""
+
+    def _listen(self, event: str, duration: float, **_):
+        raise NotImplementedError
+
+    def __enter__(self):
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc):
+        jax.monitoring.unregister_event_duration_listener(self._listen)
+        return False
+
+
+class CompileTimer(_EventListener):
     """Context manager: `.seconds` is the backend compile time of everything compiled inside.
 
         with CompileTimer() as ct:
@@ -68,16 +84,8 @@ class CompileTimer:
             self.seconds += duration
             self.count += 1
 
-    def __enter__(self) -> CompileTimer:
-        jax.monitoring.register_event_duration_secs_listener(self._listen)
-        return self
 
-    def __exit__(self, *exc):
-        jax.monitoring.unregister_event_duration_listener(self._listen)
-        return False
-
-
-class TraceCounter:
+class TraceCounter(_EventListener):
     """Context manager: how many times JAX traced each jitted function inside, by function name
     (a top-level trace: a jitted function called or lowered outside any other trace). A trace
     happens whenever JAX has no compilation for a call's shapes and static arguments, so a count
@@ -97,14 +105,6 @@ class TraceCounter:
     def _listen(self, event: str, duration: float, fun_name: str = "", **_):
         if event == _TRACE_EVENT:
             self.counts[fun_name] += 1
-
-    def __enter__(self) -> TraceCounter:
-        jax.monitoring.register_event_duration_secs_listener(self._listen)
-        return self
-
-    def __exit__(self, *exc):
-        jax.monitoring.unregister_event_duration_listener(self._listen)
-        return False
 
 
 def abstract(tree, dtype=None):

@@ -62,7 +62,6 @@ def progress_bar(total: int, initial: int, desc: str, enabled: bool):
     return tqdm(total=total, initial=initial, desc=desc, disable=not enabled, dynamic_ncols=True, leave=True)
 
 
-
 def nonfinite_error(stage: str, record: dict, where: str, section) -> MWMError:
     """The error that stops a run whose step `record["first"]` was not finite (a guard record,
     mwmjax.train.guard); `where` says what was kept; section: the stage's config section."""
