@@ -47,7 +47,7 @@ class Stage1Config:
     on_nonfinite: str = "stop"  # a non-finite step: "stop" the run | "skip" the update (mwmjax.train.guard)
     # GameNGen's context-noise augmentation: each example's context latents get Gaussian noise of a
     # std drawn from U[0, context_noise_max], and the model is told the std (needs model.context_noise).
-    # A model trained so learns to distrust a context as its own imperfect rollouts are. 0: off (NWM).
+    # A model trained so learns to rely less on a context that is imperfect, as its own rollouts are. 0: off (NWM).
     context_noise_max: float = 0.0
     # EMA decay min(ema_decay, (1 + n) / (10 + n)) after n updates, so that a short run's EMA is not
     # dominated by the initial weights (with 0.9999, the initial weights keep e^-1 of the EMA after 10k steps).
