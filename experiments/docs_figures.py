@@ -35,7 +35,7 @@ def demo_figures(out: Path) -> None:
     st = DemoSettings()
     s1cfg, acc_cfg = st.configs()
     models = shipped_models()
-    test_ds, _ = dataset(s1cfg, "test", num_traj=st.test_traj)
+    test_ds, _ = dataset(s1cfg.data, "test", num_traj=st.test_traj)
     world = make_world(s1cfg.data.sim.world, WorldConfig())
     evaluate_row(models["MWM"], SamplerConfig("ddim", 5), test_ds, world, acc_cfg.lpips.load(), st, out,
                  navigate=True, model_name="MWM")
@@ -47,7 +47,7 @@ def demo_figures(out: Path) -> None:
 def world64_figures(out: Path) -> None:
     s1cfg, _ = DemoSettings().configs()
     wm = shipped_models()["Stage I"]
-    test_ds, _ = dataset(s1cfg, "test")
+    test_ds, _ = dataset(s1cfg.data, "test")
     cfg = E.RolloutEvalConfig(samplers=(SamplerConfig("ddim", 25),), modes=("rollout",), rollout_fps=(1,),
                               horizons_s=(1, 2, 4, 8, 16),
                               num_future=64, batch_size=16, max_samples=64, strips=3, context="pixel",

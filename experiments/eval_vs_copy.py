@@ -42,7 +42,7 @@ def world_model(path) -> tuple[WorldModel, str]:
     rc = C.load_config(meta["config"])
     tok_params, tok_cfg = resolve_tokenizer(rc.tokenizer)
     ema = jax.tree_util.tree_map(jnp.asarray, tree["state"]["ema"])
-    return WorldModel(ema, rc.model, tok_params, tok_cfg, C.dataset_spec(rc)), f"{path} (EMA at step {meta['step']})"
+    return WorldModel(ema, rc.model, tok_params, tok_cfg, C.dataset_spec(rc.data)), f"{path} (EMA at step {meta['step']})"
 
 
 def main(argv=None) -> dict:
@@ -64,7 +64,7 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
 
     cfg = C.load_config(a.config)
-    test_ds, _ = C.dataset(cfg, "test", num_traj=a.test_traj)
+    test_ds, _ = C.dataset(cfg.data, "test", num_traj=a.test_traj)
     wm, what = world_model(a.model)
     print(f"evaluating {what}")
     lp = cfg.lpips.load()

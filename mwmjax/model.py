@@ -181,7 +181,7 @@ def _load_file(path: Path, verify: bool) -> tuple[WorldModel, dict]:
 def stack_models(wms) -> WorldModel:
     """K world models of one architecture, tokenizer and dataset as one value whose params carry
     a leading model axis (K, ...) — e.g. a sweep's runs, evaluated together under `jax.vmap`
-    (`mwmjax.evaluate.rollout.eval_rollout_models`). Their tokenizer parameters must be equal."""
+    (`mwmjax.evaluate.rollout.eval_rollout` of a sequence of models). Their tokenizer parameters must be equal."""
     wms = list(wms)
     if not wms:
         raise MWMError("stack_models needs at least one world model")

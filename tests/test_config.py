@@ -111,15 +111,33 @@ def test_sim_splits_and_more_held_out_trajectories():
 
     cfg = config.override(load_config(Path(__file__).resolve().parents[1] / "experiments" / "configs" / "tiny_stage1.yaml"),
                           "data.sim={seed: 3, num_traj: 8, traj_len: 12}", "data.image_size=16")
-    train, _ = dataset(cfg, "train")
-    test, spec = dataset(cfg, "test")
-    more, _ = dataset(cfg, "test", num_traj=6)
+    train, _ = dataset(cfg.data, "train")
+    test, spec = dataset(cfg.data, "test")
+    more, _ = dataset(cfg.data, "test", num_traj=6)
     assert (train.num_trajectories, test.num_trajectories, more.num_trajectories) == (8, 4, 6)
     assert spec.name == "sim"
     # held out: another operator drives (its first pose track is not the training one's)
     assert not np.allclose(train.poses(0), more.poses(0))
     nwm = config.override(cfg, "data.source=nwm", "data.root=/nonexistent")
     with pytest.raises(MWMError, match="built-in world"):
-        dataset(nwm, "test", num_traj=6)
+        dataset(nwm.data, "test", num_traj=6)
     with pytest.raises(MWMError, match="num_traj"):
-        dataset(cfg, "test", num_traj=0)
+        dataset(cfg.data, "test", num_traj=0)
+
+
+def test_the_stage_registry_and_the_run_config_name_the_same_stages_and_sections():
+    """A stage is an entry of mwmjax.train.stages.STAGES and its section's field of RunConfig:
+    the run config accepts exactly the registry's stage names, and each entry's section is a
+    config section whose training length and batch size the driver reads."""
+    from mwmjax.train import config as C
+    from mwmjax.train.stages import STAGES
+
+    assert set(C.STAGES) == set(STAGES)
+    sections = {f.name: f.default for f in dataclasses.fields(RunConfig)}
+    for name, entry in STAGES.items():
+        assert entry.section in sections, f"stage {name}: RunConfig has no section {entry.section!r}"
+        section = sections[entry.section]
+        assert dataclasses.is_dataclass(section) and {"steps", "batch_size"} <= {f.name for f in dataclasses.fields(section)}
+        assert RunConfig(stage=name).stage == name
+    with pytest.raises(ValueError, match="stage must be one of"):
+        RunConfig(stage="stage2")

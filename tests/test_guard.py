@@ -179,25 +179,29 @@ def test_vae_step_keeps_the_state_on_a_nan_batch():
 # ----------------------------------------------------------------------- runs and sweeps
 def test_a_diverging_run_stops_with_a_clear_error_and_keeps_what_it_wrote(tmp_path, capsys):
     """The issue's case (lr 1e6, no effective clipping): exit code 2, a message naming the step,
-    the quantity and the fix; the checkpoint of the last finite step and the model of an earlier
-    run in the same folder are untouched; every line of metrics.jsonl is strict JSON."""
-    run = tmp_path / "run"
-    assert main(["train", "stage1", "--config", str(TINY), "--out", str(run), "--steps", "2", "--no-progress"]) == 0
-    model_before = (run / "model.safetensors").read_bytes()
-    ckpt_before = (run / "checkpoint.safetensors").read_bytes()
+    the quantity and the fix; the checkpoint of the last finite step is kept and no model is
+    written; every line of metrics.jsonl is strict JSON. A fresh run into the folder of an earlier
+    run is refused before it starts, so the earlier run's files stay as they were."""
+    earlier = tmp_path / "earlier"
+    assert main(["train", "stage1", "--config", str(TINY), "--out", str(earlier), "--steps", "2", "--no-progress"]) == 0
+    before = {f.name: f.read_bytes() for f in earlier.iterdir() if f.is_file()}
     capsys.readouterr()
+    rc = main(["train", "stage1", "--config", str(TINY), "--out", str(earlier), "--steps", "6", "--no-progress", *DIVERGE])
+    assert rc == 2 and "--resume" in capsys.readouterr().err
+    assert {f.name: f.read_bytes() for f in earlier.iterdir() if f.is_file()} == before
+
+    run = tmp_path / "run"
     rc = main(["train", "stage1", "--config", str(TINY), "--out", str(run), "--steps", "6", "--no-progress",
                *DIVERGE, "--set", "log.ckpt_every=1"])
     err = capsys.readouterr().err
     assert rc == 2
     assert "non-finite (NaN or Inf) at step 2" in err and "train.lr" in err and "--on-nonfinite skip" in err
     assert "checkpoint" in err and "(step 1)" in err
-    assert (run / "model.safetensors").read_bytes() == model_before  # the earlier run's model
-    assert (run / "checkpoint.safetensors").read_bytes() != ckpt_before  # step 1 of this run was saved ...
-    tree, meta = load_tree(run / "checkpoint.safetensors")  # ... and is finite
+    assert not (run / "model.safetensors").exists()  # a diverged run writes no model
+    tree, meta = load_tree(run / "checkpoint.safetensors")  # step 1 was saved and is finite
     assert meta["step"] == 1 and all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(tree["state"]))
     rows = strict_lines(run / "metrics.jsonl")
-    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 1]  # the earlier run's two rows, then step 1 only
+    assert [r["step"] for r in rows if "loss" in r] == [1]  # step 1 only: step 2 diverged
 
 
 def test_skip_drops_non_finite_updates_counts_them_and_finishes(tmp_path, capsys):

@@ -232,7 +232,7 @@ def demo_acc():
     base, _ = load_model(DEMO_STAGE1)
     cfg = yaml.safe_load((ROOT / "mwmjax" / "configs" / "demo_acc.yaml").read_text())
     cfg["data"]["sim"] = {"seed": 5, "num_traj": 2, "traj_len": 40}
-    ds, spec = C.dataset(C.load_config(cfg), "train")
+    ds, spec = C.dataset(C.load_config(cfg).data, "train")
     builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=2, window=4)
     idx = builder.index(ds)
     rng = np.random.default_rng(0)

@@ -23,7 +23,7 @@ from mwmjax.config import override, with_value
 from mwmjax.data import ArrayDataset
 from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.evaluate import RolloutEvalConfig, eval_rollout, eval_rollout_models
+from mwmjax.evaluate import RolloutEvalConfig, eval_rollout
 from mwmjax.lpips import LPIPSConfig
 from mwmjax.model import load_model, stack_models
 from mwmjax.sim.synth import synth_arrays
@@ -260,7 +260,7 @@ def test_sweep_sharded_over_runs_and_data(tmp_path):
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]
 
 
-def test_eval_rollout_models_equals_separate_evaluations():
+def test_eval_rollout_of_k_models_equals_separate_evaluations():
     """K models through the rollout evaluation in one vmapped call score as K separate
     `eval_rollout` calls: per-sample values of every run, mode and horizon."""
     frames, poses = synth_arrays(0, 3, 24, image_size=32, world_config=WorldConfig(size=12))
@@ -269,7 +269,7 @@ def test_eval_rollout_models_equals_separate_evaluations():
                             num_future=8, batch_size=2, max_samples=3, mean_frames=8)
     wms = [tiny_model(seed) for seed in (0, 1, 2)]
     lp = (random_lpips(0), LPIPSConfig())
-    together = eval_rollout_models(wms, ds, cfg, lpips=lp, log=lambda *_: None)
+    together = eval_rollout(wms, ds, cfg, lpips=lp, log=lambda *_: None)
     assert len(together) == 3
     for wm, res in zip(wms, together):
         alone = eval_rollout(wm, ds, cfg, lpips=lp, log=lambda *_: None)

@@ -43,7 +43,7 @@ def test_shipped_world64_models_beat_copy_last_on_held_out_one_second_jumps(ship
     wm = shipped[name]
     cfg = load_config(CONFIG)
     # 16 held-out trajectories (the test operator), one 1-s jump (4 frames at 4 Hz) from each
-    test, spec = dataset(cfg, "test", num_traj=16)
+    test, spec = dataset(cfg.data, "test", num_traj=16)
     b = Stage1Samples(spec, context_size=4, goals_per_obs=1, min_goal_offset=4, max_goal_offset=4, len_traj_pred=8)
     rows = b.index(test)
     per_traj = [rows[rows[:, 0] == i] for i in range(16)]

@@ -102,7 +102,12 @@ def _own_latents(cfg: RunConfig, path: Path) -> RunConfig:
 def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict:
     """The tokenizer (st.vae_configs, if any), Stage I, then ACC + ICSD with the demo configs, every
     file under `out` -> {"Stage I": wm, "MWM": wm, "_runs": paths}."""
-    from mwmjax.train import loop
+    from mwmjax.train import checkpoint, loop
+
+    def train(stage: str, cfg: RunConfig, run_dir: Path, steps) -> dict:
+        # an interrupted demo continues its runs bit for bit when rerun into the same folder
+        resume = (run_dir / checkpoint.FILENAME).exists()
+        return loop.train(stage, cfg, run_dir, resume=resume, max_steps=steps, progress=progress)
 
     s1, ac = st.configs()
     runs = {}
@@ -111,15 +116,14 @@ def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict
         if i:  # each phase continues from the one before
             vc = with_value(vc, "vae.init", runs[f"vae{i - 1}"])
         log(f"demo: tokenizer phase {i + 1} of {len(st.vae_configs)} ({name}, {steps or vc.vae.steps} steps)")
-        runs[f"vae{i}"] = loop.train("vae", vc, out / f"vae{i}", max_steps=steps, progress=progress)["model"]
+        runs[f"vae{i}"] = train("vae", vc, out / f"vae{i}", steps)["model"]
     s1, ac = _own_latents(s1, out / "stage1_latents.npz"), _own_latents(ac, out / "acc_latents.npz")
     if st.vae_configs:  # Stage I embeds this tokenizer in its model file; ACC uses the model's
         s1 = with_value(s1, "tokenizer.vae_path", runs[f"vae{len(st.vae_configs) - 1}"])
     log(f"demo: Stage I training ({s1.train.steps} steps in the config, running {st.stage1_steps or 'all'})")
-    r1 = loop.train("stage1", s1, out / "stage1", max_steps=st.stage1_steps, progress=progress)
+    r1 = train("stage1", s1, out / "stage1", st.stage1_steps)
     log("demo: ACC + ICSD post-training (LPIPS loss)")
-    r2 = loop.train("acc", with_value(ac, "init.world_model", r1["model"]), out / "acc", max_steps=st.acc_steps,
-                    progress=progress)
+    r2 = train("acc", with_value(ac, "init.world_model", r1["model"]), out / "acc", st.acc_steps)
     runs.update(stage1=str(out / "stage1"), acc=str(out / "acc"))
     return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "_runs": runs}
 
@@ -202,7 +206,7 @@ def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettin
     subset (MWM's {100, …, 900} vs the sampler's DDIM-5 steps), and Stage I only / ACC only /
     both: each post-trained for `ablation_steps` with `ablation_seeds` seeds as one `mwm sweep`
     (variants whose configs coincide with the base are trained once), and all the models scored
-    together on the same rollouts (`eval_rollout_models`).
+    together on the same rollouts (`eval_rollout` of the sequence of models).
 
     Returns {name: {"lpips": {horizon: mean over seeds}, "ci95": {horizon: t-interval over seeds}
     (None with one seed), "seeds": n, "runs": [sweep run names]}}."""
@@ -231,8 +235,8 @@ def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettin
                          resume=(sw_dir / "groups").exists(), progress=progress)
     runs = sw["runs"]  # point-major, seeds within
     wms = [base] + [load_model(r["model"])[0] for r in runs]
-    results = E.eval_rollout_models(wms, test_ds, _rollout_config(st, SamplerConfig("ddim", 5)), lpips=lp,
-                                    names=["Stage I only"] + [r["name"] for r in runs], out_dir=out / "eval", log=log)
+    results = E.eval_rollout(wms, test_ds, _rollout_config(st, SamplerConfig("ddim", 5)), lpips=lp,
+                             names=["Stage I only"] + [r["name"] for r in runs], out_dir=out / "eval", log=log)
     lpips_of = [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
     res = {"Stage I only": {"lpips": lpips_of[0], "ci95": None, "seeds": 1, "runs": []}}
     k = st.ablation_seeds
@@ -269,7 +273,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     else:
         models = shipped_models()
         source = f"shipped checkpoints ({ASSETS}; made by: {' && '.join(models['_manifest']['commands'])})"
-    test_ds, _ = dataset(s1cfg, "test", num_traj=st.test_traj)
+    test_ds, _ = dataset(s1cfg.data, "test", num_traj=st.test_traj)
     world_seed = s1cfg.data.sim.world
     world = make_world(world_seed, WorldConfig())
     rows, figures, captions = {}, [], {}

@@ -8,8 +8,8 @@
   user-supplied Inception weights; DreamSim is reported unavailable) against the true frame at
   each horizon (1, 2, 4, 8, 16 s), per sampler; milliseconds per rollout; the copy-last-frame
   and mean-frame baselines on the same samples, and `paired` differences with 95 % intervals.
-  `eval_rollout_models` scores K world models of one architecture at once (stacked parameters,
-  one vmapped call per sampler and batch), each result as `eval_rollout`'s.
+  Given K world models of one architecture it scores them at once (stacked parameters, one
+  vmapped call per sampler and batch), each result as one model's.
 - `eval_plan`: the paper's Table III protocol: CEM (120 samples, 1 iteration, 3 repeats scored by
   the best, 8 steps) towards the frame 8 ahead; ATE, RPE (translation), final position and yaw
   error as NWM computes them (positions in the dataset's spacing units).
@@ -53,7 +53,6 @@ from mwmjax.evaluate.rollout import (
     HORIZONS_S,
     RolloutEvalConfig,
     eval_rollout,
-    eval_rollout_models,
     mean_frame,
     paired,
     rollout_markdown,
@@ -63,7 +62,7 @@ from mwmjax.files import jsonable, write_json, write_text
 __all__ = [
     "BASELINES", "BLUE", "Figure", "GREEN", "GREY", "HORIZONS_S", "NavConfig", "ORANGE", "RED", "RankEvalConfig",
     "RolloutEvalConfig", "candidates_figure", "eval_nav", "eval_plan", "eval_rank", "eval_rollout",
-    "eval_rollout_models", "execute", "jsonable", "lpips_fn", "markdown_table", "mean_frame", "nav_episodes",
+    "execute", "jsonable", "lpips_fn", "markdown_table", "mean_frame", "nav_episodes",
     "nav_markdown", "paired", "perturbed_candidates", "plan_markdown", "plan_metrics", "rank_markdown",
     "rollout_markdown", "rollout_strip", "rollout_video_frames", "select_rows", "slug", "topdown_map",
     "trajectory_plot", "true_deltas", "write_json", "write_mp4", "write_png", "write_text",

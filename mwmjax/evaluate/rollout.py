@@ -161,69 +161,142 @@ def _setup(wm: WorldModel, ds, cfg: RolloutEvalConfig, spec, lpips):
     return spec, builder, skipped, rows, _rollout_runs(cfg, float(spec.fps)), lp, encode_jit(wm), decode
 
 
-def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, inception=None,
-                 out_dir=None, spec=None, model_name: str = "model", log=print) -> dict:
-    """Rollout and time-mode prediction quality per horizon and sampler (see the module doc).
+@functools.partial(jax.jit, static_argnames=("sampler", "context"))
+def _rollout_models(params, wm: WorldModel, ctx, actions, rel_t, keys, sampler: SamplerConfig, context: str):
+    """rollout of every model of a stacked params tree (K, ...) in one call -> (K, B, T, h, w, c)."""
+    return jax.vmap(lambda p: rollout(wm.replace(params=p), ctx, actions, rel_t, keys, sampler, context=context))(params)
 
+
+@functools.partial(jax.jit, static_argnames=("horizons", "sampler"))
+def _rollout_time_models(params, wm: WorldModel, ctx, deltas, keys, horizons: tuple[int, ...], sampler: SamplerConfig):
+    """rollout_time of every model of a stacked params tree -> (K, B, len(horizons), h, w, c)."""
+    return jax.vmap(lambda p: rollout_time(wm.replace(params=p), ctx, deltas, horizons, keys, sampler))(params)
+
+
+def _accumulator(run: dict, stash: bool) -> dict:
+    """A run's per-horizon metric lists, timings, strips and videos (and, with `stash`, the uint8
+    frames FID needs)."""
+    per = lambda: [[] for _ in run["frames"]]  # noqa: E731
+    return {"lpips": per(), "psnr": per(), "ssim": per(), "ms": [], "compile_s": None,
+            "pred_u8": per() if stash else None, "true_u8": per() if stash else None, "strips": [], "videos": []}
+
+
+def _call(run: dict, wm: WorldModel, stacked, ctx, deltas, batch, spec, keys, cfg: RolloutEvalConfig):
+    """-> (the compiled rollout of `run`, its arguments, its compile seconds, the step index of each
+    scored horizon). stacked: None (one model, `wm`) or the stacked parameters of K models, whose
+    call returns a leading K axis."""
+    s = run["sampler"]
+    if run["mode"] == "time":
+        if stacked is None:
+            args = (wm, ctx, deltas, keys)
+            exe, compile_s = compiled(rollout_time_jit, args, horizons=run["frames"], sampler=s)
+        else:
+            args = (stacked, wm, ctx, deltas, keys)
+            exe, compile_s = compiled(_rollout_time_models, args, horizons=run["frames"], sampler=s)
+        return exe, args, compile_s, list(range(len(run["frames"])))
+    acts = (stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
+        step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
+                     spec.action_max), jnp.float32))
+    rel_t = jnp.float32(run["stride"] / REL_T_SCALE)
+    if stacked is None:
+        args = (wm, ctx, acts, rel_t, keys)
+        exe, compile_s = compiled(rollout_jit, args, sampler=s, context=cfg.context, return_all=True)
+    else:
+        args = (stacked, wm, ctx, acts, rel_t, keys)
+        exe, compile_s = compiled(_rollout_models, args, sampler=s, context=cfg.context)
+    return exe, args, compile_s, [f // run["stride"] - 1 for f in run["frames"]]
+
+
+def eval_rollout(wm, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, inception=None,
+                 out_dir=None, spec=None, model_name: str = "model", names=None, log=print):
+    """Rollout and time-mode prediction quality per horizon and sampler (see the module doc), of
+    one world model or of K at once.
+
+    wm: a WorldModel, or a sequence of K world models of one architecture and tokenizer (a
+    sweep's runs, a demo's ablations): their stacked parameters (`model.stack_models`) go through
+    each sampler and mode as one compiled, vmapped call per batch. Every model sees the same
+    samples and per-row noise, so result k equals the evaluation of wm[k] alone to float
+    tolerance, and any two are compared by their paired per-sample differences (`paired`).
     ds: a TrajectoryDataset at the model's image size; lpips: (params, LPIPSConfig) or None
     (LPIPS reported unavailable); inception: FID Inception params or None (FID unavailable);
-    model_name: what the figures' titles call the model. Returns the results dict (also written
-    to out_dir/rollout.{json,md}, PNG strips and, with cfg.video, MP4s)."""
-    spec, builder, skipped, rows, runs, lp, encode, decode = _setup(wm, ds, cfg, spec, lpips)
-    acc = {r["name"]: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]], "ssim": [[] for _ in r["frames"]],
-                       "ms": [], "compile_s": None, "pred_u8": [[] for _ in r["frames"]], "true_u8": [[] for _ in r["frames"]],
-                       "strips": [], "videos": []} for r in runs}
+    model_name (one model) / names (K models; default "model 0", "model 1", ...): what the
+    results and figures call each model.
+
+    Returns the results dict, or one per model for a sequence (the baselines scored once and
+    shared; ms_per_rollout is the batch time over K × batch rows), written with out_dir to
+    out_dir/rollout.{json,md} (one model) or out_dir/<slug(name)>/rollout.{json,md}, with PNG
+    strips and, with cfg.video, MP4s beside."""
+    many = not isinstance(wm, WorldModel)
+    wms = list(wm) if many else [wm]
+    names = [model_name] if not many else (list(names) if names is not None else [f"model {i}" for i in range(len(wms))])
+    if len(names) != len(wms):
+        raise MWMError(f"eval_rollout: {len(names)} names for {len(wms)} models")
+    if many:
+        from mwmjax.model import stack_models
+
+        stacked = stack_models(wms).params
+    else:
+        stacked = None
+    base = wms[0]
+    spec, builder, skipped, rows, runs, lp, encode, decode = _setup(base, ds, cfg, spec, lpips)
+    accs = tuple({r["name"]: _accumulator(r, inception is not None) for r in runs} for _ in wms)
     # the baselines at every horizon any run scores, as (horizon, frame) pairs
     base_h = sorted({(h, f) for r in runs for h, f in zip(r["horizons"], r["frames"])}, key=lambda x: x[1])
     base_acc = {b: {m: [[] for _ in base_h] for m in ("lpips", "psnr", "ssim")} for b in (BASELINES if cfg.baselines else ())}
     mean_img = mean_frame(ds, cfg.mean_frames) if cfg.baselines else None
     key = jax.random.PRNGKey(cfg.seed)
     for bi, batch, n in common.process_batches(ds, builder, rows, cfg.batch_size):  # this process's share
-        obs = jnp.asarray(batch["obs"])
-        ctx = encode(wm, obs)
+        ctx = encode(base, jnp.asarray(batch["obs"]))
         deltas = jnp.asarray(batch["deltas"])
         future = batch["future"]
         for run in runs:
-            name, s = run["name"], run["sampler"]
-            # Common random numbers: every run of a batch starts from the same per-row noise, so
-            # samplers and modes are compared on equal draws (rollout at 1 fps and time mode then
-            # make the identical first prediction).
+            name = run["name"]
+            # Common random numbers: every run and model of a batch starts from the same per-row
+            # noise, so samplers, modes and models are compared on equal draws (rollout at 1 fps
+            # and time mode then make the identical first prediction).
             k = jax.random.split(jax.random.fold_in(key, bi), cfg.batch_size)
-            if run["mode"] == "time":
-                args = (wm, ctx, deltas, k)
-                exe, acc[name]["compile_s"] = compiled(rollout_time_jit, args, horizons=run["frames"], sampler=s)
-                idx = list(range(len(run["frames"])))
-            else:
-                acts = (stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
-                    step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
-                                 spec.action_max), jnp.float32))
-                args = (wm, ctx, acts, jnp.float32(run["stride"] / REL_T_SCALE), k)
-                exe, acc[name]["compile_s"] = compiled(rollout_jit, args, sampler=s, context=cfg.context, return_all=True)
-                idx = [f // run["stride"] - 1 for f in run["frames"]]
+            exe, args, compile_s, idx = _call(run, base, stacked, ctx, deltas, batch, spec, k, cfg)
             t0 = time.perf_counter()
-            z = block(exe(*args))
-            acc[name]["ms"].append((time.perf_counter() - t0) * 1000.0 / cfg.batch_size)
-            pred = np.asarray(decode(wm, z[:, jnp.asarray(idx)]))  # (B, K, H, W, 3), padded rows included
+            z = block(exe(*args))  # (B, T, h, w, c), or (K, B, T, h, w, c)
+            ms = (time.perf_counter() - t0) * 1000.0 / (cfg.batch_size * len(wms))
+            pred = np.asarray(decode(base, jnp.take(z, jnp.asarray(idx), axis=-4)))  # (..., B, horizons, H, W, 3)
             truth = future[:, [f - 1 for f in run["frames"]]]
-            for hi in range(len(run["frames"])):
-                _score(acc[name], hi, pred[:, hi], truth[:, hi], n, lp)
-                if inception is not None:
-                    acc[name]["pred_u8"][hi].append(to_uint8(pred[:n, hi]))
-                    acc[name]["true_u8"][hi].append(to_uint8(truth[:n, hi]))
-            want = min(cfg.strips - len(acc[name]["strips"]), n)  # the first rows of the evaluation are drawn
-            for j in range(want):
-                acc[name]["strips"].append((to_uint8(batch["obs"][j]), to_uint8(truth[j]), to_uint8(pred[j])))
-            if cfg.video and run["mode"] == "rollout" and want > 0:
-                acc[name]["videos"] += _video_steps(wm, decode, z, batch, run["stride"], want, lp)
+            for m, a in enumerate(accs):
+                a, p = a[name], (pred[m] if many else pred)
+                a["ms"].append(ms)
+                a["compile_s"] = compile_s
+                for hi in range(len(run["frames"])):
+                    _score(a, hi, p[:, hi], truth[:, hi], n, lp)
+                    if inception is not None:
+                        a["pred_u8"][hi].append(to_uint8(p[:n, hi]))
+                        a["true_u8"][hi].append(to_uint8(truth[:n, hi]))
+                want = min(cfg.strips - len(a["strips"]), n)  # the first rows of the evaluation are drawn
+                for j in range(want):
+                    a["strips"].append((to_uint8(batch["obs"][j]), to_uint8(truth[j]), to_uint8(p[j])))
+                if cfg.video and run["mode"] == "rollout" and want > 0:
+                    a["videos"] += _video_steps(base, decode, z[m] if many else z, batch, run["stride"], want, lp)
         for bname, bacc in base_acc.items():
             const = batch["obs"][:, -1] if bname == "copy last frame" else np.broadcast_to(mean_img, batch["obs"][:, -1].shape)
             for hi, (_, f) in enumerate(base_h):
                 _score(bacc, hi, const, future[:, f - 1], n, lp)
-        log(f"{distributed.tag()}rollout eval: batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
-    acc, base_acc = common.gather_parts((acc, base_acc))
-    for a in acc.values():
-        a["strips"] = a["strips"][:cfg.strips]
+        log(f"{distributed.tag()}rollout eval{f' ({len(wms)} models)' if many else ''}: "
+            f"batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
+    accs, base_acc = common.gather_parts((accs, base_acc))
+    baselines = {bname: {"sampler": None, "mode": "baseline", "fps": None, "stride": None,
+                         "horizons": {f"{h:g}s": _entry(f, bacc, hi, lp is not None) for hi, (h, f) in enumerate(base_h)},
+                         "ms_per_rollout": None, "compile_s": None} for bname, bacc in base_acc.items()}
+    out = []
+    for model_name, acc in zip(names, accs):
+        results = _results(acc, runs, baselines, cfg, spec, rows, skipped, lpips, lp, inception, model_name)
+        if out_dir is not None and distributed.is_writer():
+            _write(Path(out_dir) / slug(model_name) if many else Path(out_dir), results, acc, runs, spec, len(rows))
+        out.append(results)
+    return out if many else out[0]
 
+
+def _results(acc: dict, runs, baselines: dict, cfg: RolloutEvalConfig, spec, rows, skipped, lpips, lp, inception,
+             model_name: str) -> dict:
+    """One model's results dict from its gathered accumulators (FID computed here, from the stash)."""
     results: dict = {"protocol": "rollout", "model": model_name, "dataset": spec.name, "num_samples": int(len(rows)),
                      "skipped": skipped,
                      "config": dataclasses.asdict(cfg), "data_fps": float(spec.fps),
@@ -231,6 +304,7 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
                      "dreamsim": M.dreamsim(), "runs": {}}
     for run in runs:
         a = acc[run["name"]]
+        a["strips"] = a["strips"][:cfg.strips]
         per_h = {}
         for hi, (h, f) in enumerate(zip(run["horizons"], run["frames"])):
             entry = _entry(f, a, hi, lp is not None)
@@ -246,37 +320,38 @@ def eval_rollout(wm: WorldModel, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(
         results["runs"][run["name"]] = {"sampler": run["sampler"].name, "mode": run["mode"], "fps": run["fps"],
                                         "stride": run["stride"], "horizons": per_h,
                                         "ms_per_rollout": float(np.mean(steady)), "compile_s": a["compile_s"]}
-    for bname, bacc in base_acc.items():
-        per_h = {f"{h:g}s": _entry(f, bacc, hi, lp is not None) for hi, (h, f) in enumerate(base_h)}
-        results["runs"][bname] = {"sampler": None, "mode": "baseline", "fps": None, "stride": None, "horizons": per_h,
-                                  "ms_per_rollout": None, "compile_s": None}
-    if out_dir is not None and distributed.is_writer():
-        out = Path(out_dir)
-        for run in runs:
-            name = run["name"]
-            copy = results["runs"].get("copy last frame", {}).get("horizons", {})
-            lp_copy = [copy[f"{h:g}s"]["lpips"].get("values") if copy else None for h in run["horizons"]]
-            lp_model = [results["runs"][name]["horizons"][f"{h:g}s"]["lpips"].get("values") for h in run["horizons"]]
-            fig = _strips_figure(acc[name]["strips"], run, lp_model, lp_copy, spec, model_name, len(rows))
-            if fig is not None:
-                results["runs"][name]["figure"] = write_png(out / f"rollout_{slug(name)}.png", fig).name
-            for i, v in enumerate(acc[name]["videos"]):
-                # at the scored horizons the video shows the reported numbers themselves
-                for hi, f in enumerate(run["frames"]):
-                    for key, vals in (("lpips_model", lp_model[hi]), ("lpips_copy", lp_copy[hi])):
-                        if v[key] is not None and vals is not None:
-                            v[key][f // run["stride"] - 1] = vals[i]
-                frames = rollout_video_frames(
-                    v["context"], v["truth"], v["pred"], v["lpips_model"], v["lpips_copy"], step_s=1.0 / run["fps"],
-                    title=[f"{model_name} | {name} | {len(v['truth']) / run['fps']:g} s",
-                           f"sample {i + 1} of {len(rows)} ({spec.name}): truth | model | copy last frame"])
-                file = write_mp4(out / f"rollout_{slug(name)}_{i}.mp4", frames, fps=run["fps"]).name
-                results["runs"][name].setdefault("videos", []).append(
-                    {"file": file, "frames": len(frames), "fps": run["fps"], "lpips_model": v["lpips_model"],
-                     "lpips_copy": v["lpips_copy"]})
-        write_json(out / "rollout.json", results)
-        write_text(out / "rollout.md", rollout_markdown(results))
+    results["runs"].update(baselines)
     return results
+
+
+def _write(out: Path, results: dict, acc: dict, runs, spec, num_samples: int) -> None:
+    """rollout.json, rollout.md, each run's PNG of strips and its videos into `out` (the figures'
+    file names are recorded in `results`)."""
+    model_name = results["model"]
+    for run in runs:
+        name = run["name"]
+        copy = results["runs"].get("copy last frame", {}).get("horizons", {})
+        lp_copy = [copy[f"{h:g}s"]["lpips"].get("values") if copy else None for h in run["horizons"]]
+        lp_model = [results["runs"][name]["horizons"][f"{h:g}s"]["lpips"].get("values") for h in run["horizons"]]
+        fig = _strips_figure(acc[name]["strips"], run, lp_model, lp_copy, spec, model_name, num_samples)
+        if fig is not None:
+            results["runs"][name]["figure"] = write_png(out / f"rollout_{slug(name)}.png", fig).name
+        for i, v in enumerate(acc[name]["videos"]):
+            # at the scored horizons the video shows the reported numbers themselves
+            for hi, f in enumerate(run["frames"]):
+                for key, vals in (("lpips_model", lp_model[hi]), ("lpips_copy", lp_copy[hi])):
+                    if v[key] is not None and vals is not None:
+                        v[key][f // run["stride"] - 1] = vals[i]
+            frames = rollout_video_frames(
+                v["context"], v["truth"], v["pred"], v["lpips_model"], v["lpips_copy"], step_s=1.0 / run["fps"],
+                title=[f"{model_name} | {name} | {len(v['truth']) / run['fps']:g} s",
+                       f"sample {i + 1} of {num_samples} ({spec.name}): truth | model | copy last frame"])
+            file = write_mp4(out / f"rollout_{slug(name)}_{i}.mp4", frames, fps=run["fps"]).name
+            results["runs"][name].setdefault("videos", []).append(
+                {"file": file, "frames": len(frames), "fps": run["fps"], "lpips_model": v["lpips_model"],
+                 "lpips_copy": v["lpips_copy"]})
+    write_json(out / "rollout.json", results)
+    write_text(out / "rollout.md", rollout_markdown(results))
 
 
 def _video_steps(wm, decode, z, batch, stride: int, rows: int, lp) -> list[dict]:
@@ -357,107 +432,3 @@ def rollout_markdown(results: dict) -> str:
                                                   [[n, r["ms_per_rollout"], r["compile_s"]] for n, r in runs.items()]))
     out.append(f"\nDreamSim: unavailable — {results['dreamsim']['reason']}.\n")
     return "".join(out)
-
-
-# ============================================================================ K models at once
-@functools.partial(jax.jit, static_argnames=("sampler", "context"))
-def _rollout_models(params, wm: WorldModel, ctx, actions, rel_t, keys, sampler: SamplerConfig, context: str):
-    """rollout of every model of a stacked params tree (K, ...) in one call -> (K, B, T, h, w, c)."""
-    return jax.vmap(lambda p: rollout(wm.replace(params=p), ctx, actions, rel_t, keys, sampler, context=context))(params)
-
-
-@functools.partial(jax.jit, static_argnames=("horizons", "sampler"))
-def _rollout_time_models(params, wm: WorldModel, ctx, deltas, keys, horizons: tuple[int, ...], sampler: SamplerConfig):
-    """rollout_time of every model of a stacked params tree -> (K, B, len(horizons), h, w, c)."""
-    return jax.vmap(lambda p: rollout_time(wm.replace(params=p), ctx, deltas, horizons, keys, sampler))(params)
-
-
-def eval_rollout_models(wms, ds, cfg: RolloutEvalConfig = RolloutEvalConfig(), *, lpips=None, names=None, out_dir=None,
-                        spec=None, log=print) -> list[dict]:
-    """`eval_rollout` for K world models at once (a sweep's runs, a demo's ablations): their
-    stacked parameters (`model.stack_models`) go through each sampler and mode as one compiled,
-    vmapped call per batch. Every model sees the samples and the per-row noise `eval_rollout`
-    gives one model, so result k equals `eval_rollout(wms[k], ...)` to float tolerance and any two
-    are compared by their paired per-sample differences (`paired`).
-
-    wms: K world models of one architecture and tokenizer. Returns one results dict per model in
-    `eval_rollout`'s format (the baselines scored once and shared; no FID or strips;
-    ms_per_rollout is the batch time over K × batch rows). With out_dir, each is written to
-    out_dir/<slug(name)>/rollout.{json,md} (names: default "model 0", "model 1", ...)."""
-    from mwmjax.model import stack_models
-
-    wms = list(wms)
-    stacked = stack_models(wms)
-    k_models = len(wms)
-    names = list(names) if names is not None else [f"model {i}" for i in range(k_models)]
-    if len(names) != k_models:
-        raise MWMError(f"eval_rollout_models: {len(names)} names for {k_models} models")
-    wm = wms[0]
-    spec, builder, skipped, rows, runs, lp, encode, decode = _setup(wm, ds, cfg, spec, lpips)
-    new = lambda r: {"lpips": [[] for _ in r["frames"]], "psnr": [[] for _ in r["frames"]],
-                     "ssim": [[] for _ in r["frames"]], "ms": [], "compile_s": None}
-    accs = [{r["name"]: new(r) for r in runs} for _ in range(k_models)]
-    base_h = sorted({(h, f) for r in runs for h, f in zip(r["horizons"], r["frames"])}, key=lambda x: x[1])
-    base_acc = {b: {m: [[] for _ in base_h] for m in ("lpips", "psnr", "ssim")} for b in (BASELINES if cfg.baselines else ())}
-    mean_img = mean_frame(ds, cfg.mean_frames) if cfg.baselines else None
-    key = jax.random.PRNGKey(cfg.seed)
-    for bi, (batch, n) in enumerate(batches(ds, builder, rows, cfg.batch_size)):
-        ctx = encode(wm, jnp.asarray(batch["obs"]))
-        deltas = jnp.asarray(batch["deltas"])
-        future = batch["future"]
-        for run in runs:
-            name, s = run["name"], run["sampler"]
-            k = jax.random.split(jax.random.fold_in(key, bi), cfg.batch_size)  # as eval_rollout: common random numbers
-            if run["mode"] == "time":
-                args = (stacked.params, wm, ctx, deltas, k)
-                exe, compile_s = compiled(_rollout_time_models, args, horizons=run["frames"], sampler=s)
-                idx = list(range(len(run["frames"])))
-            else:
-                acts = (stride_actions(deltas, run["stride"]) if cfg.actions == "nwm" else jnp.asarray(
-                    step_actions(batch["poses"][:, ::run["stride"]], spec.metric_waypoint_spacing, spec.action_min,
-                                 spec.action_max), jnp.float32))
-                args = (stacked.params, wm, ctx, acts, jnp.float32(run["stride"] / REL_T_SCALE), k)
-                exe, compile_s = compiled(_rollout_models, args, sampler=s, context=cfg.context)
-                idx = [f // run["stride"] - 1 for f in run["frames"]]
-            t0 = time.perf_counter()
-            z = block(exe(*args))
-            ms = (time.perf_counter() - t0) * 1000.0 / (cfg.batch_size * k_models)
-            pred = np.asarray(decode(wm, z[:, :, jnp.asarray(idx)]))  # (K, B, horizons, H, W, 3)
-            truth = future[:, [f - 1 for f in run["frames"]]]
-            for m, a in enumerate(accs):
-                a[name]["ms"].append(ms)
-                a[name]["compile_s"] = compile_s
-                for hi in range(len(run["frames"])):
-                    _score(a[name], hi, pred[m, :, hi], truth[:, hi], n, lp)
-        for bname, bacc in base_acc.items():
-            const = batch["obs"][:, -1] if bname == "copy last frame" else np.broadcast_to(mean_img, batch["obs"][:, -1].shape)
-            for hi, (_, f) in enumerate(base_h):
-                _score(bacc, hi, const, future[:, f - 1], n, lp)
-        log(f"rollout eval ({k_models} models): batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
-
-    baselines = {bname: {"sampler": None, "mode": "baseline", "fps": None, "stride": None, "ms_per_rollout": None,
-                         "compile_s": None,
-                         "horizons": {f"{h:g}s": _entry(f, bacc, hi, lp is not None) for hi, (h, f) in enumerate(base_h)}}
-                 for bname, bacc in base_acc.items()}
-    no_fid = fid_unavailable("eval_rollout_models does not compute FID; score one model with eval_rollout for it")
-    out = []
-    for model_name, a in zip(names, accs):
-        res: dict = {"protocol": "rollout", "model": model_name, "dataset": spec.name, "num_samples": int(len(rows)),
-                     "skipped": skipped, "config": dataclasses.asdict(cfg), "data_fps": float(spec.fps),
-                     "lpips_weights": None if lpips is None else getattr(lpips, "source", "given"),
-                     "dreamsim": M.dreamsim(), "runs": {}}
-        for run in runs:
-            r = a[run["name"]]
-            per_h = {f"{h:g}s": {**_entry(f, r, hi, lp is not None), "fid": no_fid}
-                     for hi, (h, f) in enumerate(zip(run["horizons"], run["frames"]))}
-            res["runs"][run["name"]] = {"sampler": run["sampler"].name, "mode": run["mode"], "fps": run["fps"],
-                                        "stride": run["stride"], "horizons": per_h,
-                                        "ms_per_rollout": float(np.mean(r["ms"])), "compile_s": r["compile_s"]}
-        res["runs"].update(baselines)
-        if out_dir is not None:
-            d = Path(out_dir) / slug(model_name)
-            d.mkdir(parents=True, exist_ok=True)
-            write_json(d / "rollout.json", res)
-            write_text(d / "rollout.md", rollout_markdown(res))
-        out.append(res)
-    return out

@@ -97,7 +97,7 @@ def stage1_stage(cfg: RunConfig) -> Stage:
     """Stage I: teacher-forced diffusion pretraining of the CDiT (mwmjax.train.stage1)."""
     model_cfg, t, d = cfg.model, cfg.train, cfg.data
     tok_params, tok_cfg = resolve_tokenizer(cfg.tokenizer)
-    ds, spec = dataset(cfg, "train")
+    ds, spec = dataset(cfg.data, "train")
     ds, prepare = latent_cache(d, ds, tok_params, tok_cfg)
     builder = Stage1Samples(spec, context_size=model_cfg.context_size, goals_per_obs=d.goals_per_obs,
                             min_goal_offset=d.min_goal_offset, max_goal_offset=d.max_goal_offset,
@@ -149,7 +149,7 @@ def acc_stage(cfg: RunConfig) -> Stage:
     """Stage II: ACC + ICSD post-training of LoRA adapters on a frozen base model (mwmjax.train.acc)."""
     base = base_model(cfg.init, cfg.model, cfg.tokenizer, cfg.data.dataset)
     a, d = cfg.acc, cfg.data
-    ds, spec = dataset(cfg, "train")
+    ds, spec = dataset(cfg.data, "train")
     ds, to_latents = latent_cache(d, ds, base.tok_params, base.tok_cfg)
     lpips_params, lpips_cfg = _lpips_for(a, cfg.lpips)
     builder = AccSamples(spec, context_size=base.cfg.context_size, num_future=d.num_future, window=d.window, gap=d.gap,
@@ -195,7 +195,7 @@ def vae_stage(cfg: RunConfig) -> Stage:
     arch = v.arch
     if v.init:
         init_params, arch = diffusers.load_vae(v.init)
-    ds, _ = dataset(cfg, "train")
+    ds, _ = dataset(cfg.data, "train")
     size = ds.frames(0, np.array([0])).shape[1]
     if size % arch.downsample_factor or (v.crop or size) % arch.downsample_factor:
         raise MWMError(f"frames ({size}) and vae.crop ({v.crop}) must be multiples of the VAE's downsampling "
@@ -215,7 +215,7 @@ def vae_stage(cfg: RunConfig) -> Stage:
         shift, scale = TV.fit_latent_stats(params, arch, _frames(ds, section.fit_frames, record["seed"]))
         fitted = dataclasses.replace(arch, shift_factor=shift, scaling_factor=scale)
         folder = diffusers.save_vae(Path(run_dir) / "vae", params, fitted, sample_size=size)
-        test, _ = dataset(cfg, "test")
+        test, _ = dataset(cfg.data, "test")
         ev = TV.reconstruction_metrics(params, fitted, _frames(test, section.eval_frames, record["seed"] + 1),
                                        lpips_params, lpips_cfg)
         write_json(Path(run_dir) / "vae_eval.json", {"step": step, "split": "test", **ev})

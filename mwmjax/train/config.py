@@ -38,7 +38,7 @@ from mwmjax.train.acc import ACCConfig
 from mwmjax.train.stage1 import Stage1Config
 from mwmjax.train.vae import VAETrainConfig
 
-STAGES = ("stage1", "acc", "vae")
+STAGES = ("stage1", "acc", "vae")  # the registry's names (mwmjax.train.stages, which imports nothing of this)
 SOURCES = ("nwm", "sim")
 
 
@@ -156,23 +156,22 @@ def load_config(source) -> RunConfig:
     return config.load_yaml(RunConfig, path)
 
 
-def dataset_spec(cfg: RunConfig) -> DatasetSpec:
-    """The DatasetSpec a run's data follows: data.dataset for a folder, the built-in world's for "sim"."""
-    return load_dataset_spec(cfg.data.dataset if cfg.data.source == "nwm" else "sim")
+def dataset_spec(d: DataConfig) -> DatasetSpec:
+    """The DatasetSpec a run's data section follows: d.dataset for a folder, the built-in world's for "sim"."""
+    return load_dataset_spec(d.dataset if d.source == "nwm" else "sim")
 
 
-def dataset(cfg: RunConfig, split: str | None = None, num_traj: int | None = None):
-    """-> (TrajectoryDataset, DatasetSpec) for data.source "nwm" (a folder) or "sim" (built-in world).
-    num_traj (sim only): record this many trajectories of the split instead of the config's count
-    (e.g. more held-out ones for an evaluation with the power to decide)."""
-    d = cfg.data
+def dataset(d: DataConfig, split: str | None = None, num_traj: int | None = None):
+    """-> (TrajectoryDataset, DatasetSpec) of a run's data section: source "nwm" (a folder) or
+    "sim" (the built-in world). num_traj (sim only): record this many trajectories of the split
+    instead of the config's count (e.g. more held-out ones for an evaluation with the power to decide)."""
     split = split or d.split
     if d.source == "nwm":
         if not d.root:
             raise MWMError("data.source 'nwm' needs data.root: an NWM-format dataset folder (see `mwm data ingest`)")
         if num_traj is not None:
             raise MWMError("num_traj applies to the built-in world (data.source: sim), not to a dataset folder")
-        spec = dataset_spec(cfg)
+        spec = dataset_spec(d)
         return NWMFolderDataset(d.root, split, spec, image_size=d.image_size, on_bad=d.on_bad), spec
     from mwmjax.sim.synth import synth_arrays
 
@@ -183,4 +182,4 @@ def dataset(cfg: RunConfig, split: str | None = None, num_traj: int | None = Non
         raise MWMError(f"num_traj must be >= 1, got {num_traj}")
     n = num_traj if num_traj is not None else (s.num_traj if split == "train" else max(4, s.num_traj // 4))
     frames, poses = synth_arrays(seed, n, s.traj_len, d.image_size, world_seed=s.world)
-    return ArrayDataset(frames, poses, on_bad=d.on_bad), dataset_spec(cfg)
+    return ArrayDataset(frames, poses, on_bad=d.on_bad), dataset_spec(d)

@@ -356,6 +356,9 @@ def train(stage: str, cfg, run_dir, *, resume: bool = False, max_steps: int | No
     "compile_s"} and whatever else the stage writes (the VAE's held-out "eval")."""
     entry = STAGES[stage]
     cfg = load_config(cfg)
+    if not resume and (Path(run_dir) / checkpoint.FILENAME).exists():  # a fresh start would overwrite that run
+        raise MWMError(f"{run_dir} already holds a training checkpoint ({checkpoint.FILENAME}): continue that run "
+                       "with --resume, or train into another --out (nothing in it was changed)")
     st = entry.build(cfg).capped(max_steps)
     member = Member("", cfg.seed, Path(run_dir), getattr(cfg, entry.section), config.to_dict(cfg))
     out = drive(st, [member], Solo(st, member, _mesh(st.devices)), cfg.log, cfg.data.num_workers, resume=resume,

@@ -2,8 +2,9 @@
 say it trains, and its builder (mwmjax.train.builders: RunConfig -> mwmjax.train.stage.Stage).
 
 The command line reads this table when it builds its parser, so it imports nothing heavy; a
-builder's module is imported when a stage is built. Adding a stage is its step module (its config
-section in the run config, its update), its builder and an entry here.
+builder's module is imported when a stage is built. Adding a stage is its module (its config
+section, its update and its builder), an entry here and its section's field in
+`mwmjax.train.config.RunConfig` (tests/test_config.py checks that the two name the same stages).
 """
 
 from __future__ import annotations
