@@ -1,6 +1,6 @@
 """What the evaluation programs share: sample selection and batching (split over the processes
-of a run of several: `process_batches`, then `gather_parts` or `gather_lists`), timing, summaries
-and Markdown tables."""
+of a run of several: `process_batches` or `process_share` with `batch_rows`, then `gather_parts`
+or `gather_lists`), timing, summaries and Markdown tables."""
 
 from __future__ import annotations
 
@@ -41,15 +41,27 @@ def batches(ds, builder, rows: np.ndarray, batch_size: int):
         yield stack_samples(part), n
 
 
+def process_share(n: int, batch_size: int) -> range:
+    """The indices of the batches this process evaluates, of the ceil(n / batch_size) batches of
+    n samples: with several processes, each takes one contiguous run of them (process 0 the
+    first), so `gather_parts` or `gather_lists` put the per-sample results back in the order one
+    process makes them."""
+    total = -(-n // batch_size)
+    i, k = distributed.process_index(), distributed.process_count()
+    return range(total * i // k, total * (i + 1) // k)
+
+
+def batch_rows(n: int, batch_size: int, bi: int) -> tuple[np.ndarray, int]:
+    """(indices (batch_size,) of batch bi's samples of n, padded by repeating its last, number of
+    real samples): a short last batch keeps the shape of the others, so it runs the same program."""
+    idx = np.arange(bi * batch_size, min((bi + 1) * batch_size, n))
+    return np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])]), len(idx)
+
+
 def process_batches(ds, builder, rows: np.ndarray, batch_size: int):
-    """(batch index, batch, real rows) of `batches` for this process: with several processes,
-    each takes one contiguous run of the batches (process 0 the first), so `gather_parts` puts
-    the per-sample results back in the order one process makes them. A batch is the same
-    batch (rows, padding) whichever process evaluates it."""
-    total = -(-len(rows) // batch_size)
-    i, n = distributed.process_index(), distributed.process_count()
-    lo, hi = total * i // n, total * (i + 1) // n
-    for bi in range(lo, hi):
+    """(batch index, batch, real rows) of `batches` for this process (`process_share`). A batch
+    is the same batch (rows, padding) whichever process evaluates it."""
+    for bi in process_share(len(rows), batch_size):
         batch, real = next(batches(ds, builder, rows[bi * batch_size:(bi + 1) * batch_size], batch_size))
         yield bi, batch, real
 
