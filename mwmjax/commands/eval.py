@@ -30,7 +30,8 @@ RANK_OPTIONS = {"num_candidates": "num_candidates", "perturb": "perturb", "len_t
                 "context": "rank.context"}
 # option dest -> NavConfig field
 NAV_OPTIONS = {"episodes": "episodes", "modes": "modes", "replan_every": "replan_every",
-               "success_radius": "success_radius", "min_goal_distance": "min_goal_distance", "figures": "figures"}
+               "success_radius": "success_radius", "min_goal_distance": "min_goal_distance", "figures": "figures",
+               "batch_size": "batch_size"}
 CONTEXTS = ("latent", "pixel")
 EVERY_SAMPLE = "samples evaluated, the first of the split in order (default: every sample of the split)"
 
@@ -215,9 +216,13 @@ def register(sub):
     n.add_argument("--success-radius", type=float, help="metres from the goal that count as success")
     n.add_argument("--min-goal-distance", type=float, help="metres from start to goal at least")
     n.add_argument("--figures", type=int, help="episodes drawn as figures")
+    n.add_argument("--batch-size", type=int,
+                   help="episodes per plan call; a run of several processes needs it, each process planning its own "
+                        "batches (default: every episode in one call)")
     add_out_arg(n)
     add_cem_args(n, "robot")
-    O.link_defaults(n, "mwmjax.evaluate:NavConfig", NAV_OPTIONS)
+    O.add_launch_args(n)
+    O.link_defaults(n, "mwmjax.evaluate:NavConfig", _shown(NAV_OPTIONS, "batch_size"))
     O.link_defaults(n, "mwmjax.sim.world:WorldConfig", {"world_size": "size"})
     n.set_defaults(func=run_nav)
 
@@ -300,15 +305,13 @@ def run_nav(a) -> int:
 
     from mwmjax import distributed
     from mwmjax import evaluate as E
-    from mwmjax.errors import MWMError
     from mwmjax.planning.scorers import LPIPSScorer
     from mwmjax.sim.world import WorldConfig
 
     nav, cem = E.NavConfig(seed=a.seed, **O.given(a, NAV_OPTIONS)), cem_config(a)
-    if distributed.plan(distributed.Launch()) is not None:  # each process would run every episode and write
-        raise MWMError("`mwm eval nav` runs as one process (it plans all its episodes in one batch; "
-                       "docs/distributed.md): start it once, without JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES "
-                       "and JAX_PROCESS_ID, and not under a launcher of several tasks")
+    # before anything loads: without a batch size the episodes cannot be split between processes
+    E.check_processes(nav, distributed.plan(distributed.Launch(a.coordinator, a.num_processes, a.process_id)) is not None)
+    O.launch(a)
     world_cfg = WorldConfig(**O.given(a, {"world_size": "size"}))
     if a.synth_data:
         from mwmjax.sim.synth import load_world
@@ -324,5 +327,6 @@ def run_nav(a) -> int:
     wm = load_model(a)
     res = E.eval_nav(wm, world, cem, nav, scorer=LPIPSScorer(params, cfg), out_dir=a.out, model_name=a.model.text)
     res["lpips_weights"] = src
-    E.write_json(f"{a.out}/nav.json", res)
+    if distributed.is_writer():
+        E.write_json(f"{a.out}/nav.json", res)
     return _done(res, a.out, "nav")

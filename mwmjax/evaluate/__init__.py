@@ -45,7 +45,7 @@ from mwmjax.evaluate.figures import (
     write_mp4,
     write_png,
 )
-from mwmjax.evaluate.nav import NavConfig, eval_nav, execute, nav_episodes, nav_markdown
+from mwmjax.evaluate.nav import NavConfig, check_processes, eval_nav, execute, nav_episodes, nav_markdown
 from mwmjax.evaluate.planning import eval_plan, plan_markdown, plan_metrics
 from mwmjax.evaluate.ranking import RankEvalConfig, eval_rank, perturbed_candidates, rank_markdown, true_deltas
 from mwmjax.evaluate.rollout import (
@@ -62,7 +62,7 @@ from mwmjax.files import jsonable, write_json, write_text
 
 __all__ = [
     "BASELINES", "BLUE", "Figure", "GREEN", "GREY", "HORIZONS_S", "NavConfig", "ORANGE", "RED", "RankEvalConfig",
-    "RolloutEvalConfig", "candidates_figure", "eval_nav", "eval_plan", "eval_rank", "eval_rollout",
+    "RolloutEvalConfig", "candidates_figure", "check_processes", "eval_nav", "eval_plan", "eval_rank", "eval_rollout",
     "eval_rollout_models", "execute", "jsonable", "lpips_fn", "markdown_table", "mean_frame", "nav_episodes",
     "nav_markdown", "paired", "perturbed_candidates", "plan_markdown", "plan_metrics", "rank_markdown",
     "rollout_markdown", "rollout_strip", "rollout_video_frames", "select_rows", "slug", "topdown_map",
