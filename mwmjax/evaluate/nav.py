@@ -289,6 +289,7 @@ def nav_markdown(results: dict) -> str:
     return (f"# Navigation in the built-in world — {results['episodes']} episodes\n\n"
             f"Goal {results['cem']['len_traj']} steps ahead on an operator's path (start distance "
             f"{results['start_distance']['mean']:.2f} m on average); success within {n['success_radius']} m; "
-            f"closed loop replans every {n['replan_every']} steps. CEM compile {results['compile_s']:.2f} s.\n\n"
+            f"closed loop replans every {n['replan_every']} steps. CEM compile {results['compile_s']:.2f} s; "
+            f"{results['episodes_per_call']} episodes per plan call.\n\n"
             + markdown_table(["mode", "SR", "SR 95% CI", "NE (m)", "collisions / ep", "plans / ep",
                               "ms / plan call", "ms / episode plan"], rows))
