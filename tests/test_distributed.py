@@ -99,14 +99,14 @@ def test_launch_flags_are_checked_when_parsed(tmp_path, capsys, args, words):
         assert words in capsys.readouterr().err
 
 
-def test_eval_nav_refuses_a_run_of_several_processes(tmp_path, capsys, monkeypatch):
-    """`mwm eval nav` runs as one process: started as one of several (here by the environment),
-    it says so before anything loads, instead of every process writing the same report."""
+def test_eval_nav_of_several_processes_needs_a_batch_size(tmp_path, capsys, monkeypatch):
+    """`mwm eval nav` started as one of several processes (here by the environment) without
+    --batch-size says so before anything loads: one plan call of every episode cannot be split."""
     for var, value in {"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "0"}.items():
         monkeypatch.setenv(var, value)
     (tmp_path / "m.safetensors").write_bytes(b"")  # never read
     assert main(["eval", "nav", "--model", str(tmp_path / "m.safetensors"), "--out", str(tmp_path / "nav")]) == 2
-    assert "`mwm eval nav` runs as one process" in capsys.readouterr().err
+    assert "`mwm eval nav` over several processes needs --batch-size N" in capsys.readouterr().err
     assert not (tmp_path / "nav").exists()
 
 
@@ -452,6 +452,29 @@ def test_two_processes_rank_the_samples_as_one_process(tmp_path, eval_files):
     a, b = (json.loads((d / "rank.json").read_text()) for d in (two, one))
     assert a.pop("timing")["episodes_per_call"] == b.pop("timing")["episodes_per_call"] == 1
     assert a == b and len(a["per_episode"]["hit"]) == 3
+
+
+def test_two_processes_navigate_as_one_process(tmp_path, eval_files):
+    """`mwm eval nav --batch-size 2` over 2 processes: 4 episodes in 2 batches, one each (open
+    and closed loop, the third episode's figures drawn by process 1): nav.json (timings apart)
+    and the figures are one process's with the same batch size, and process 1 writes nothing."""
+    args = ["eval", "nav", "--model", "../m.safetensors", "--world-seed", "0", "--world-size", "12", "--episodes", "4",
+            "--batch-size", "2", "--replan-every", "2", "--min-goal-distance", "0.7", "--figures", "3",
+            "--lpips-weights", "random",
+            "--num-samples", "4", "--topk", "2", "--iterations", "1", "--len-traj", "3", "--sampler", "ddim2",
+            "--out", "out"]
+    two, one = _evaluate_two_and_one(_eval_in(tmp_path, eval_files), args, "nav")
+
+    def untimed(path):
+        res = json.loads(path.read_text())
+        res.pop("compile_s")
+        for m in res["modes"].values():
+            m.pop("ms_per_plan_call"), m.pop("ms_per_episode_plan")
+        return res
+
+    a, b = untimed(two / "nav.json"), untimed(one / "nav.json")
+    assert a == b and a["episodes_per_call"] == 2 and len(a["modes"]["closed"]["ne_per_episode"]) == 4
+    assert "nav_candidates_2.png" in a["figures"]
 
 
 @pytest.mark.long

@@ -248,6 +248,33 @@ def test_eval_nav_open_and_closed_loop(wm, tmp_path):
     assert "| closed loop |" in (tmp_path / "nav.md").read_text()
 
 
+def test_eval_nav_in_batches_is_the_eval_in_one_batch(wm):
+    """4 episodes planned 2 at a time, open and closed loop: each episode has the keys it has in
+    one batch of all 4, so its outcome is the same (its poses to float tolerance: the batch shape
+    rounds the model's sums differently, see evaluate.nav). 3 episodes in batches of 2 (the last
+    padded) are the first 3 of those 4 exactly: the padding changes nothing."""
+    world = make_world(0, WCFG)
+
+    def run(episodes, batch_size):
+        nav = E.NavConfig(episodes=episodes, replan_every=3, success_radius=0.6, traj_len=24, figures=1,
+                          batch_size=batch_size)
+        return E.eval_nav(wm, world, CEM, nav, scorer=PixelScorer(), log=lambda *_: None)
+
+    whole, halves, short = run(4, None), run(4, 2), run(3, 2)
+    assert (whole["episodes_per_call"], halves["episodes_per_call"]) == (4, 2)
+    np.testing.assert_array_equal(short["goals"], halves["goals"][:3])
+    for mode in ("open", "closed"):
+        a, b, c = (r["modes"][mode] for r in (whole, halves, short))
+        np.testing.assert_allclose(b["final_poses"], a["final_poses"], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(b["ne_per_episode"], a["ne_per_episode"], rtol=0, atol=1e-5)
+        for k in ("success_per_episode", "collisions"):
+            np.testing.assert_array_equal(b[k], a[k])
+            np.testing.assert_array_equal(c[k], b[k][:3])
+        for k in ("final_poses", "ne_per_episode"):
+            np.testing.assert_array_equal(c[k], b[k][:3])
+        assert a["plans_per_episode"] == b["plans_per_episode"] == c["plans_per_episode"]
+
+
 # ============================================================================ the command
 def test_mwm_eval_rollout_command(wm, tmp_path):
     from data_tools.synth import synthesize
