@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mwmjax.data.nwm_format import InMemoryTrajectories
 from mwmjax.errors import MWMError
 from mwmjax.files import write_bytes
 
@@ -26,7 +27,7 @@ FORMAT = "mwmjax-latents-v1"
 RENAME = {"obs": "obs_latents", "goals": "goal_latents", "targets": "target_latents"}
 
 
-class LatentDataset:
+class LatentDataset(InMemoryTrajectories):
     """latents_list[i]: (N_i, h, w, c) float32; poses_list[i]: (N_i, 3)."""
 
     def __init__(self, latents_list: Sequence[np.ndarray], poses_list: Sequence[np.ndarray],
@@ -41,15 +42,6 @@ class LatentDataset:
         self._names = list(names) if names is not None else [f"latent trajectory {i}" for i in range(len(self._latents))]
         self.num_trajectories = len(self._latents)
         self.latent_shape = self._latents[0].shape[1:]
-
-    def traj_name(self, i: int) -> str:
-        return self._names[i]
-
-    def traj_len(self, i: int) -> int:
-        return len(self._poses[i])
-
-    def poses(self, i: int) -> np.ndarray:
-        return self._poses[i]
 
     def frames(self, i: int, idxs: Sequence[int]) -> np.ndarray:
         return self._latents[i][np.asarray(idxs, dtype=np.int64)]

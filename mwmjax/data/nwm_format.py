@@ -282,8 +282,25 @@ class NWMFolderDataset:
         return np.stack([decoded[t] for t in idxs])
 
 
-# ---------------------------------------------------------------------------- in-memory dataset
-class ArrayDataset:
+# ---------------------------------------------------------------------------- in-memory datasets
+class InMemoryTrajectories:
+    """The accessors of a TrajectoryDataset held in memory: a subclass fills `_names` (str per
+    trajectory) and `_poses` ((N_i, 3) per trajectory) and defines `frames`."""
+
+    _names: list[str]
+    _poses: list[np.ndarray]
+
+    def traj_name(self, i: int) -> str:
+        return self._names[i]
+
+    def traj_len(self, i: int) -> int:
+        return len(self._poses[i])
+
+    def poses(self, i: int) -> np.ndarray:
+        return self._poses[i]
+
+
+class ArrayDataset(InMemoryTrajectories):
     """Pre-decoded trajectories as a TrajectoryDataset (the built-in world, tests).
 
     frames_list[i]: (N_i, H, W, 3) float32 in [-1, 1] (or uint8 0..255, mapped on read), already
@@ -322,15 +339,6 @@ class ArrayDataset:
             raise MWMError(f"ArrayDataset: no usable trajectory ({len(self.skipped)} skipped)")
         self.num_trajectories = len(self._frames)
         self.image_size = hw
-
-    def traj_name(self, i: int) -> str:
-        return self._names[i]
-
-    def traj_len(self, i: int) -> int:
-        return len(self._poses[i])
-
-    def poses(self, i: int) -> np.ndarray:
-        return self._poses[i]
 
     def frames(self, i: int, idxs: Sequence[int]) -> np.ndarray:
         fr = self._frames[i][np.asarray(idxs, dtype=np.int64)]
