@@ -169,6 +169,58 @@ def test_latent_losses_are_the_per_sample_mean_error():
         np.testing.assert_allclose(got_mse, mse, rtol=1e-6, err_msg=loss)
 
 
+def test_pixel_losses_are_the_per_sample_mean_error_of_the_decoded_frames():
+    """loss "pixel_l2" / "pixel_l1" is the mean squared / absolute error of the decoded
+    prediction to the target image, per sample, the prediction clipped to [−1, 1] with `clip`;
+    the latent mse is reported beside."""
+    rng = np.random.default_rng(1)
+    x0, target = (jnp.asarray(rng.normal(size=(2, 4, 4, 3)), jnp.float32) for _ in range(2))
+    pred, img = (jnp.asarray(rng.uniform(-1.5, 1.5, size=(2, 8, 8, 3)), jnp.float32) for _ in range(2))
+    mse = np.mean((np.asarray(x0) - np.asarray(target)) ** 2, axis=(1, 2, 3))
+    for clip in (False, True):
+        p = np.clip(np.asarray(pred), -1, 1) if clip else np.asarray(pred)
+        e = p - np.asarray(img)
+        for loss, want in (("pixel_l2", np.mean(e**2, axis=(1, 2, 3))), ("pixel_l1", np.mean(np.abs(e), axis=(1, 2, 3)))):
+            got, got_mse = acc.frame_loss(x0, target, pred, img, acc.ACCConfig(loss=loss), None, None, clip)
+            np.testing.assert_allclose(got, want, rtol=1e-6, err_msg=f"{loss} clip={clip}")
+            np.testing.assert_allclose(got_mse, mse, rtol=1e-6)
+    assert not np.allclose(np.clip(np.asarray(pred), -1, 1), np.asarray(pred))  # so the clip is observable
+
+
+@pytest.mark.parametrize("k", [0, 3])
+def test_x0_and_renoised_contexts_against_a_hand_written_rollout(tiny, k):
+    """context_state "x0" pushes x̂0 of the truncated chain at t_k (MWM's released code) and
+    "renoised" pushes q_sample(x̂0, t_{k−1}) with the given fresh noise (MWM code's
+    p_sample_skip; x̂0 itself at k = 0): each frame's state against a loop written out here."""
+    cfg, params, tok, lc, lp = tiny
+    b = _batch(jax.random.PRNGKey(7))
+    ctx, targets, tl = acc.prepare_batch(b, None, tok)
+    noise = jax.random.normal(jax.random.PRNGKey(8), (3, 2, 8, 8, 3))
+    fresh = jax.random.normal(jax.random.PRNGKey(10), (3, 2, 8, 8, 3))
+    data = acc.RolloutBatch(ctx, targets, tl, b["actions"], b["rel_t"])
+    for mode in ("x0", "renoised"):
+        c = acc.ACCConfig(loss="l2", subset="inference", context_state=mode, lora=lora.LoRAConfig(r=4, dropout=0.0))
+        adapters = acc.init_state(jax.random.PRNGKey(1), params, c)["lora"]
+        s = c.schedule()
+        _, (_, _, states) = acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c, lc), data,
+                                             jnp.asarray(k), noise, None, renoise=fresh)
+        context = ctx
+        for tau in range(3):
+            fn = lambda x, t: cdit.apply(params, cfg, x, t, b["actions"][:, tau], context, b["rel_t"][:, tau])
+            x = noise[tau]
+            for i in range(s.num_steps - 1, k, -1):  # deterministic DDIM from the top down to t_{k+1}
+                x, _ = D.ddim_step(s, fn(x, jnp.full((2,), s.timestep_map[i])), x, i)
+            eps = fn(x, jnp.full((2,), s.timestep_map[k]))[..., :3]
+            x0 = D.predict_xstart(s, x, k, eps)
+            want = x0 if (mode == "x0" or k == 0) else D.q_sample(s, x0, k - 1, fresh[tau])
+            np.testing.assert_allclose(states[:, tau], want, rtol=1e-4, atol=1e-5, err_msg=f"{mode} frame {tau}")
+            context = jnp.concatenate([context[:, 1:], want[:, None]], axis=1)
+    c = acc.ACCConfig(loss="l2", subset="inference", context_state="renoised", lora=lora.LoRAConfig(r=4, dropout=0.0))
+    with pytest.raises(ValueError, match="renoise"):
+        acc.rollout_loss(adapters, acc.Frozen(params, None, lp), acc.ACCSetup(cfg, tok, c, lc), data, jnp.asarray(k), noise,
+                         None)
+
+
 def test_lpips_clip_reaches_the_loss(tiny, monkeypatch):
     """lpips_clip: "always" clips the decoded prediction to [−1, 1] before LPIPS, "never" does
     not, "vae" clips only with a VAE tokenizer (so not with this pixel tokenizer); frame_loss with

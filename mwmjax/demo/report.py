@@ -42,14 +42,22 @@ def report_markdown(res: dict) -> str:
             "\n".join(lines), "\n\n## The paper's claims, as measured here\n",
             "Each claim compares two rows on the same samples: the mean per-sample difference (first row "
             "named minus the second) with its paired 95 % t-interval and the number of pairs n. It holds "
-            "when the interval excludes zero in its favour, does not hold when it excludes zero against "
-            "it, and is inconclusive otherwise.\n"]
+            "when the interval excludes zero (or the margin) in its favour, does not hold when it excludes "
+            "it against it, and is inconclusive otherwise; navigation success is decided by an exact McNemar "
+            "test on the discordant episodes (p < 0.05), speed by the paired interval of the per-call time "
+            "ratio. The verdict after the arrow is Holm's, over the whole family of claims (family-wise "
+            "level 5 %).\n"]
     for c in res["claims"]:
         if "ratio" in c:
-            detail = f"MWM {c['mwm']:.4g} vs baseline {c['baseline']:.4g} ms (×{c['ratio']:.1f})"
+            ci = c["ratio_ci95"]
+            detail = (f"{c['fast_ms']:.4g} vs {c['slow_ms']:.4g} ms per call, ×{c['ratio']:.2f}"
+                      + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else f" ({c.get('reason', '')})") + f", n = {c['n']} calls")
+        elif c["test"] == "McNemar exact":
+            detail = f"difference {c['diff']:+.4f}, {c['a_only']} vs {c['b_only']} discordant episodes of {c['n']}"
         else:
             detail = f"difference {c['diff']:+.4f} [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}], n = {c['n']}"
-        text.append(f"- **{c['verdict']}**: {c['claim']} — {detail}")
+        p = "" if c["p"] is None else f", p = {c['p']:.2g}, Holm p = {c['p_holm']:.2g}"
+        text.append(f"- **{c['verdict']}** → **{c['verdict_holm']}**: {c['claim']} — {detail}{p}")
     if res.get("ablations"):
         text.append("\n## Ablations (rollout LPIPS, DDIM 5, same held-out trajectories)\n")
         text.append("Each variant is post-trained with several seeds (one `mwm sweep`); a cell is the mean over "

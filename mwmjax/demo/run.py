@@ -16,7 +16,7 @@ import numpy as np
 from mwmjax import config, shipped, stats
 from mwmjax import evaluate as E
 from mwmjax.config import override, with_value
-from mwmjax.demo.claims import COPY, MEAN, claims
+from mwmjax.demo.claims import COPY, MEAN, claims, mwm_model, mwm_row, stage1_row
 from mwmjax.demo.report import FIGURES, report_markdown
 from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
@@ -27,8 +27,6 @@ from mwmjax.planning.scorers import default_scorer
 from mwmjax.train.config import RunConfig, load_config
 
 ASSETS = shipped.ASSETS / "world64"
-# MWM is ACC + ICSD with the paper's LPIPS loss (its L2 and L1 variants are `--ablations`).
-ROWS = (("Stage I", SamplerConfig("ddim", 25)), ("Stage I", SamplerConfig("ddim", 5)), ("MWM", SamplerConfig("ddim", 5)))
 # The planner of every row: CEM sized for a CPU, scored by −LPIPS to the goal image (with the row's sampler).
 DEMO_CEM = CEMConfig(num_samples=16, topk=4, iterations=1, repeats=1, aggregate="best", len_traj=8)
 
@@ -51,14 +49,18 @@ class DemoSettings:
     rollout_samples: int = 256
     test_traj: int | None = 256  # held-out trajectories recorded (None: the config's test split)
     rollout_batch: int = 32
-    horizons: tuple[int, ...] = (1, 2, 4)  # seconds of NWM's 1-fps rollout
-    plan_samples: int = 6
+    horizons: tuple[int, ...] = (1, 2, 4, 8, 16)  # seconds of NWM's 1-fps rollout: the paper's
+    # the few-step regime: for each K, Stage I at DDIM K and MWM post-trained for K-step inference
+    # (ACC's IC state from the K-step chain), inferred at K; 2 joins 5 once its adapter ships
+    few_steps: tuple[int, ...] = (5,)
+    plan_samples: int = 32
+    plan_batch: int = 4  # planning episodes per timed call (the speed claim pairs the rows' calls)
     nav_episodes: int = 32
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
     ablation_seeds: int = 2  # seeds per ablation variant (error bars over seeds)
-    nav_rows: tuple[str, ...] = ("Stage I · DDIM 5", "MWM · DDIM 5")  # rows navigated (the success claim's)
+    nav_rows: tuple[str, ...] = (stage1_row(5), mwm_row(5))  # rows navigated (the success claims')
     rollout_context: str = "pixel"  # NWM's rollout: each prediction decoded, clipped and re-encoded
     rollout_actions: str = "relative"  # Stage I's action meaning at every rollout step (as ACC trains)
     cem: CEMConfig = DEMO_CEM
@@ -71,6 +73,21 @@ class DemoSettings:
                            f"got {len(self.vae_steps)}")
         if not self.horizons or min(self.horizons) < 1:
             raise MWMError(f"DemoSettings.horizons must be whole seconds >= 1, got {self.horizons}")
+        if not self.few_steps or min(self.few_steps) < 1 or 25 in self.few_steps:
+            raise MWMError(f"DemoSettings.few_steps must be step counts >= 1 other than the baseline's 25, "
+                           f"got {self.few_steps}")
+        if self.plan_batch < 1 or self.plan_samples % self.plan_batch:
+            raise MWMError(f"DemoSettings.plan_samples ({self.plan_samples}) must be a multiple of plan_batch "
+                           f"({self.plan_batch} >= 1): every timed call plans a full batch")
+
+    @property
+    def rows(self) -> tuple[tuple[str, SamplerConfig], ...]:
+        """(model, sampler) of every evaluated row: Stage I at DDIM 25, then for each K Stage I and
+        MWM-K at DDIM K. MWM is ACC + ICSD with the paper's LPIPS loss (its variants are `--ablations`)."""
+        rows = [("Stage I", SamplerConfig("ddim", 25))]
+        for k in self.few_steps:
+            rows += [("Stage I", SamplerConfig("ddim", k)), (mwm_model(k), SamplerConfig("ddim", k))]
+        return tuple(rows)
 
     @property
     def num_future(self) -> int:
@@ -84,7 +101,8 @@ class DemoSettings:
 
 QUICK = DemoSettings(
     stage1_config="demo_stage1", acc_config="demo_acc", vae_configs=(), vae_steps=(), test_traj=None,
-    rollout_samples=4, rollout_batch=4, plan_samples=4, nav_episodes=4, replan_every=4, ablation_steps=3,
+    rollout_samples=4, rollout_batch=4, plan_samples=4, plan_batch=2, nav_episodes=4, replan_every=4, ablation_steps=3,
+    few_steps=(5, 2), nav_rows=(stage1_row(5), mwm_row(5), stage1_row(2), mwm_row(2)),
     cem=dataclasses.replace(DEMO_CEM, num_samples=8, topk=3),
     overrides=("model={input_size: 16, patch_size: 2, in_channels: 12, hidden_size: 32, depth: 1, num_heads: 2, "
                "context_size: 4}",
@@ -101,7 +119,8 @@ def _own_latents(cfg: RunConfig, path: Path) -> RunConfig:
 
 def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict:
     """The tokenizer (st.vae_configs, if any), Stage I, then ACC + ICSD with the demo configs, every
-    file under `out` -> {"Stage I": wm, "MWM": wm, "_runs": paths}."""
+    file under `out`; ACC once per step count K of st.few_steps (its IC state from the K-step
+    chain) -> {"Stage I": wm, mwm_model(K): wm for each K, "_runs": paths}."""
     from mwmjax.train import checkpoint, loop
 
     def train(stage: str, cfg: RunConfig, run_dir: Path, steps) -> dict:
@@ -122,20 +141,31 @@ def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict
         s1 = with_value(s1, "tokenizer.vae_path", runs[f"vae{len(st.vae_configs) - 1}"])
     log(f"demo: Stage I training ({s1.train.steps} steps in the config, running {st.stage1_steps or 'all'})")
     r1 = train("stage1", s1, out / "stage1", st.stage1_steps)
-    log("demo: ACC + ICSD post-training (LPIPS loss)")
-    r2 = train("acc", with_value(ac, "init.world_model", r1["model"]), out / "acc", st.acc_steps)
-    runs.update(stage1=str(out / "stage1"), acc=str(out / "acc"))
-    return {"Stage I": load_model(r1["model"])[0], "MWM": load_model(r2["model"])[0], "_runs": runs}
+    runs["stage1"] = str(out / "stage1")
+    models = {"Stage I": load_model(r1["model"])[0]}
+    for k in st.few_steps:
+        name = "acc" if k == 5 else f"acc_k{k}"
+        log(f"demo: ACC + ICSD post-training for {k}-step inference (LPIPS loss)")
+        acc_k = with_value(with_value(ac, "init.world_model", r1["model"]), "acc.train_steps", k)
+        if k != 5:
+            acc_k = _own_latents(acc_k, out / f"{name}_latents.npz")
+        models[mwm_model(k)] = load_model(train("acc", acc_k, out / name, st.acc_steps)["model"])[0]
+        runs[name] = str(out / name)
+    return {**models, "_runs": runs}
 
 
 # the demo's model rows, by their shipped names (mwmjax.shipped.MODELS)
 SHIPPED = {"Stage I": "world64:stage1", "MWM": "world64:mwm"}
 
 
-def shipped_models() -> dict:
+def shipped_models(few_steps: tuple[int, ...] = (5,)) -> dict:
     """The checkpoints that ship with the package: the Stage I model, and its ACC + ICSD adapter
-    (LPIPS loss) merged into it."""
-    models = {row: load_model(name)[0] for row, name in SHIPPED.items()}
+    (LPIPS loss) for each step count of few_steps merged into it."""
+    missing = [k for k in few_steps if mwm_model(k) not in SHIPPED]
+    if missing:
+        raise MWMError(f"no shipped MWM adapter for {', '.join(map(str, missing))}-step inference (shipped: "
+                       f"{', '.join(SHIPPED)}): run `mwm demo --retrain`, or leave those step counts out of few_steps")
+    models = {row: load_model(SHIPPED[row])[0] for row in ["Stage I"] + [mwm_model(k) for k in few_steps]}
     return {**models, "_manifest": json.loads((ASSETS / "manifest.json").read_text())}
 
 
@@ -173,10 +203,11 @@ def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st:
         return row
     scorer = default_scorer(*lp)
     cem = dataclasses.replace(st.cem, sampler=sampler)
-    pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_samples, max_samples=st.plan_samples,
+    pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_batch, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log, model_name=model_name)
     row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl,
-               ms_per_plan=pl["timing"]["ms_per_plan_call"])
+               ms_per_plan=pl["timing"]["ms_per_plan_call"], plan_call_ms=pl["timing"]["ms_per_call"],
+               ate_values=[float(v) for v in pl["per_episode"]["ate"]])
     if not navigate:
         return row
     nv = E.eval_nav(wm, world, cem, E.NavConfig(episodes=st.nav_episodes, modes=("open", "closed"),
@@ -189,7 +220,8 @@ def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st:
         row[mode] = {"sr": m["success_rate"], "ci": m["success_ci95"], "successes": m["successes"],
                      "ne": m["navigation_error"]["mean"], "collisions": m["collisions_per_episode"]["mean"],
                      "ms_per_plan": m["ms_per_plan_call"], "plans_per_episode": m["plans_per_episode"],
-                     "success_values": [float(v) for v in m["success_per_episode"]]}
+                     "success_values": [float(v) for v in m["success_per_episode"]],
+                     "ne_values": [float(v) for v in m["ne_per_episode"]]}
     return row
 
 
@@ -271,13 +303,13 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
         models = train_models(out / "train", st, progress, log)
         source = ("toy-size pipeline trained in this run" if quick else "retrained in this run") + f" ({models['_runs']})"
     else:
-        models = shipped_models()
+        models = shipped_models(st.few_steps)
         source = f"shipped checkpoints ({ASSETS}; made by: {' && '.join(models['_manifest']['commands'])})"
     test_ds, _ = dataset(s1cfg.data, "test", num_traj=st.test_traj)
     world_seed = s1cfg.data.sim.world
     world = make_world(world_seed, WorldConfig())
     rows, figures, captions = {}, [], {}
-    for model_name, sampler in ROWS:
+    for model_name, sampler in st.rows:
         name = f"{model_name} · {sampler.name}"
         log(f"demo: evaluating {name}")
         sub = out / E.slug(name)

@@ -94,6 +94,7 @@ def eval_plan(wm: WorldModel, ds, cem: CEMConfig, *, scorer, batch_size: int = 8
                "units": "xy in dataset spacing units (NWM's), yaw in radians", "cem": cem_dict(cem),
                "metrics": {k: summary(v) for k, v in per.items() if k not in ("positions", "yaw")}, "per_episode": per,
                "timing": {"compile_s": every["compile_s"][0], "ms_per_plan_call": 1000 * float(np.mean(steady)),
+                          "ms_per_call": [1000 * float(t) for t in steady],  # in the order of the batches
                           "episodes_per_call": batch_size, "ms_per_episode": 1000 * float(np.mean(steady)) / batch_size}}
     if out_dir is not None and distributed.is_writer():
         out = Path(out_dir)

@@ -31,7 +31,7 @@ from mwmjax.data.transforms import to_uint8
 from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.evaluate import common
-from mwmjax.evaluate.common import batches, block, encode_jit, lpips_fn, markdown_table, select_rows, slug, summary
+from mwmjax.evaluate.common import block, encode_jit, lpips_fn, markdown_table, select_rows, slug, summary
 from mwmjax.evaluate.figures import PAD, rollout_strip, rollout_video_frames, stack, titled, write_mp4, write_png
 from mwmjax.files import write_json, write_text
 from mwmjax.inception import FID_WEIGHTS_NAME, fid_from_images, fid_unavailable

@@ -10,10 +10,14 @@ own DDIM-`train_steps` timesteps ({0, 250, 500, 749, 999} for 5). For each futur
      draws one per forward);
   2. x̂0 at t_k *with gradient* (only the LoRA parameters are differentiated);
   3. ICSD: the state pushed into the context is what inference produces — DDIM-`train_steps`
-     from the frame's start noise with the current adapters, no dropout, stop-gradient
-     (`context_state="x0"` pushes x̂0 itself, as MWM's code does — kept for the ablation).
-Loss = mean over frames of LPIPS(decode(x̂0), target) with images in [−1, 1] (L1/L2 variants on
-latents); with a VAE tokenizer the decoded frame is clipped to [−1, 1] first, as the reference
+     from the frame's start noise with the current adapters, no dropout, stop-gradient. The
+     ablation's other states (paper Table VI): `context_state="x0"` pushes x̂0 itself, as MWM's
+     released code does; `"renoised"` pushes x̂0 re-noised to the subset's next step down,
+     q_sample(x̂0, t_{k−1}) with fresh noise, as MWM code's `p_sample_skip` (x̂0 itself at k = 0,
+     where no step lies below).
+Loss = mean over frames of LPIPS(decode(x̂0), target) with images in [−1, 1]; "l1" / "l2" compare
+latents (the reference's mse term), "pixel_l1" / "pixel_l2" the decoded frames (the paper's
+Table IV). With a VAE tokenizer the decoded frame is clipped to [−1, 1] first, as the reference
 does (`lpips_clip`). k is traced: one compilation serves every k.
 
 Batch: obs_latents (B, ctx, h, w, c) or obs (B, ctx, H, W, 3); targets (B, N, H, W, 3) images
@@ -44,8 +48,8 @@ from mwmjax.tokenizer import TokenizerConfig, tokenizer_decode, tokenizer_encode
 from mwmjax.train import guard
 from mwmjax.train.stage import Hypers
 
-CONTEXT_STATES = ("ic", "x0")
-LOSSES = ("lpips", "l1", "l2")
+CONTEXT_STATES = ("ic", "x0", "renoised")
+LOSSES = ("lpips", "l1", "l2", "pixel_l1", "pixel_l2")
 SUBSETS = ("reference", "inference")
 LPIPS_CLIPS = ("vae", "always", "never")
 REFERENCE_TIMESTEPS = tuple(range(100, 1000, 100))  # MWM's train_sf.py truncation subset
@@ -63,8 +67,8 @@ class ACCConfig:
     clip_norm: float | None = 10.0
     train_steps: int = 5  # the inference sampler trained for: DDIM with this many steps (ICSD's state)
     subset: str = "reference"  # truncation subset: "reference" {100, …, 900} (MWM) | "inference" (DDIM-train_steps)
-    context_state: str = "ic"  # "ic": ICSD's inference-consistent state; "x0": x̂0 (MWM's code)
-    loss: str = "lpips"  # "lpips" on decoded frames; "l1" / "l2" on latents
+    context_state: str = "ic"  # "ic": ICSD's inference-consistent state; "x0": x̂0 (MWM's code); "renoised": q_sample(x̂0, t_{k−1})
+    loss: str = "lpips"  # "lpips" / "pixel_l1" / "pixel_l2" on decoded frames; "l1" / "l2" on latents
     lpips_scale: str = "[-1,1]"  # "[0,255]" reproduces the MWM reference's decode scale (parity only)
     lpips_clip: str = "vae"  # clip the decoded frame before LPIPS: with a VAE tokenizer (the reference) | always | never
     lora: lora.LoRAConfig = lora.LoRAConfig()
@@ -142,8 +146,9 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
                clip: bool = False):
     """Per-sample loss and latent mse of one frame -> ((B,), (B,)).
 
-    x0, target_latent: (B, h, w, c); pred_img, target_img: (B, H, W, 3) in [−1, 1]. "lpips" compares
-    the decoded images; "l1"/"l2" compare latents, as the reference's mse term does.
+    x0, target_latent: (B, h, w, c); pred_img, target_img: (B, H, W, 3) in [−1, 1]. "lpips" and
+    "pixel_l1" / "pixel_l2" compare the decoded images (the prediction clipped first with `clip`);
+    "l1"/"l2" compare latents, as the reference's mse term does.
     """
     diff = x0 - target_latent
     mse = jnp.mean(diff**2, axis=(1, 2, 3))
@@ -151,6 +156,9 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
         return mse, mse
     if cfg.loss == "l1":
         return jnp.mean(jnp.abs(diff), axis=(1, 2, 3)), mse
+    if cfg.loss in ("pixel_l1", "pixel_l2"):
+        e = (jnp.clip(pred_img, -1, 1) if clip else pred_img) - target_img
+        return jnp.mean(e**2 if cfg.loss == "pixel_l2" else jnp.abs(e), axis=(1, 2, 3)), mse
     if cfg.lpips_scale == "[0,255]":
         # The reference clips the decode and feeds LPIPS 0..255 pixels although LPIPS expects [−1, 1].
         pred_img = (jnp.clip(pred_img, -1, 1) + 1) * 127.5
@@ -163,11 +171,12 @@ def frame_loss(x0, target_latent, pred_img, target_img, cfg: ACCConfig, lpips_pa
 
 
 def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBatch, k, start_noise, dropout_key,
-                 schedule: D.Schedule | None = None, lora_scale=None):
+                 schedule: D.Schedule | None = None, lora_scale=None, renoise=None):
     """The ACC objective for one batch at truncation index k.
 
     start_noise: (N, B, h, w, c) · k: () int respaced index · dropout_key: None (no dropout) or a
-    key · lora_scale: α/r (None: the config's). Returns (mean loss, (loss (B,), latent mse (B,),
+    key · lora_scale: α/r (None: the config's) · renoise: (N, B, h, w, c), the fresh noise of
+    `context_state="renoised"` (unused otherwise). Returns (mean loss, (loss (B,), latent mse (B,),
     the states pushed into the context (B, N, h, w, c))).
     """
     cfg, model_cfg = setup.acc, setup.model
@@ -178,7 +187,7 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
     clip = cfg.lpips_clip == "always" or (cfg.lpips_clip == "vae" and setup.tokenizer.kind == "vae")
 
     def step(context, inp):
-        tau, noise, y, r, target, target_latent = inp
+        tau, noise, fresh, y, r, target, target_latent = inp
 
         def denoiser(adapters, key):
             """fn(x, t); with a key, a fresh dropout mask per call (folded with the timestep)."""
@@ -196,6 +205,9 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
         x0 = D.predict_xstart(s, x_k, k, eps)
         if cfg.context_state == "ic":
             state = jax.lax.stop_gradient(D.sample(denoiser(fixed_lora, None), s_inf, noise))
+        elif cfg.context_state == "renoised":
+            below = D.q_sample(s, x0, jnp.maximum(k - 1, 0), fresh)
+            state = jax.lax.stop_gradient(jnp.where(k > 0, below, x0))
         else:
             state = jax.lax.stop_gradient(x0)
         pred_img = tokenizer_decode(frozen.tok_params, setup.tokenizer, x0)
@@ -204,8 +216,11 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
         return context, (loss, mse, state)
 
     b = batch
-    xs = (jnp.arange(b.actions.shape[1]), start_noise, jnp.swapaxes(b.actions, 0, 1), jnp.swapaxes(b.rel_t, 0, 1),
-          jnp.swapaxes(b.targets, 0, 1), jnp.swapaxes(b.target_latents, 0, 1))
+    if cfg.context_state == "renoised" and renoise is None:
+        raise ValueError('context_state "renoised" needs the fresh noise `renoise` (N, B, h, w, c)')
+    fresh = jnp.zeros_like(start_noise) if renoise is None else renoise
+    xs = (jnp.arange(b.actions.shape[1]), start_noise, fresh, jnp.swapaxes(b.actions, 0, 1),
+          jnp.swapaxes(b.rel_t, 0, 1), jnp.swapaxes(b.targets, 0, 1), jnp.swapaxes(b.target_latents, 0, 1))
     _, (losses, mses, states) = jax.lax.scan(step, b.ctx, xs)
     per_sample, mse = jnp.mean(losses, axis=0), jnp.mean(mses, axis=0)
     return jnp.mean(per_sample), (per_sample, mse, jnp.swapaxes(states, 0, 1))
@@ -250,9 +265,12 @@ def acc_step(state: dict, batch: dict, key: jax.Array, frozen: Frozen, setup: AC
     n = batch["actions"].shape[1]
     noise = jax.random.normal(kn, (n,) + ctx.shape[:1] + ctx.shape[2:], jnp.float32)
     dropout_key = kd if cfg.lora.dropout > 0 else None
+    # the re-noising draws from a key of its own, so the other settings keep their random streams
+    renoise = (jax.random.normal(jax.random.fold_in(key, 3), noise.shape, jnp.float32)
+               if cfg.context_state == "renoised" else None)
     data = RolloutBatch(ctx, targets, target_latents, batch["actions"], batch["rel_t"])
     (loss, (per, mse, _)), grads = jax.value_and_grad(rollout_loss, has_aux=True)(
-        state["lora"], frozen, setup, data, k, noise, dropout_key, s, h.lora_scale
+        state["lora"], frozen, setup, data, k, noise, dropout_key, s, h.lora_scale, renoise
     )
     lr = optim.constant(state["opt"].step, h.lr)
     new_lora, opt, stats = optim.adamw_update(grads, state["opt"], state["lora"], cfg.adamw, lr=lr,
