@@ -7,7 +7,9 @@ inconclusive case. The rules, as `mwmjax.demo.claims` states them:
   PSNR and success), does not hold when wholly on the other side, else inconclusive;
 - "no worse" (LPIPS, margin δ): holds when the interval's upper end is below δ, does not hold
   when its lower end is above δ, else inconclusive;
-- speed: holds when the 25-step baseline's ms per plan is at least 4x MWM's.
+- navigation success: an exact McNemar test on the discordant episodes (p < 0.05, by their side);
+- speed: the paired 95 % interval of the per-call time ratio wholly above 0.8 · 25 / K;
+- Holm's correction over every claim with a p-value gives `verdict_holm` beside the raw verdict.
 
 Per-sample vectors are built as base + shift + spread·(−1, 0, +1, …) so the interval is known by
 hand: mean = shift, half-width = t(0.95, n−1)·sd/√n.
@@ -19,7 +21,20 @@ import numpy as np
 import pytest
 
 from mwmjax import stats
-from mwmjax.demo.claims import B5, B25, COPY, M5, NONINFERIORITY_MARGIN, claims, decide
+from mwmjax.demo.claims import (
+    B5,
+    B25,
+    COPY,
+    M5,
+    NONINFERIORITY_MARGIN,
+    claims,
+    decide,
+    decide_outcomes,
+    decide_speedup,
+    mwm_row,
+    stage1_row,
+    with_holm,
+)
 from mwmjax.demo.report import report_markdown
 
 N = 9  # pairs per comparison
@@ -96,6 +111,19 @@ def test_decide_rejects_an_unknown_kind():
 
 
 # ---------------------------------------------------------------------------- claims()
+B2, M2 = stage1_row(2), mwm_row(2)
+
+
+def _rows(lp: dict, psnr: dict | None = None, nav: dict | None = None, names=(COPY, B5, B25, M5)) -> dict:
+    """lp: {row: {horizon: values}}; missing rows get LPIPS 0.5 everywhere."""
+    hs = sorted({h for v in lp.values() for h in v}, key=lambda h: float(h[:-1]))
+    out = {}
+    for name in names:
+        values = {h: lp.get(name, {}).get(h, _vals(0.5)) for h in hs}
+        out[name] = _row(values, (psnr or {}).get(name), (nav or {}).get(name))
+    return out
+
+
 def test_copy_last_frame_claims_compare_with_the_copy_row_in_both_metrics():
     """Stage I DDIM 25 beats the copy on LPIPS at 1 s but not on PSNR; MWM is worse on LPIPS at 4 s."""
     lp = {COPY: {"1s": _vals(0.3), "4s": _vals(0.4)},
@@ -105,18 +133,18 @@ def test_copy_last_frame_claims_compare_with_the_copy_row_in_both_metrics():
             B25: {"1s": _vals(16.0, -1.0, 0.1), "4s": _vals(15.0, +1.0, 0.1)},
             M5: {"1s": _vals(16.0, +1.0, 0.1), "4s": _vals(15.0, +1.0, 0.1)}}
     out = claims(_rows(lp, psnr))
-    assert len(out) == 8 + 3  # 2 rows × 2 horizons × 2 metrics, the 3 few-step claims at 4 s; no navigation
+    assert len(out) == 8 + 8  # 2 rows × 2 horizons × 2 metrics, the 4 few-step claims at each horizon; no planning
     assert _find(out, B25, "copying", "at 1 s", "LPIPS")["verdict"] == "holds"
     assert _find(out, B25, "copying", "at 1 s", "PSNR")["verdict"] == "does not hold"
     assert _find(out, B25, "copying", "at 4 s", "PSNR")["verdict"] == "holds"
     assert _find(out, M5, "copying", "at 4 s", "LPIPS")["verdict"] == "does not hold"
     c = _find(out, M5, "copying", "at 1 s", "PSNR")
-    assert c["verdict"] == "holds" and c["diff"] == pytest.approx(1.0) and c["n"] == N
+    assert c["verdict"] == "holds" and c["diff"] == pytest.approx(1.0) and c["n"] == N and c["test"] == "paired t"
 
 
 def test_far_horizon_claims_pick_the_right_pairs():
     """The few-step gap is Stage I 25 vs Stage I 5; 'improves' is MWM 5 vs Stage I 5; 'no worse'
-    is MWM 5 vs Stage I 25 against the margin."""
+    and 'better' are MWM 5 vs Stage I 25, against the margin and against 0."""
     lp = {B5: {"8s": _vals(0.6)}, B25: {"8s": _vals(0.45)}, M5: {"8s": _vals(0.455, 0.0, 0.0001)}}
     out = claims(_rows(lp))
     gap = _find(out, "few-step gap", "at 8 s")
@@ -125,42 +153,119 @@ def test_far_horizon_claims_pick_the_right_pairs():
     assert imp["verdict"] == "holds" and imp["diff"] == pytest.approx(-0.145)
     nw = _find(out, "at least as good", "at 8 s")
     assert nw["verdict"] == "holds" and nw["diff"] == pytest.approx(0.005)  # within the 0.01 margin
+    assert _find(out, "is better than the 25-step baseline", "at 8 s")["verdict"] == "does not hold"
     lp[M5]["8s"] = _vals(0.5)
     assert _find(claims(_rows(lp)), "at least as good")["verdict"] == "does not hold"
 
 
-def _nav(ms_b25=400.0, ms_m5=100.0, succ_m5=None, succ_b5=None):
-    def mode(succ, ms):
-        return {"ms_per_plan": ms, "success_values": list(succ)}
+def test_each_step_count_with_both_rows_gets_its_claims_the_papers_five_first():
+    hs = ("1s", "8s")
+    lp = {name: {h: _vals(0.5) for h in hs} for name in (COPY, B5, B25, M5, B2, M2)}
+    lp[B2]["8s"] = _vals(0.7)
+    lp[M2]["8s"] = _vals(0.55, 0.0, 0.001)
+    out = claims(_rows(lp, names=(COPY, B5, B25, M5, B2, M2)))
+    words = [c["claim"] for c in out if "copying" not in c["claim"]]
+    assert words[:8] == [w.format(h=h) for h in (1, 8) for w in (
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at {h} s (LPIPS)",
+        "post-training improves {h}-s rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at {h} s (LPIPS, margin 0.01)",
+        "5-step MWM is better than the 25-step baseline at {h} s (LPIPS)")]
+    assert words[8:] == [w.format(h=h) for h in (1, 8) for w in (
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 2 at {h} s (LPIPS)",
+        "post-training improves {h}-s rollout LPIPS at 2 DDIM steps",
+        "2-step MWM is at least as good as the 25-step baseline at {h} s (LPIPS, margin 0.01)",
+        "2-step MWM is better than the 25-step baseline at {h} s (LPIPS)")]
+    assert _find(out, "with 2 at 8 s")["verdict"] == "holds" and _find(out, "improves 8-s", "at 2")["diff"] == pytest.approx(-0.15)
+    assert {c["claim"].split(" predicts")[0] for c in out if "copying" in c["claim"]} == {B25, M5, M2}
+    # a step count without its MWM row gives no few-step claims
+    rows = _rows(lp, names=(COPY, B5, B25, M5, B2))
+    assert not [c for c in claims(rows) if "with 2 at" in c["claim"]]
+
+
+def _nav(calls_b25=(400.0,) * 5, calls_m5=(100.0,) * 5, succ_m5=None, succ_b5=None):
+    def mode(succ):
+        return {"success_values": list(succ), "ne_values": [1.0 - v for v in succ]}
     succ_m5 = [1.0] * N if succ_m5 is None else succ_m5
     succ_b5 = [0.0] * N if succ_b5 is None else succ_b5
-    return {M5: {"ms_per_plan": ms_m5, **{m: mode(succ_m5, ms_m5) for m in ("open", "closed")}},
-            B5: {"ms_per_plan": 100.0, **{m: mode(succ_b5, 100.0) for m in ("open", "closed")}},
-            B25: {"ms_per_plan": ms_b25}}  # planned (for its speed), not navigated
+    return {M5: {"plan_call_ms": list(calls_m5), **{m: mode(succ_m5) for m in ("open", "closed")}},
+            B5: {"plan_call_ms": [100.0] * len(calls_m5), **{m: mode(succ_b5) for m in ("open", "closed")}},
+            B25: {"plan_call_ms": list(calls_b25)}}  # planned (for its speed), not navigated
 
 
-@pytest.mark.parametrize("ms_b25,want", [(400.0, "holds"), (400.0 - 1e-9, "does not hold"), (100.0, "does not hold")])
-def test_speed_claim_at_4x(ms_b25, want):
-    c = _find(claims(_rows({B25: {"1s": _vals(0.5)}}, nav=_nav(ms_b25=ms_b25))), "faster")
-    assert c["verdict"] == want and c["ratio"] == ms_b25 / 100.0
-
-
-@pytest.mark.parametrize("succ_m5,succ_b5,want", [
-    ([1.0] * N, [0.0] * N, "holds"),
-    ([0.0] * N, [1.0] * N, "does not hold"),
-    ([1, 0, 1, 0, 1, 0, 1, 0, 1], [0, 1, 0, 1, 0, 1, 0, 1, 1], "inconclusive"),  # 5/9 vs 5/9
-    ([1, 1, 1, 1, 1, 1, 0, 0, 0], [1, 1, 1, 1, 1, 1, 0, 0, 0], "inconclusive"),  # the same episodes
+@pytest.mark.parametrize("calls_b25,want", [
+    ((400.0, 440.0, 480.0, 420.0, 460.0), "holds"),  # ×4.4 [×4.1, ×4.7]: wholly above ×4
+    ((380.0, 400.0, 420.0, 390.0, 410.0), "inconclusive"),  # ×4.0, the interval straddles ×4
+    ((200.0, 210.0, 190.0, 205.0, 195.0), "does not hold"),  # ×2
+    ((900.0,), "inconclusive"),  # one call: no interval
 ])
-def test_success_claims_are_paired_per_episode(succ_m5, succ_b5, want):
+def test_speed_claim_pairs_the_calls_against_4x(calls_b25, want):
+    calls_m5 = (100.0,) * len(calls_b25)
+    c = _find(claims(_rows({B25: {"1s": _vals(0.5)}}, nav=_nav(calls_b25, calls_m5))), "faster")
+    assert c["claim"] == "5-step MWM plans at least 4x faster than the 25-step baseline"
+    assert c["verdict"] == want and c["n"] == len(calls_b25)
+    assert c["ratio"] == pytest.approx(math.exp(np.mean(np.log(np.asarray(calls_b25) / 100.0))))
+    if len(calls_b25) > 1:
+        r = np.log(np.asarray(calls_b25) / 100.0)
+        half = stats.t_quantile(0.95, len(r) - 1) * np.std(r, ddof=1) / math.sqrt(len(r))
+        np.testing.assert_allclose(c["ratio_ci95"], np.exp([r.mean() - half, r.mean() + half]), rtol=1e-9)
+    else:
+        assert c["p"] is None and c["ratio_ci95"] is None and c["verdict_holm"] == "inconclusive"
+
+
+def test_decide_speedup_needs_the_same_calls():
+    with pytest.raises(Exception, match="pairs"):
+        decide_speedup([1.0, 2.0], [4.0], 4.0)
+
+
+@pytest.mark.parametrize("succ_m5,succ_b5,want,p", [
+    ([1.0] * N, [0.0] * N, "holds", 2 * 0.5**9),
+    ([0.0] * N, [1.0] * N, "does not hold", 2 * 0.5**9),
+    ([1, 1, 1, 1, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0, 0, 0], "inconclusive", 2 * 0.5**5),  # 5 one way: p 0.0625
+    ([1, 0, 1, 0, 1, 0, 1, 0, 1], [0, 1, 0, 1, 0, 1, 0, 1, 1], "inconclusive", 1.0),  # 4 vs 4 discordant
+    ([1, 1, 1, 1, 1, 1, 0, 0, 0], [1, 1, 1, 1, 1, 1, 0, 0, 0], "inconclusive", 1.0),  # the same episodes
+])
+def test_success_claims_are_an_exact_mcnemar_test(succ_m5, succ_b5, want, p):
+    """With 5 discordant episodes all one way a paired t-interval would say "holds"; the exact test
+    gives p = 0.0625 and decides nothing."""
     out = claims(_rows({B25: {"1s": _vals(0.5)}}, nav=_nav(succ_m5=succ_m5, succ_b5=succ_b5)))
     for mode in ("open", "closed"):
         c = _find(out, "planning success", f"({mode} loop)")
-        assert c["verdict"] == want and c["n"] == N
-        assert c["diff"] == pytest.approx(np.mean(succ_m5) - np.mean(succ_b5))
+        assert c["verdict"] == want and c["n"] == N and c["test"] == "McNemar exact"
+        assert c["p"] == pytest.approx(p) and c["diff"] == pytest.approx(np.mean(succ_m5) - np.mean(succ_b5))
+        ne = _find(out, "closer to the goal", f"({mode} loop")
+        assert ne["diff"] == pytest.approx(np.mean(succ_b5) - np.mean(succ_m5))  # NE here is 1 − success
+    assert decide_outcomes(succ_m5, succ_b5)["verdict"] == want
+
+
+def test_holm_over_the_family_gives_the_adjusted_verdicts():
+    """Three claims with p = 0.01, 0.02 and 0.04 (all on their claim's side): Holm multiplies by
+    3, 2 and 1 and keeps the order, so 0.03, 0.04, 0.04: all hold at 5 %; a fourth with p = 0.5
+    makes them 0.04, 0.06, 0.08, 0.5 and only the first holds. The side decides the direction."""
+    fam = [{"claim": c, "p": p, "side": s} for c, p, s in (("a", 0.01, 1), ("b", 0.02, -1), ("c", 0.04, 1))]
+    out = with_holm(fam)
+    assert [c["p_holm"] for c in out] == pytest.approx([0.03, 0.04, 0.04])
+    assert [c["verdict_holm"] for c in out] == ["holds", "does not hold", "holds"]
+    out = with_holm(fam + [{"claim": "d", "p": 0.5, "side": 1}, {"claim": "no p", "p": None, "side": 1}])
+    assert [c["p_holm"] for c in out[:4]] == pytest.approx([0.04, 0.06, 0.08, 0.5])
+    assert [c["verdict_holm"] for c in out] == ["holds", "inconclusive", "inconclusive", "inconclusive", "inconclusive"]
+    assert out[4]["p_holm"] is None
+
+
+def test_every_claim_carries_its_raw_and_holm_verdicts():
+    hs = ("1s", "16s")
+    lp = {name: {h: _vals(0.5, 0.0, 0.01) for h in hs} for name in (COPY, B5, B25, M5)}
+    lp[M5]["16s"] = _vals(0.3, 0.0, 0.01)
+    out = claims(_rows(lp, nav=_nav()))
+    for c in out:
+        assert {"verdict", "verdict_holm", "p", "p_holm", "n", "test"} <= set(c)
+        assert c["verdict_holm"] == "inconclusive" or c["verdict_holm"] == c["verdict"]  # Holm only ever withdraws
+    assert _find(out, "improves 16-s")["verdict_holm"] == "holds"
+    p = [c["p"] for c in out if c["p"] is not None]
+    assert [c["p_holm"] for c in out if c["p"] is not None] == pytest.approx(stats.holm(p))
 
 
 def test_verdicts_and_intervals_are_reported_as_found():
-    out = claims(_rows({B5: {"8s": _vals(0.6)}, B25: {"1s": _vals(0.5), "8s": _vals(0.45)}}, nav=_nav(ms_b25=50.0)))
+    out = claims(_rows({B5: {"8s": _vals(0.6)}, B25: {"1s": _vals(0.5), "8s": _vals(0.45)}}, nav=_nav()))
     res = {"rows": {}, "settings": {"rollout_samples": 1, "plan_samples": 1, "nav_episodes": 1, "seed": 0, "horizons": [1],
                                     "success_radius": 0.5, "replan_every": 1},
            "cem": {"num_samples": 1, "repeats": 1, "iterations": 1, "topk": 1, "len_traj": 8},
@@ -168,34 +273,32 @@ def test_verdicts_and_intervals_are_reported_as_found():
            "models": "-"}
     text = report_markdown(res)
     for c in out:
-        assert f"**{c['verdict']}**: {c['claim']}" in text
+        assert f"**{c['verdict']}** → **{c['verdict_holm']}**: {c['claim']}" in text
         if "ci95" in c:
             assert f"[{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}], n = {c['n']}" in text
+        if c["p"] is not None:
+            assert f"p = {c['p']:.2g}, Holm p = {c['p_holm']:.2g}" in text
 
 
 def test_the_claims_as_worded():
     """The report's (and README's) sentences, in order."""
-    hs = ("1s", "4s", "8s")
+    hs = ("1s", "4s")
     lp = {name: {h: _vals(0.5) for h in hs} for name in (B5, B25, M5, COPY)}
-    got = [c["claim"] for c in claims(_rows(lp, nav=_nav()))]
-    assert got == [
-        f"{B25} predicts better than copying the last frame at 1 s (LPIPS)",
-        f"{B25} predicts better than copying the last frame at 1 s (PSNR)",
-        f"{B25} predicts better than copying the last frame at 4 s (LPIPS)",
-        f"{B25} predicts better than copying the last frame at 4 s (PSNR)",
-        f"{M5} predicts better than copying the last frame at 1 s (LPIPS)",
-        f"{M5} predicts better than copying the last frame at 1 s (PSNR)",
-        f"{M5} predicts better than copying the last frame at 4 s (LPIPS)",
-        f"{M5} predicts better than copying the last frame at 4 s (PSNR)",
-        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 4 s (LPIPS)",
-        "post-training improves 4-s rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 4 s (LPIPS, margin 0.01)",
-        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 8 s (LPIPS)",
-        "post-training improves 8-s rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 8 s (LPIPS, margin 0.01)",
+    got = [c["claim"] for c in claims(_rows(lp, nav={**_nav(), M5: {**_nav()[M5], "ate_values": [1.0] * N},
+                                                   B5: {**_nav()[B5], "ate_values": [1.0] * N}}))]
+    copy = [f"{name} predicts better than copying the last frame at {h} s ({m})"
+            for name in (B25, M5) for h in (1, 4) for m in ("LPIPS", "PSNR")]
+    assert got == copy + [w.format(h=h) for h in (1, 4) for w in (
+        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at {h} s (LPIPS)",
+        "post-training improves {h}-s rollout LPIPS at 5 DDIM steps",
+        "5-step MWM is at least as good as the 25-step baseline at {h} s (LPIPS, margin 0.01)",
+        "5-step MWM is better than the 25-step baseline at {h} s (LPIPS)")] + [
         "5-step MWM plans at least 4x faster than the 25-step baseline",
-        "planning success follows (open loop): MWM succeeds more often than Stage I DDIM 5",
-        "planning success follows (closed loop): MWM succeeds more often than Stage I DDIM 5",
+        "5-step MWM plans closer to the true path than Stage I DDIM 5 (ATE)",
+        "planning success follows (open loop): 5-step MWM succeeds more often than Stage I DDIM 5",
+        "5-step MWM ends closer to the goal than Stage I DDIM 5 (open loop, navigation error)",
+        "planning success follows (closed loop): 5-step MWM succeeds more often than Stage I DDIM 5",
+        "5-step MWM ends closer to the goal than Stage I DDIM 5 (closed loop, navigation error)",
     ]
 
 
@@ -212,33 +315,30 @@ def test_two_digit_horizons_are_named_whole():
     hs = ("1s", "4s", "16s")
     lp = {name: {h: _vals(0.5) for h in hs} for name in (B5, B25, M5, COPY)}
     got = [c["claim"] for c in claims(_rows(lp))]
-    assert got[-3:] == [
+    assert got[-4:] == [
         "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 16 s (LPIPS)",
         "post-training improves 16-s rollout LPIPS at 5 DDIM steps",
         "5-step MWM is at least as good as the 25-step baseline at 16 s (LPIPS, margin 0.01)",
+        "5-step MWM is better than the 25-step baseline at 16 s (LPIPS)",
     ]
 
 
-def test_the_few_step_claims_start_after_one_second_where_every_row_has_the_horizon():
+def test_a_horizon_a_compared_row_lacks_gives_no_claim():
     lp = {name: {h: _vals(0.5) for h in ("1s", "2s")} for name in (B5, B25, M5, COPY)}
-    got = [c["claim"] for c in claims(_rows(lp))]
-    assert [c for c in got if "copying" not in c] == [
-        "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 2 s (LPIPS)",
-        "post-training improves 2-s rollout LPIPS at 5 DDIM steps",
-        "5-step MWM is at least as good as the 25-step baseline at 2 s (LPIPS, margin 0.01)",
-    ]
     rows = _rows(lp)
-    del rows[B5]["lpips_values"]["2s"]  # a horizon one of the compared rows lacks gives no claim
-    assert not [c for c in claims(rows) if "few-step" in c["claim"]]
+    del rows[B5]["lpips_values"]["2s"]
+    few = [c["claim"] for c in claims(rows) if "few-step" in c["claim"]]
+    assert few == ["the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 1 s (LPIPS)"]
 
 
-def test_speed_and_success_claims_need_both_rows():
-    """A row that was not planned or navigated gives no speed or success claim (not a KeyError)."""
+def test_speed_planning_and_success_claims_need_both_rows():
+    """A row that was not planned or navigated gives no speed, ATE or success claim (not a KeyError)."""
     nav = _nav()
     for drop in (B25, M5):
-        partial = {k: ({kk: vv for kk, vv in v.items() if kk != "ms_per_plan"} if k == drop else v) for k, v in nav.items()}
+        partial = {k: ({kk: vv for kk, vv in v.items() if kk != "plan_call_ms"} if k == drop else v) for k, v in nav.items()}
         assert not [c for c in claims(_rows({B25: {"1s": _vals(0.5)}}, nav=partial)) if "faster" in c["claim"]]
     for drop in (B5, M5):
         partial = {k: ({kk: vv for kk, vv in v.items() if kk not in ("open", "closed")} if k == drop else v)
                    for k, v in nav.items()}
-        assert not [c for c in claims(_rows({B25: {"1s": _vals(0.5)}}, nav=partial)) if "success" in c["claim"]]
+        got = claims(_rows({B25: {"1s": _vals(0.5)}}, nav=partial))
+        assert not [c for c in got if "success" in c["claim"] or "ATE" in c["claim"] or "goal" in c["claim"]]

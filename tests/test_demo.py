@@ -8,7 +8,7 @@ import pytest
 from mwmjax import shipped
 from mwmjax.cli import main
 from mwmjax.demo.claims import COPY, MEAN
-from mwmjax.demo.run import ABLATIONS, QUICK, ROWS, check_finite
+from mwmjax.demo.run import ABLATIONS, QUICK, check_finite
 
 
 def _check_quick_report(out: Path, capsys) -> dict:
@@ -17,7 +17,7 @@ def _check_quick_report(out: Path, capsys) -> dict:
     res = json.loads((out / "metrics.json").read_text())
     assert res["mode"] == "quick"
     names = list(res["rows"])
-    assert names[:2] == [COPY, MEAN] and len(names) == len(ROWS) + 2
+    assert names[:2] == [COPY, MEAN] and len(names) == len(QUICK.rows) + 2
     hs = [f"{h}s" for h in QUICK.horizons]
     n = res["settings"]["rollout_samples"]
     for name, row in res["rows"].items():
@@ -38,9 +38,16 @@ def _check_quick_report(out: Path, capsys) -> dict:
         copy = res["details"][name]["rollout"]["runs"]["copy last frame"]["horizons"]["1s"]["lpips"]["values"]
         assert copy == res["rows"][COPY]["lpips_values"]["1s"]
     assert check_finite(res["rows"]) == [] and check_finite(res["claims"]) == []
-    assert {c["verdict"] for c in res["claims"]} <= {"holds", "does not hold", "inconclusive"}
+    verdicts = {"holds", "does not hold", "inconclusive"}
+    assert {c["verdict"] for c in res["claims"]} <= verdicts and {c["verdict_holm"] for c in res["claims"]} <= verdicts
     for c in res["claims"]:
-        assert "ratio" in c or (c["n"] >= 2 and c["ci95"][0] <= c["diff"] <= c["ci95"][1])
+        assert "ratio" in c or c["test"] == "McNemar exact" or (c["n"] >= 2 and c["ci95"][0] <= c["diff"] <= c["ci95"][1])
+    # the few-step claims of both step counts, at every declared horizon
+    for k in QUICK.few_steps:
+        for h in QUICK.horizons:
+            assert any(c["claim"].startswith("the few-step gap") and f"than with {k} at {h} s" in c["claim"]
+                       for c in res["claims"])
+    assert res["settings"]["horizons"] == [1, 2, 4, 8, 16] and res["settings"]["few_steps"] == [5, 2]
     assert "## The paper's claims, as measured here" in report
     for fig in res["figures"]:
         assert (out / fig).stat().st_size > 0 and fig in report
@@ -103,26 +110,27 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
     abl_dir = out / "ablations"
     assert stage == "acc" and seeds == QUICK.ablation_seeds and base.acc.steps == QUICK.ablation_steps
     assert base.init.world_model == str(abl_dir / "base_stage1.safetensors") and base.acc.loss == "lpips"
-    assert grid == [{"acc.loss": "l2"}, {"acc.loss": "l1"}, {"acc.loss": "lpips"}, {"acc.context_state": "x0"},
-                    {"acc.subset": "inference"}, {"init.world_model": str(abl_dir / "base_scratch.safetensors")}]
+    assert grid == [{"acc.loss": "pixel_l2"}, {"acc.loss": "pixel_l1"}, {"acc.loss": "lpips"}, {"acc.context_state": "x0"},
+                    {"acc.context_state": "renoised"}, {"acc.subset": "inference"},
+                    {"init.world_model": str(abl_dir / "base_scratch.safetensors")}]
     res = json.loads((out / "metrics.json").read_text())["ablations"]
     k = QUICK.ablation_seeds
     assert res["ACC loss LPIPS"]["runs"] == [f"p2_s{s}" for s in range(k)]
-    assert res["ACC only (no Stage I)"]["runs"] == [f"p5_s{s}" for s in range(k)]
+    assert res["ACC only (no Stage I)"]["runs"] == [f"p6_s{s}" for s in range(k)]
     lp = [a["lpips"]["1s"] for name, a in res.items() if name not in ("context IC state (ICSD)", "truncation subset {100..900} (MWM code)")]
     assert len(set(lp)) == len(lp)  # every distinct setting scored on its own models
 
 
 @pytest.mark.slow
 def test_demo_quick_end_to_end_with_trained_ablations(tmp_path, capsys):
-    """`mwm demo --quick --ablations` with nothing replaced: the ablations' six ACC settings
+    """`mwm demo --quick --ablations` with nothing replaced: the ablations' seven ACC settings
     trained as one sweep, one compile each."""
     out = tmp_path / "report"
     assert main(["demo", "--quick", "--ablations", "--out", str(out), "--no-progress"]) == 0
     _check_quick_report(out, capsys)
     sw = json.loads((out / "ablations" / "sweep" / "sweep.json").read_text())
     k = QUICK.ablation_seeds
-    assert len(sw["runs"]) == 6 * k and sw["compiles"] == len(sw["groups"]) == 6
+    assert len(sw["runs"]) == 7 * k and sw["compiles"] == len(sw["groups"]) == 7
 
 
 def test_check_finite_finds_nan():
@@ -142,7 +150,7 @@ def test_retrain_chain_passes_each_stage_the_one_before(tmp_path, monkeypatch):
     calls = []
     toy = str(shipped.ASSETS / "demo" / "stage1.safetensors")
 
-    def record(kind, cfg, run_dir, *, max_steps=None, progress=True):
+    def record(kind, cfg, run_dir, *, resume=False, max_steps=None, progress=True):
         calls.append((kind, cfg, Path(run_dir), max_steps))
         return {"model": str(Path(run_dir) / "vae") if kind == "vae" else toy}
 

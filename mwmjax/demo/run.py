@@ -59,7 +59,7 @@ class DemoSettings:
     replan_every: int = 4
     success_radius: float = 0.5
     ablation_steps: int = 100
-    ablation_seeds: int = 2  # seeds per ablation variant (error bars over seeds)
+    ablation_seeds: int = 3  # seeds per ablation variant (error bars over seeds)
     nav_rows: tuple[str, ...] = (stage1_row(5), mwm_row(5))  # rows navigated (the success claims')
     rollout_context: str = "pixel"  # NWM's rollout: each prediction decoded, clipped and re-encoded
     rollout_actions: str = "relative"  # Stage I's action meaning at every rollout step (as ACC trains)
@@ -226,19 +226,21 @@ def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st:
 
 
 # name -> the ACC settings it changes (the demo's ACC config otherwise; "scratch": a fresh CDiT)
-ABLATIONS = {"ACC loss L2 (latent)": {"acc.loss": "l2"}, "ACC loss L1 (latent)": {"acc.loss": "l1"},
+ABLATIONS = {"ACC loss L2 (pixels)": {"acc.loss": "pixel_l2"}, "ACC loss L1 (pixels)": {"acc.loss": "pixel_l1"},
              "ACC loss LPIPS": {"acc.loss": "lpips"}, "context x̂0 (MWM code)": {"acc.context_state": "x0"},
+             "context re-noised x̂0 (MWM code's p_sample_skip)": {"acc.context_state": "renoised"},
              "context IC state (ICSD)": {"acc.context_state": "ic"},
              "truncation subset {100..900} (MWM code)": {"acc.subset": "reference"},
              "truncation subset DDIM-5 steps": {"acc.subset": "inference"}, "ACC only (no Stage I)": "scratch"}
 
 
 def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
-    """ACC loss L2 / L1 / LPIPS, rollout context x̂0 vs inference-consistent state, the truncation
-    subset (MWM's {100, …, 900} vs the sampler's DDIM-5 steps), and Stage I only / ACC only /
-    both: each post-trained for `ablation_steps` with `ablation_seeds` seeds as one `mwm sweep`
-    (variants whose configs coincide with the base are trained once), and all the models scored
-    together on the same rollouts (`eval_rollout` of the sequence of models).
+    """ACC loss L2 / L1 (on decoded pixels) / LPIPS, rollout context x̂0 / re-noised x̂0 /
+    inference-consistent state, the truncation subset (MWM's {100, …, 900} vs the sampler's DDIM-5
+    steps), and Stage I only / ACC only / both: each post-trained for `ablation_steps` with
+    `ablation_seeds` seeds as one `mwm sweep` (variants whose configs coincide with the base are
+    trained once), and all the models scored together on the same rollouts (`eval_rollout` of the
+    sequence of models).
 
     Returns {name: {"lpips": {horizon: mean over seeds}, "ci95": {horizon: t-interval over seeds}
     (None with one seed), "seeds": n, "runs": [sweep run names]}}."""
