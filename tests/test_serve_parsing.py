@@ -113,6 +113,15 @@ def test_image_bytes():
     assert status(_image_bytes, 12, "goal") == (400, "goal must be a base64 string (JSON) or a file part (multipart)")
 
 
+def test_a_data_url_is_decoded_after_its_first_comma_only():
+    """RFC 2397: the payload is everything after the first comma, so a second comma is a bad
+    character in it, not the start of another payload."""
+    data = png(0)
+    assert _image_bytes("data:;base64," + b64(b"ABC"), "goal") == b"ABC"
+    for url in ("data:image/png;base64," + b64(data) + ",QUJD", "data:image/png;base64,QUJD," + b64(data)):
+        assert status(_image_bytes, url, "goal") == (400, "goal is not valid base64"), url
+
+
 def test_decode_image_exact_size_or_preprocess():
     data = png(1)
     np.testing.assert_array_equal(decode_image(data, "goal", HW, False), unit_rgb(data))
@@ -270,3 +279,4 @@ def test_rank_turned_off_and_batching_settings():
             ServeConfig(batch_sizes=bad)
     with pytest.raises(Exception, match="batch_window_ms"):
         ServeConfig(batch_window_ms=-1)
+
