@@ -280,3 +280,33 @@ def test_rank_turned_off_and_batching_settings():
     with pytest.raises(Exception, match="batch_window_ms"):
         ServeConfig(batch_window_ms=-1)
 
+
+def test_rank_request_returns_the_plan_fields_and_float32_candidates():
+    p = RequestParser(HW, 4, ServeConfig(rank_candidates=3))
+    r = p.rank(rank_fields([[[0.1, 0, 0]]]), 3)
+    assert set(r) == {"context", "goal", "seed", "candidates", "steps"}
+    np.testing.assert_array_equal(r["context"], np.stack([unit_rgb(png(i)) for i in range(4)]))  # oldest first
+    assert r["candidates"].dtype == np.float32 and r["steps"].dtype == np.int32  # like /rollout's actions
+
+
+def test_rank_takes_rank_candidates_candidates_each_up_to_the_horizon():
+    """The bounds are inclusive: exactly rank_candidates candidates, a candidate of exactly
+    len_traj steps."""
+    p = RequestParser(HW, 4, ServeConfig(rank_candidates=3))
+    full = [[0.1, 0, 0], [0.2, 0, 0], [0.3, 0, 0.1]]
+    r = p.rank(rank_fields([full, [[0.4, 0, 0]], full[:2]]), 3)
+    assert r["steps"].tolist() == [3, 1, 2]
+    np.testing.assert_array_equal(r["candidates"][0], np.float32(full))
+    assert "candidate 0 has shape (4, 3); send 1..3 candidates, each a list of 1..3" in status(
+        p.rank, rank_fields([full + [[0, 0, 0]]]), 3)[1]
+
+
+def test_rank_with_one_candidate_is_on_and_with_none_is_off():
+    one = RequestParser(HW, 4, ServeConfig(rank_candidates=1))
+    r = one.rank(rank_fields([[[0.1, 0, 0]]]), 2)
+    assert r["steps"].tolist() == [1] and r["candidates"].shape == (1, 2, 3)
+    assert status(one.rank, rank_fields([[[0, 0, 0]]] * 2), 2) == (
+        400, "'candidates' must be 1..1 candidates, each a list of 1..2 finite [dx, dy, dyaw] normalised actions")
+    off = RequestParser(HW, 4, ServeConfig(rank_candidates=0))
+    assert status(off.rank, rank_fields([[[0, 0, 0]]]), 2) == (
+        404, "/rank is turned off on this server (rank_candidates = 0)")
