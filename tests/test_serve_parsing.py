@@ -93,8 +93,23 @@ def test_json_fields_from_multipart_bytes_or_json_values():
 
 def test_integers_and_vectors():
     assert _int(None, "seed", 4) == 4 and _int(3, "seed", 0) == 3 and _int(3.0, "seed", 0) == 3
-    for bad in (1.5, True, "3", [3]):
-        assert "seed must be an integer" in status(_int, bad, "seed", 0)[1]
+    for bad in (1.5, True, "3", [3], float("inf"), float("-inf"), float("nan")):  # json.loads reads Infinity, NaN
+        assert status(_int, bad, "seed", 0) == (400, f"seed must be an integer, got {bad!r}")
+    assert _int(2**32 - 1, "seed", 0, (0, 2**32)) == 2**32 - 1 and _int(0, "seed", 0, (0, 2**32)) == 0
+    for out_of_range in (2**32, 2**63, -1, 1e300):
+        assert status(_int, out_of_range, "seed", 0, (0, 2**32)) == (
+            400, f"seed must lie in [0, {2**32}), got {int(out_of_range)}")
+
+
+def test_a_request_seed_outside_the_key_range_is_refused_before_it_reaches_a_batch():
+    """PRNGKey folds seeds of 2**32 and more onto smaller ones and overflows at 2**63, in the
+    worker that plans a whole batch of requests: the parser refuses them with a 400 instead."""
+    ctx = [b64(png(i)) for i in range(4)]
+    for seed in (2**32, 2**63, -3, float("inf")):
+        for parse in (PARSER.plan, PARSER.rollout):
+            body = {"context": ctx, "goal": b64(png(9)), "seed": seed, "actions": [[0.1, 0.0, 0.0]]}
+            code, msg = status(parse, body)
+            assert code == 400 and msg.startswith("seed must"), (parse, seed, msg)
     assert _vec3(None, "mu") is None
     np.testing.assert_array_equal(_vec3([1, 2, 3], "mu"), np.float32([1, 2, 3]))
     assert _vec3((0.5, 0, -1), "mu").dtype == np.float32
@@ -108,6 +123,8 @@ def test_image_bytes():
     assert _image_bytes(data, "goal") == data and _image_bytes(bytearray(data), "goal") == data
     assert _image_bytes(b64(data), "goal") == data
     assert _image_bytes("data:image/png;base64," + b64(data), "goal") == data
+    assert status(_image_bytes, "data:image/png;base64" + b64(data), "goal") == (
+        400, "goal is a data URL without the comma before its base64 payload")
     assert status(_image_bytes, "abc!", "goal") == (400, "goal is not valid base64")
     assert status(_image_bytes, "QUJD!", "goal") == (400, "goal is not valid base64")  # no character skipped
     assert status(_image_bytes, 12, "goal") == (400, "goal must be a base64 string (JSON) or a file part (multipart)")

@@ -13,6 +13,7 @@ import base64
 import binascii
 import dataclasses
 import json
+import math
 from email.parser import BytesParser
 from email.policy import HTTP
 
@@ -77,6 +78,8 @@ def _image_bytes(v, what: str) -> bytes:
     if isinstance(v, (bytes, bytearray)):
         return bytes(v)
     if isinstance(v, str):
+        if v.startswith("data:") and "," not in v:
+            raise RequestError(400, f"{what} is a data URL without the comma before its base64 payload")
         s = v.split(",", 1)[1] if v.startswith("data:") else v
         try:
             return base64.b64decode(s, validate=True)
@@ -115,11 +118,19 @@ def _vec3(v, name: str):
     return a
 
 
-def _int(v, name: str, default: int) -> int:
+SEED_RANGE = (0, 2**32)  # a request's seed: PRNGKey(seed) folds larger ones onto these keys
+
+
+def _int(v, name: str, default: int, bounds: tuple[int, int] | None = None) -> int:
+    """An integer field (a float with an integer value counts), default when absent; with bounds
+    (lo, hi) it must lie in [lo, hi)."""
     if v is None:
         return default
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v:
+    if (isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, float) and not math.isfinite(v))
+            or int(v) != v):
         raise RequestError(400, f"{name} must be an integer, got {v!r}")
+    if bounds is not None and not bounds[0] <= int(v) < bounds[1]:
+        raise RequestError(400, f"{name} must lie in [{bounds[0]}, {bounds[1]}), got {int(v)}")
     return int(v)
 
 
@@ -149,7 +160,7 @@ class RequestParser:
         if isinstance(goal, list):
             raise RequestError(400, "'goal' must be one image")
         return {"context": self.context(fields), "goal": decode_image(goal, "goal image", self.hw, self.cfg.preprocess),
-                "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed),
+                "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed, SEED_RANGE),
                 "mu": _vec3(_json_field(fields, "mu"), "mu"), "scale": _vec3(_json_field(fields, "scale"), "scale")}
 
     def rank(self, fields: dict, len_traj: int) -> dict:
@@ -192,4 +203,4 @@ class RequestParser:
         if not np.all(np.isfinite(r)):
             raise RequestError(400, "'rel_t' must be finite")
         return {"context": self.context(fields), "actions": a, "rel_t": r,
-                "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed)}
+                "seed": _int(_json_field(fields, "seed"), "seed", self.cfg.seed, SEED_RANGE)}
