@@ -93,8 +93,11 @@ def mutant_edit(diff: str) -> tuple[str, str]:
     return old[0], new[0] if new else ""
 
 
-def apply_edit(text: str, old: str, new: str) -> str:
-    """text with its one line `old` replaced by `new`; ValueError unless `old` is there exactly once."""
+def apply_edit(text: str, old: str, new: str, indent: str = "") -> str:
+    """text with its one line indent + `old` replaced by indent + `new`; ValueError unless that line
+    is there exactly once. `mutmut show` prints a method's body one level less indented than the
+    file has it: a method's mutant needs indent "    "."""
+    old, new = indent + old, (indent + new if new else new)
     lines = text.split("\n")
     hits = [i for i, x in enumerate(lines) if x == old]
     if len(hits) != 1:
@@ -116,7 +119,8 @@ def recheck(folder: Path, target: dict, env: dict, workers: int = 2) -> dict:
                 for d in ("mwmjax", "tests"):
                     shutil.copytree(ROOT / d, Path(work) / d, ignore=shutil.ignore_patterns("__pycache__"))
                 src = Path(work) / target["file"]
-                src.write_text(apply_edit(src.read_text(), old, new))
+                method = "ǁ" in name  # mutmut names a method's mutant xǁClassǁmethod__mutmut_N
+                src.write_text(apply_edit(src.read_text(), old, new, "    " if method else ""))
                 r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:randomly", "-p", "no:cacheprovider",
                                     *target["tests"]], cwd=work, env={**env, "PYTHONPATH": work}, capture_output=True, text=True)
             return name, "killed" if r.returncode else "survived"

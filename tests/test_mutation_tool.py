@@ -29,3 +29,11 @@ def test_apply_edit_replaces_exactly_one_whole_line():
         apply_edit(src, "return (i > 0).astype(x.dtype)", "x")  # a part of a line is not the line
     with pytest.raises(ValueError, match="occurs 2 times"):
         apply_edit(src + "a = 1\n", "a = 1", "a = 2")
+
+
+def test_apply_edit_indents_a_methods_mutant_as_the_file_has_it():
+    """mutmut show prints a method's body dedented by one level: the edit matches it at the file's indentation."""
+    src = "class A:\n    def f(self):\n        return 1\n"
+    assert apply_edit(src, "    return 1", "    return 2", "    ") == "class A:\n    def f(self):\n        return 2\n"
+    with pytest.raises(ValueError, match="0 times"):
+        apply_edit(src, "    return 1", "    return 2")  # without the indent the dedented line is not in the file
