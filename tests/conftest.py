@@ -1,12 +1,16 @@
 import atexit
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
 import pytest
 
 FIXTURES = Path(__file__).parent / "fixtures"
+# experiments/ (scripts beside the package, not installed) is imported by the tests that check
+# them: from this checkout, whether the suite runs as `pytest` or `python -m pytest`.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 # `mwm` keeps compiled programs in $MWM_HOME/jax; tests that run the CLI (in process or as a
 # subprocess) must not write there. tests/test_compilation.py turns it on where it checks it.
