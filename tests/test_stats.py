@@ -9,7 +9,8 @@ from mwmjax.errors import MWMError
 from mwmjax.stats import mean_ci, paired_ci, t_quantile, verdict, wilson
 
 # Two-sided 95 % critical values of Student's t from printed tables (e.g. NIST/SEMATECH e-Handbook).
-T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 30: 2.0422725, 63: 1.9983405}
+T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 10: 2.2281389, 30: 2.0422725,
+           63: 1.9983405}
 
 
 @pytest.mark.parametrize("dof,want", sorted(T_TABLE.items()))
@@ -216,3 +217,25 @@ def test_holm_never_lowers_a_p_value_and_keeps_their_order(ps):
         for j in range(len(ps)):
             if ps[i] < ps[j]:
                 assert adj[i] <= adj[j] + 1e-15
+
+
+
+@pytest.mark.parametrize("level", [1e-6, 1e-3, 0.01, 0.1, 0.5, 0.9, 0.95, 0.99, 0.999])
+def test_t_quantile_matches_the_closed_forms_for_1_and_2_dof(level):
+    """At 1 dof P(|T| <= t) = (2/π)·atan t and at 2 dof t/√(t² + 2), so the quantiles are tan(π·level/2)
+    and level·√(2/(1 − level²)), at every level: small levels too (the bisection's stop is relative,
+    so a quantile of 1.6e-6 is found to 1e-12 of itself, not to 1e-13 absolute)."""
+    assert t_quantile(level, 1) == pytest.approx(math.tan(math.pi * level / 2), rel=1e-12)
+    assert t_quantile(level, 2) == pytest.approx(level * math.sqrt(2 / (1 - level * level)), rel=1e-12)
+
+
+def test_paired_ci_t_interval_at_other_levels():
+    """`level` reaches the t-interval: mean ± t(level, n − 1)·se, t from the printed tables."""
+    a = np.array([2.1, 3.4, 1.9, 4.0, 2.8, 3.3, 2.2, 3.9, 2.5, 3.1, 2.6])
+    b = np.array([1.8, 2.9, 2.0, 3.1, 2.2, 3.4, 1.6, 3.0, 2.4, 2.3, 2.5])
+    d = a - b
+    se = d.std(ddof=1) / math.sqrt(11)
+    for level, t in ((0.99, 3.1692727), (0.90, 1.8124611), (0.95, 2.2281389)):  # t(level, 10 dof)
+        r = paired_ci(a, b, level=level)
+        assert r["ci95"] == pytest.approx([d.mean() - t * se, d.mean() + t * se], abs=1e-6)
+        assert r["diff"] == pytest.approx(d.mean()) and r["se"] == pytest.approx(se)
