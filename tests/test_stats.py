@@ -1,12 +1,13 @@
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from mwmjax.errors import MWMError
-from mwmjax.stats import mean_ci, paired_ci, t_quantile, verdict, wilson
+from mwmjax.stats import holm, mcnemar, mean_ci, paired_ci, t_quantile, verdict, wilson
 
 # Two-sided 95 % critical values of Student's t from printed tables (e.g. NIST/SEMATECH e-Handbook).
 T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 10: 2.2281389, 30: 2.0422725,
@@ -239,3 +240,54 @@ def test_paired_ci_t_interval_at_other_levels():
         r = paired_ci(a, b, level=level)
         assert r["ci95"] == pytest.approx([d.mean() - t * se, d.mean() + t * se], abs=1e-6)
         assert r["diff"] == pytest.approx(d.mean()) and r["se"] == pytest.approx(se)
+
+
+def test_wilson_is_the_score_interval_and_stays_in_0_1():
+    """The bounds are the roots in p of (p̂ − p)² = z²·p(1 − p)/n (the score test inverted), computed here
+    from the quadratic; and round-off never takes them outside [0, 1]: the closed form's upper bound
+    rounds to 1 + 2^-52 for 105 of 107 at z = 1e8 and for n − 1 of n ≈ 7e15 at 1.96, its lower bound to
+    −1e-16 for 2 of 107 at z = 1e8."""
+    for s, n, z in ((8, 10, 1.96), (1, 10, 1.96), (37, 200, 2.576), (3, 7, 1.0), (150, 151, 3.29), (0, 10, 1.96)):
+        p = s / n
+        qa, qb, qc = 1 + z * z / n, 2 * p + z * z / n, p * p  # qa·p² − qb·p + qc = 0
+        hi = (qb + math.sqrt(qb * qb - 4 * qa * qc)) / (2 * qa)
+        assert wilson(s, n, z) == pytest.approx((qc / (qa * hi), hi), rel=1e-12, abs=1e-15)
+    for s, n, z in ((105, 107, 1e8), (7050398349270402, 7050398349270403, 1.96), (2, 107, 1e8)):
+        lo, hi = wilson(s, n, z)
+        assert 0.0 <= lo <= s / n <= hi <= 1.0
+
+
+def test_holm_refuses_anything_but_p_values():
+    for bad in ([0.1, float("nan")], [-0.1, 0.5], [0.2, -1e-300], [float("inf")], [float("-inf"), 0.5], [0.1, 1.5]):
+        with pytest.raises(MWMError, match=r"^holm needs p-values in \[0, 1\]"):
+            holm(bad)
+    assert holm([0.0, 1.0]) == [0.0, 1.0]  # the ends are p-values
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=1, max_size=12), st.sampled_from([0.01, 0.05, 0.1, 0.5]))
+def test_holm_is_the_step_down_procedure(ps, alpha):
+    """Holm's procedure: walk the p-values from the smallest, rejecting the i-th (1-based) while
+    p_(i)·(m − i + 1) <= α, and stop at the first that is not rejected. The adjusted p-values are the
+    smallest α that reject each hypothesis: adjusted <= α exactly for the ones the walk rejects."""
+    m, rejected = len(ps), set()
+    for i, j in enumerate(sorted(range(m), key=lambda j: ps[j])):
+        if ps[j] * (m - i) > alpha:
+            break
+        rejected.add(j)
+    assert {j for j, q in enumerate(holm(ps)) if q <= alpha} == rejected
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 30), st.integers(0, 30), st.integers(0, 10))
+def test_mcnemar_is_the_exact_two_sided_binomial_test(a_only, b_only, ties):
+    """p is the probability, under Binomial(a_only + b_only, 1/2), of a split no more likely than the one
+    seen (the two-sided exact test), here summed exactly with math.comb."""
+    m, k = a_only + b_only, min(a_only, b_only)
+    assume(m + ties > 0)
+    a = [1] * a_only + [0] * b_only + [1] * ties
+    b = [0] * a_only + [1] * b_only + [1] * ties
+    want = Fraction(sum(math.comb(m, i) for i in range(m + 1) if math.comb(m, i) <= math.comb(m, k)), 2**m)
+    r = mcnemar(a, b)
+    assert r["p"] == pytest.approx(float(want), rel=1e-12)
+    assert (r["a_only"], r["b_only"], r["n"]) == (a_only, b_only, m + ties)
