@@ -1,4 +1,5 @@
 import math
+from decimal import Decimal
 from fractions import Fraction
 
 import numpy as np
@@ -7,7 +8,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from mwmjax.errors import MWMError
-from mwmjax.stats import holm, mcnemar, mean_ci, paired_ci, t_quantile, verdict, wilson
+from mwmjax.stats import holm, mcnemar, mean_ci, paired_ci, t_quantile, t_test_p, verdict, wilson
 
 # Two-sided 95 % critical values of Student's t from printed tables (e.g. NIST/SEMATECH e-Handbook).
 T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 10: 2.2281389, 30: 2.0422725,
@@ -240,6 +241,56 @@ def test_paired_ci_t_interval_at_other_levels():
         r = paired_ci(a, b, level=level)
         assert r["ci95"] == pytest.approx([d.mean() - t * se, d.mean() + t * se], abs=1e-6)
         assert r["diff"] == pytest.approx(d.mean()) and r["se"] == pytest.approx(se)
+
+
+def test_values_are_read_as_float64_whatever_they_come_as():
+    """float32 scores (what JAX metrics return) are averaged in float64: 1e8 + 1 − 1e8 is 1, not the
+    float32 0; and exact numbers numpy converts (Fraction, Decimal, ints past int64) give the numbers of
+    their float64 values, not an object array numpy cannot take the square root or finiteness of."""
+    m = mean_ci(np.array([1e8, 1.0, -1e8], np.float32))
+    assert m["mean"] == pytest.approx(1 / 3, rel=1e-12)
+    assert m["se"] == pytest.approx(np.std([1e8, 1.0, -1e8], ddof=1) / math.sqrt(3), rel=1e-12)
+    a, b = [Fraction(1, 3), Fraction(2, 3), Fraction(5, 4), Fraction(1, 2)], [0, Fraction(1, 6), Fraction(1, 2), 1]
+    as_float = lambda xs: [float(x) for x in xs]  # noqa: E731
+    assert mean_ci(a) == mean_ci(as_float(a))
+    assert paired_ci(a, b) == paired_ci(as_float(a), as_float(b))
+    big = [2**70 + 3, 2**70 - 5, 2**70 + 1]  # past int64: numpy makes these an object array
+    assert paired_ci(big, [0, 0, 0]) == paired_ci(as_float(big), [0.0, 0.0, 0.0])
+    assert holm([Fraction(1, 100), Decimal("0.04"), Fraction(3, 100)]) == holm([0.01, 0.04, 0.03])
+
+
+def test_tables_and_views_count_as_their_values_in_c_order():
+    """A (k, m) table, a transposed one or a strided view counts as its values flattened in C order, bit
+    for bit (a report is reproduced from its numbers), for mean_ci, mcnemar and holm as for paired_ci."""
+    for seed in range(5):
+        x = np.random.default_rng(seed).normal(0.3, 0.1, (40, 25))
+        for view in (x, x.T, x[:, ::2], np.asfortranarray(x)):
+            assert mean_ci(view) == mean_ci(np.ascontiguousarray(view).reshape(-1))
+    a = np.random.default_rng(5).integers(0, 2, 24)
+    b = np.random.default_rng(6).integers(0, 2, 24)
+    flat = mcnemar(a, b)
+    assert mcnemar(a.reshape(4, 6), b) == flat and mcnemar(a, b.reshape(6, 4)) == flat
+    assert mcnemar(a[:, None], b[None, :]) == flat
+    p = np.random.default_rng(7).random(12)
+    assert holm(p.reshape(3, 4)) == holm(p) and holm(p.reshape(4, 3).T) == holm(p.reshape(4, 3).T.reshape(-1))
+
+
+def test_error_messages_say_what_is_wrong():
+    """Each refusal is an MWMError with its full message (wilson(0, 0) is refused for n, not left to
+    divide 0 by 0)."""
+    with pytest.raises(MWMError, match="^mean_ci needs at least one value$"):
+        mean_ci([])
+    for s, n in ((0, 0), (1, 0), (0, -3)):
+        with pytest.raises(MWMError, match="^wilson needs n >= 1 episodes$"):
+            wilson(s, n)
+    with pytest.raises(MWMError, match=r"^successes must be in \[0, n=5\], got 6$"):
+        wilson(6, 5)
+    with pytest.raises(MWMError, match=r"^successes must be in \[0, n=5\], got -1$"):
+        wilson(-1, 5)
+    with pytest.raises(MWMError, match="^t_test_p needs a paired_ci result of method 't'$"):
+        t_test_p({"method": "bootstrap", "n": 5, "diff": 0.1, "se": 0.1})
+    with pytest.raises(MWMError, match=r"^mcnemar needs 0/1 \(or boolean\) outcomes$"):
+        mcnemar([0, 2], [1, 1])
 
 
 def test_wilson_is_the_score_interval_and_stays_in_0_1():
