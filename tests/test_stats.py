@@ -1,15 +1,18 @@
 import math
+from decimal import Decimal
+from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from mwmjax.errors import MWMError
-from mwmjax.stats import mean_ci, paired_ci, t_quantile, verdict, wilson
+from mwmjax.stats import holm, mcnemar, mean_ci, paired_ci, t_quantile, t_test_p, verdict, wilson
 
 # Two-sided 95 % critical values of Student's t from printed tables (e.g. NIST/SEMATECH e-Handbook).
-T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 30: 2.0422725, 63: 1.9983405}
+T_TABLE = {1: 12.7062047, 2: 4.3026527, 3: 3.1824463, 4: 2.7764451, 9: 2.2621572, 10: 2.2281389, 30: 2.0422725,
+           63: 1.9983405}
 
 
 @pytest.mark.parametrize("dof,want", sorted(T_TABLE.items()))
@@ -216,3 +219,126 @@ def test_holm_never_lowers_a_p_value_and_keeps_their_order(ps):
         for j in range(len(ps)):
             if ps[i] < ps[j]:
                 assert adj[i] <= adj[j] + 1e-15
+
+
+
+@pytest.mark.parametrize("level", [1e-6, 1e-3, 0.01, 0.1, 0.5, 0.9, 0.95, 0.99, 0.999])
+def test_t_quantile_matches_the_closed_forms_for_1_and_2_dof(level):
+    """At 1 dof P(|T| <= t) = (2/π)·atan t and at 2 dof t/√(t² + 2), so the quantiles are tan(π·level/2)
+    and level·√(2/(1 − level²)), at every level: small levels too (the bisection's stop is relative,
+    so a quantile of 1.6e-6 is found to 1e-12 of itself, not to 1e-13 absolute)."""
+    assert t_quantile(level, 1) == pytest.approx(math.tan(math.pi * level / 2), rel=1e-12)
+    assert t_quantile(level, 2) == pytest.approx(level * math.sqrt(2 / (1 - level * level)), rel=1e-12)
+
+
+def test_paired_ci_t_interval_at_other_levels():
+    """`level` reaches the t-interval: mean ± t(level, n − 1)·se, t from the printed tables."""
+    a = np.array([2.1, 3.4, 1.9, 4.0, 2.8, 3.3, 2.2, 3.9, 2.5, 3.1, 2.6])
+    b = np.array([1.8, 2.9, 2.0, 3.1, 2.2, 3.4, 1.6, 3.0, 2.4, 2.3, 2.5])
+    d = a - b
+    se = d.std(ddof=1) / math.sqrt(11)
+    for level, t in ((0.99, 3.1692727), (0.90, 1.8124611), (0.95, 2.2281389)):  # t(level, 10 dof)
+        r = paired_ci(a, b, level=level)
+        assert r["ci95"] == pytest.approx([d.mean() - t * se, d.mean() + t * se], abs=1e-6)
+        assert r["diff"] == pytest.approx(d.mean()) and r["se"] == pytest.approx(se)
+
+
+def test_values_are_read_as_float64_whatever_they_come_as():
+    """float32 scores (what JAX metrics return) are averaged in float64: 1e8 + 1 − 1e8 is 1, not the
+    float32 0; and exact numbers numpy converts (Fraction, Decimal, ints past int64) give the numbers of
+    their float64 values, not an object array numpy cannot take the square root or finiteness of."""
+    m = mean_ci(np.array([1e8, 1.0, -1e8], np.float32))
+    assert m["mean"] == pytest.approx(1 / 3, rel=1e-12)
+    assert m["se"] == pytest.approx(np.std([1e8, 1.0, -1e8], ddof=1) / math.sqrt(3), rel=1e-12)
+    a, b = [Fraction(1, 3), Fraction(2, 3), Fraction(5, 4), Fraction(1, 2)], [0, Fraction(1, 6), Fraction(1, 2), 1]
+    as_float = lambda xs: [float(x) for x in xs]  # noqa: E731
+    assert mean_ci(a) == mean_ci(as_float(a))
+    assert paired_ci(a, b) == paired_ci(as_float(a), as_float(b))
+    big = [2**70 + 3, 2**70 - 5, 2**70 + 1]  # past int64: numpy makes these an object array
+    assert paired_ci(big, [0, 0, 0]) == paired_ci(as_float(big), [0.0, 0.0, 0.0])
+    assert holm([Fraction(1, 100), Decimal("0.04"), Fraction(3, 100)]) == holm([0.01, 0.04, 0.03])
+
+
+def test_tables_and_views_count_as_their_values_in_c_order():
+    """A (k, m) table, a transposed one or a strided view counts as its values flattened in C order, bit
+    for bit (a report is reproduced from its numbers), for mean_ci, mcnemar and holm as for paired_ci."""
+    for seed in range(5):
+        x = np.random.default_rng(seed).normal(0.3, 0.1, (40, 25))
+        for view in (x, x.T, x[:, ::2], np.asfortranarray(x)):
+            assert mean_ci(view) == mean_ci(np.ascontiguousarray(view).reshape(-1))
+    a = np.random.default_rng(5).integers(0, 2, 24)
+    b = np.random.default_rng(6).integers(0, 2, 24)
+    flat = mcnemar(a, b)
+    assert mcnemar(a.reshape(4, 6), b) == flat and mcnemar(a, b.reshape(6, 4)) == flat
+    assert mcnemar(a[:, None], b[None, :]) == flat
+    p = np.random.default_rng(7).random(12)
+    assert holm(p.reshape(3, 4)) == holm(p) and holm(p.reshape(4, 3).T) == holm(p.reshape(4, 3).T.reshape(-1))
+
+
+def test_error_messages_say_what_is_wrong():
+    """Each refusal is an MWMError with its full message (wilson(0, 0) is refused for n, not left to
+    divide 0 by 0)."""
+    with pytest.raises(MWMError, match="^mean_ci needs at least one value$"):
+        mean_ci([])
+    for s, n in ((0, 0), (1, 0), (0, -3)):
+        with pytest.raises(MWMError, match="^wilson needs n >= 1 episodes$"):
+            wilson(s, n)
+    with pytest.raises(MWMError, match=r"^successes must be in \[0, n=5\], got 6$"):
+        wilson(6, 5)
+    with pytest.raises(MWMError, match=r"^successes must be in \[0, n=5\], got -1$"):
+        wilson(-1, 5)
+    with pytest.raises(MWMError, match="^t_test_p needs a paired_ci result of method 't'$"):
+        t_test_p({"method": "bootstrap", "n": 5, "diff": 0.1, "se": 0.1})
+    with pytest.raises(MWMError, match=r"^mcnemar needs 0/1 \(or boolean\) outcomes$"):
+        mcnemar([0, 2], [1, 1])
+
+
+def test_wilson_is_the_score_interval_and_stays_in_0_1():
+    """The bounds are the roots in p of (p̂ − p)² = z²·p(1 − p)/n (the score test inverted), computed here
+    from the quadratic; and round-off never takes them outside [0, 1]: the closed form's upper bound
+    rounds to 1 + 2^-52 for 105 of 107 at z = 1e8 and for n − 1 of n ≈ 7e15 at 1.96, its lower bound to
+    −1e-16 for 2 of 107 at z = 1e8."""
+    for s, n, z in ((8, 10, 1.96), (1, 10, 1.96), (37, 200, 2.576), (3, 7, 1.0), (150, 151, 3.29), (0, 10, 1.96)):
+        p = s / n
+        qa, qb, qc = 1 + z * z / n, 2 * p + z * z / n, p * p  # qa·p² − qb·p + qc = 0
+        hi = (qb + math.sqrt(qb * qb - 4 * qa * qc)) / (2 * qa)
+        assert wilson(s, n, z) == pytest.approx((qc / (qa * hi), hi), rel=1e-12, abs=1e-15)
+    for s, n, z in ((105, 107, 1e8), (7050398349270402, 7050398349270403, 1.96), (2, 107, 1e8)):
+        lo, hi = wilson(s, n, z)
+        assert 0.0 <= lo <= s / n <= hi <= 1.0
+
+
+def test_holm_refuses_anything_but_p_values():
+    for bad in ([0.1, float("nan")], [-0.1, 0.5], [0.2, -1e-300], [float("inf")], [float("-inf"), 0.5], [0.1, 1.5]):
+        with pytest.raises(MWMError, match=r"^holm needs p-values in \[0, 1\]"):
+            holm(bad)
+    assert holm([0.0, 1.0]) == [0.0, 1.0]  # the ends are p-values
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(0, 1), min_size=1, max_size=12), st.sampled_from([0.01, 0.05, 0.1, 0.5]))
+def test_holm_is_the_step_down_procedure(ps, alpha):
+    """Holm's procedure: walk the p-values from the smallest, rejecting the i-th (1-based) while
+    p_(i)·(m − i + 1) <= α, and stop at the first that is not rejected. The adjusted p-values are the
+    smallest α that reject each hypothesis: adjusted <= α exactly for the ones the walk rejects."""
+    m, rejected = len(ps), set()
+    for i, j in enumerate(sorted(range(m), key=lambda j: ps[j])):
+        if ps[j] * (m - i) > alpha:
+            break
+        rejected.add(j)
+    assert {j for j, q in enumerate(holm(ps)) if q <= alpha} == rejected
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 30), st.integers(0, 30), st.integers(0, 10))
+def test_mcnemar_is_the_exact_two_sided_binomial_test(a_only, b_only, ties):
+    """p is the probability, under Binomial(a_only + b_only, 1/2), of a split no more likely than the one
+    seen (the two-sided exact test), here summed exactly with math.comb."""
+    m, k = a_only + b_only, min(a_only, b_only)
+    assume(m + ties > 0)
+    a = [1] * a_only + [0] * b_only + [1] * ties
+    b = [0] * a_only + [1] * b_only + [1] * ties
+    want = Fraction(sum(math.comb(m, i) for i in range(m + 1) if math.comb(m, i) <= math.comb(m, k)), 2**m)
+    r = mcnemar(a, b)
+    assert r["p"] == pytest.approx(float(want), rel=1e-12)
+    assert (r["a_only"], r["b_only"], r["n"]) == (a_only, b_only, m + ties)
