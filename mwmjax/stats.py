@@ -148,7 +148,8 @@ def t_test_p(ci: dict) -> float:
     n, mean, se = ci["n"], ci["diff"], ci["se"]
     if se == 0.0:  # every difference equal: certain unless they are all 0
         return 0.0 if mean != 0.0 else 1.0
-    return float(1.0 - _t_central_prob(abs(mean) / se, n - 1))
+    # the central probability's series can round a hair past 1 for a large t: a p-value stays in [0, 1]
+    return float(min(1.0, max(0.0, 1.0 - _t_central_prob(abs(mean) / se, n - 1))))
 
 
 def mcnemar(a, b) -> dict:

@@ -342,3 +342,15 @@ def test_mcnemar_is_the_exact_two_sided_binomial_test(a_only, b_only, ties):
     r = mcnemar(a, b)
     assert r["p"] == pytest.approx(float(want), rel=1e-12)
     assert (r["a_only"], r["b_only"], r["n"]) == (a_only, b_only, m + ties)
+
+
+def test_t_test_p_stays_a_probability_for_huge_t():
+    """At a large t the central probability's series rounds a hair past 1 (at t = 16.7 with 31
+    degrees of freedom 1 − it is −2.2e-16); the p-value is clipped to [0, 1], as holm requires."""
+    from mwmjax.stats import _t_central_prob, holm, t_test_p
+
+    ts = [0.05 * i for i in range(1, 4000)]
+    assert min(1.0 - _t_central_prob(t, 31) for t in ts) < 0  # what the clip is for
+    ps = [t_test_p({"method": "t", "n": 32, "diff": t, "se": 1.0}) for t in ts]
+    assert all(0.0 <= p <= 1.0 for p in ps) and ps[0] > 0.9 and ps[-1] == 0.0
+    holm(ps)
