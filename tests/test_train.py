@@ -225,3 +225,20 @@ def test_eval_script_reads_a_runs_ema_while_it_trains(tmp_path):
     checkpoint.save(tmp_path / "acc", stage="acc", step=0, state={}, key=jax.random.PRNGKey(0), iterator_state={}, config={})
     with pytest.raises(MWMError, match="Stage I run folder"):
         world_model(tmp_path / "acc")
+
+
+def test_tree_digest_names_a_parameter_tree_by_its_contents():
+    """The latent cache's tag for the tokenizer's weights: equal trees (whatever their containers
+    or where they were loaded from) give one digest; one changed value, dtype or name another."""
+    import jax.numpy as jnp
+
+    from mwmjax.train.builders import tree_digest
+
+    tree = {"enc": {"w": np.arange(6, dtype=np.float32).reshape(2, 3)}, "dec": [np.ones(2, np.float16)]}
+    same = {"dec": [jnp.ones(2, jnp.float16)], "enc": {"w": jnp.arange(6.0, dtype=jnp.float32).reshape(2, 3)}}
+    assert tree_digest(tree) == tree_digest(same)
+    bumped = {"enc": {"w": tree["enc"]["w"].copy()}, "dec": tree["dec"]}
+    bumped["enc"]["w"][1, 2] = np.nextafter(np.float32(5), np.float32(6))
+    renamed = {"enc": {"v": tree["enc"]["w"]}, "dec": tree["dec"]}
+    retyped = {"enc": {"w": tree["enc"]["w"].astype(np.float64)}, "dec": tree["dec"]}
+    assert len({tree_digest(t) for t in (tree, bumped, renamed, retyped)}) == 4

@@ -8,6 +8,7 @@ registry `mwmjax.train.stages.STAGES` names each stage's builder.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -74,17 +75,25 @@ def latent_cache(data: DataConfig, ds, tok_params, tok_cfg: TokenizerConfig, log
     names its fields, or ds itself when no cache is configured."""
     if not data.latents:
         return ds, identity
-    weights = None
-    if tok_cfg.vae_path:
-        files = sorted(Path(tok_cfg.vae_path).glob("*")) if Path(tok_cfg.vae_path).is_dir() else [Path(tok_cfg.vae_path)]
-        weights = [[f.name, f.stat().st_size, f.stat().st_mtime_ns] for f in files]
-    tag = {"tokenizer": config.to_dict(tok_cfg), "weights": weights,
+    # the weights by their contents: a tokenizer embedded in a model file keeps the folder it was
+    # trained from in vae_path, which need not exist where the model is used
+    tag = {"tokenizer": config.to_dict(tok_cfg), "weights": tree_digest(tok_params) if tok_params is not None else None,
            "data": {k: v for k, v in config.to_dict(data).items() if k not in ("latents", "num_workers")}}
     enc = jax.jit(lambda x: tokenizer_encode(tok_params, tok_cfg, x))
     # every process encodes (on its own devices) and process 0 writes the cache
     lds = cached_latents(data.latents, tag, lambda: encode_dataset(ds, lambda x: enc(jnp.asarray(x))), log=log,
                          save=distributed.is_writer())
     return lds, latent_batch
+
+
+def tree_digest(tree) -> str:
+    """sha256 of a parameter tree's leaves (their paths, dtypes, shapes and bytes, in path order)."""
+    h = hashlib.sha256()
+    for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(tree), key=lambda kv: jax.tree_util.keystr(kv[0])):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}|{a.dtype}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
 
 
 def _model_file(run_dir, wm: WorldModel, stage: str, step: int, record: dict) -> dict:
