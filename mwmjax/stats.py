@@ -23,6 +23,7 @@ overlap (which throws away the pairing and is far less powerful).
 
 from __future__ import annotations
 
+import fractions
 import math
 
 import numpy as np
@@ -165,7 +166,8 @@ def mcnemar(a, b) -> dict:
     a, b = a.astype(int), b.astype(int)
     a_only, b_only = int(np.sum((a == 1) & (b == 0))), int(np.sum((a == 0) & (b == 1)))
     m, k = a_only + b_only, min(a_only, b_only)
-    tail = sum(math.comb(m, i) for i in range(k + 1)) / 2.0**m  # exact in float64 for m <= 1000
+    # the binomial tail as an exact fraction of integers (2.0**m overflows a float from m = 1024 on)
+    tail = fractions.Fraction(sum(math.comb(m, i) for i in range(k + 1)), 2**m)
     return {"a_only": a_only, "b_only": b_only, "n": int(a.size), "diff": float(np.mean(a - b)),
             "p": 1.0 if m == 0 else float(min(1.0, 2.0 * tail))}
 

@@ -354,3 +354,15 @@ def test_t_test_p_stays_a_probability_for_huge_t():
     ps = [t_test_p({"method": "t", "n": 32, "diff": t, "se": 1.0}) for t in ts]
     assert all(0.0 <= p <= 1.0 for p in ps) and ps[0] > 0.9 and ps[-1] == 0.0
     holm(ps)
+
+
+def test_mcnemar_with_thousands_of_discordant_pairs():
+    """The exact tail stays exact past the float range of 2**m (m >= 1024): 600 against 500
+    discordant pairs gives the normal approximation's p to within its own error, a tie p = 1."""
+    a = np.r_[np.ones(600), np.zeros(500), np.ones(50)]
+    b = np.r_[np.zeros(600), np.ones(500), np.ones(50)]
+    r = mcnemar(a, b)
+    assert (r["a_only"], r["b_only"], r["n"]) == (600, 500, 1150)
+    z = (600 - 500 - 1) / math.sqrt(1100)  # continuity-corrected normal approximation
+    assert r["p"] == pytest.approx(math.erfc(z / math.sqrt(2)), rel=0.02) and 0.002 < r["p"] < 0.004
+    assert mcnemar(np.r_[np.ones(700), np.zeros(700)], np.r_[np.zeros(700), np.ones(700)])["p"] == 1.0
