@@ -81,6 +81,10 @@ def test_eval_rollout(wm, ds, tmp_path):
     assert roll["horizons"]["1s"]["fid"]["fid"] is None and "Inception" in roll["horizons"]["1s"]["fid"]["reason"]
     assert r["dreamsim"]["dreamsim"] is None
     assert roll["ms_per_rollout"] > 0 and roll["compile_s"] > 0
+    # one timed call per batch (2 of 3 samples), its mean and t-interval
+    calls = roll["ms_per_rollout_calls"]
+    assert len(calls) == 2 and roll["ms_per_rollout"] == pytest.approx(np.mean(calls))
+    assert roll["ms_per_rollout_ci95"] == pytest.approx(stats.mean_ci(calls)["ci95"])
     files = {p.name for p in tmp_path.iterdir()}
     assert {"rollout.json", "rollout.md", "rollout_ddim_2_rollout_1fps.png", "rollout_ddim_2_time.png"} <= files
     assert json.loads((tmp_path / "rollout.json").read_text())["runs"]["DDIM 2 time"]["horizons"]["2s"]["frames"] == 8
@@ -201,6 +205,10 @@ def test_eval_plan(wm, ds, tmp_path):
     np.testing.assert_allclose(r["per_episode"]["final_pos_error"], np.linalg.norm(pos[:, -1] - goal[:, :2], axis=-1), rtol=1e-5)
     assert r["metrics"]["ate"]["mean"] == pytest.approx(np.mean(r["per_episode"]["ate"]))
     assert r["timing"]["ms_per_plan_call"] > 0
+    t = r["timing"]  # one timed call per batch, in order, with the t-interval of their mean
+    assert t["ms_per_plan_call"] == pytest.approx(np.mean(t["ms_per_call"]))
+    want = stats.mean_ci(t["ms_per_call"])["ci95"]
+    assert t["ms_per_plan_call_ci95"] == (None if want is None else pytest.approx(want))
     files = {p.name for p in tmp_path.iterdir()}
     assert {"plan.json", "plan.md", "plan_candidates_0.png", "plan_paths_0.png"} <= files
 

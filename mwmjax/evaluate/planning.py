@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mwmjax import distributed
+from mwmjax import distributed, stats
 from mwmjax import metrics as M
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.data.transforms import to_uint8
@@ -95,6 +95,7 @@ def eval_plan(wm: WorldModel, ds, cem: CEMConfig, *, scorer, batch_size: int = 8
                "metrics": {k: summary(v) for k, v in per.items() if k not in ("positions", "yaw")}, "per_episode": per,
                "timing": {"compile_s": every["compile_s"][0], "ms_per_plan_call": 1000 * float(np.mean(steady)),
                           "ms_per_call": [1000 * float(t) for t in steady],  # in the order of the batches
+                          "ms_per_plan_call_ci95": stats.mean_ci(1000 * np.asarray(steady))["ci95"],
                           "episodes_per_call": batch_size, "ms_per_episode": 1000 * float(np.mean(steady)) / batch_size}}
     if out_dir is not None and distributed.is_writer():
         out = Path(out_dir)

@@ -316,10 +316,11 @@ def _results(acc: dict, runs, baselines: dict, cfg: RolloutEvalConfig, spec, row
                 entry["fid"] = fid_unavailable("no Inception weights: pass --inception-weights PATH (pytorch-fid's "
                                                f"{FID_WEIGHTS_NAME})")
             per_h[f"{h:g}s"] = entry
-        steady = a["ms"]  # compiled ahead of time: no call includes compilation
+        steady = stats.mean_ci(a["ms"])  # one timed call per batch, compiled ahead of time: none includes compilation
         results["runs"][run["name"]] = {"sampler": run["sampler"].name, "mode": run["mode"], "fps": run["fps"],
                                         "stride": run["stride"], "horizons": per_h,
-                                        "ms_per_rollout": float(np.mean(steady)), "compile_s": a["compile_s"]}
+                                        "ms_per_rollout": steady["mean"], "ms_per_rollout_ci95": steady["ci95"],
+                                        "ms_per_rollout_calls": [float(t) for t in a["ms"]], "compile_s": a["compile_s"]}
     results["runs"].update(baselines)
     return results
 
