@@ -438,7 +438,8 @@ def test_two_processes_evaluate_the_samples_as_one_process(tmp_path, eval_files)
     def untimed(path):
         res = json.loads(path.read_text())
         for r in res["runs"].values():
-            r.pop("ms_per_rollout"), r.pop("compile_s")
+            for k in ("ms_per_rollout", "ms_per_rollout_ci95", "ms_per_rollout_calls", "compile_s"):
+                r.pop(k, None)  # the baselines are not timed
         return res
 
     a, b = untimed(two / "rollout.json"), untimed(one / "rollout.json")
