@@ -32,15 +32,6 @@ def select_rows(rows: np.ndarray, max_samples: int | None) -> np.ndarray:
     return rows[pick]
 
 
-def batches(ds, builder, rows: np.ndarray, batch_size: int):
-    """(batch dict padded to batch_size by repeating its last sample, number of real rows)."""
-    for a in range(0, len(rows), batch_size):
-        part = [builder.sample(ds, r) for r in rows[a:a + batch_size]]
-        n = len(part)
-        part += [part[-1]] * (batch_size - n)
-        yield stack_samples(part), n
-
-
 def process_share(n: int, batch_size: int) -> range:
     """The indices of the batches this process evaluates, of the ceil(n / batch_size) batches of
     n samples: with several processes, each takes one contiguous run of them (process 0 the
@@ -59,11 +50,13 @@ def batch_rows(n: int, batch_size: int, bi: int) -> tuple[np.ndarray, int]:
 
 
 def process_batches(ds, builder, rows: np.ndarray, batch_size: int):
-    """(batch index, batch, real rows) of `batches` for this process (`process_share`). A batch
-    is the same batch (rows, padding) whichever process evaluates it."""
+    """(batch index, batch dict of batch_size samples, real rows) of this process's batches
+    (`process_share`) of the sample rows, padded as `batch_rows` pads (the last sample repeated,
+    read once). A batch is the same batch whichever process evaluates it."""
     for bi in process_share(len(rows), batch_size):
-        batch, real = next(batches(ds, builder, rows[bi * batch_size:(bi + 1) * batch_size], batch_size))
-        yield bi, batch, real
+        idx, real = batch_rows(len(rows), batch_size, bi)
+        part = [builder.sample(ds, r) for r in rows[idx[:real]]]
+        yield bi, stack_samples(part + [part[-1]] * (batch_size - real)), real
 
 
 def gather_parts(part):
