@@ -218,7 +218,7 @@ def rollout_loss(lora_params, frozen: Frozen, setup: ACCSetup, batch: RolloutBat
     b = batch
     if cfg.context_state == "renoised" and renoise is None:
         raise ValueError('context_state "renoised" needs the fresh noise `renoise` (N, B, h, w, c)')
-    fresh = jnp.zeros_like(start_noise) if renoise is None else renoise
+    fresh = start_noise if renoise is None else renoise  # read only by "renoised": any array of the shape serves
     xs = (jnp.arange(b.actions.shape[1]), start_noise, fresh, jnp.swapaxes(b.actions, 0, 1),
           jnp.swapaxes(b.rel_t, 0, 1), jnp.swapaxes(b.targets, 0, 1), jnp.swapaxes(b.target_latents, 0, 1))
     _, (losses, mses, states) = jax.lax.scan(step, b.ctx, xs)
