@@ -1,5 +1,6 @@
-"""Training-step benchmark: compile time, steps/s and peak memory of the Stage I step and the ACC
-(+ ICSD) step, for a small CPU config and (with --xl, meant for an accelerator) CDiT-XL/2 shapes.
+"""Training-step benchmark: compile time, steps/s and peak memory of the Stage I step, the ACC
+(+ ICSD) step and the tokenizer's (VAE) step, for small CPU configs and (with --xl, meant for an
+accelerator) CDiT-XL/2 shapes.
 
     python experiments/bench_train.py [--xl] [--steps 5]
 """
@@ -13,10 +14,11 @@ import time
 import jax
 import jax.numpy as jnp
 
-from mwmjax import cdit, lora
+from mwmjax import cdit, lora, vae
 from mwmjax.lpips import LPIPSConfig, init_lpips
 from mwmjax.tokenizer import pixel_tokenizer
 from mwmjax.train import acc, stage1
+from mwmjax.train import vae as train_vae
 
 
 def _peak_mb() -> float:
@@ -63,6 +65,18 @@ def bench(name, cfg: cdit.CDiTConfig, b: int, g: int, acc_b: int, n_future: int,
     return rows
 
 
+def bench_vae(name, arch: vae.VAEConfig, b: int, img: int, lpips_weight: float, steps: int):
+    """The VAE step (L1 + LPIPS + KL, AdamW, the non-finite guard) on (b, img, img, 3) images."""
+    lc = LPIPSConfig("alex")
+    tc = train_vae.VAETrainConfig(lr=1e-4, warmup=0, steps=10, lpips_weight=lpips_weight)
+    f = train_vae.make_train_step(arch, tc, lc, donate=False)
+    k = jax.random.split(jax.random.PRNGKey(0), 3)
+    x = jax.random.uniform(k[1], (b, img, img, 3), minval=-1, maxval=1)
+    lp = init_lpips(k[2], lc)
+    c, s = _time(lambda st, xb, key: f(st, xb, key, lp), (train_vae.init_state(vae.init_vae(k[0], arch)), x, k[2]), steps)
+    return [(name, f"VAE (LPIPS weight {lpips_weight:g})", f"{b}", c, s, _peak_mb())]
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--xl", action="store_true", help="also CDiT-XL/2 at 224×224 (28×28×4 latents); needs an accelerator")
@@ -77,8 +91,14 @@ def main():
         # XL transformer shapes (28×28 latent grid, 4 context frames) on a pixel tokenizer of 56×56 frames
         todo.append(("CDiT-XL/2 (28×28×12, bf16)", cdit.CDiTConfig.preset("CDiT-XL/2", in_channels=12, dtype="bfloat16"),
                      12, 4, 2, 8, 56))
-    for args in todo:
-        for r in bench(*args, steps=a.steps):
+    vaes = [("tiny VAE (8, 8), 16×16", vae.VAEConfig(block_out_channels=(8, 8), layers_per_block=1, norm_num_groups=4),
+             2, 16, 0.0),
+            ("world64 tokenizer (16, 32, 64, 64), 64×64",  # the shipped one's architecture (world64_vae.yaml)
+             vae.VAEConfig(block_out_channels=(16, 32, 64, 64), layers_per_block=1, norm_num_groups=8), 8, 64, 1.0)]
+    rows = [lambda args=args: bench(*args, steps=a.steps) for args in todo]
+    rows += [lambda args=args: bench_vae(*args, steps=a.steps) for args in vaes]
+    for make in rows:
+        for r in make():
             print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]:.1f} | {r[4]:.3f} | {r[5]:.0f} |", flush=True)
 
 

@@ -58,7 +58,10 @@ def apply(old: dict, new: dict, loss, grad_norm, updated, mode: str) -> dict:
     bad = what > 0
     frozen = g["first"] >= 0 if mode == "stop" else jnp.zeros((), bool)
     keep = ~bad & ~frozen
-    body = jax.tree_util.tree_map(lambda n, o: jnp.where(keep, n, o), new, {k: old[k] for k in new})
+    # one conditional, not a select per leaf: predicated on the new values' finiteness, the
+    # selects made XLA's CPU compiler take 5x as long on a small VAE's step (55 s against 12 s,
+    # level 1); under vmap (a sweep) the conditional becomes those selects again
+    body = jax.lax.cond(keep, lambda: new, lambda: {k: old[k] for k in new})
     steps = g["steps"] + 1
     first_bad = bad & (g["first"] < 0)
     guard = {"steps": steps, "skipped": g["skipped"] + (~keep).astype(jnp.int32),
