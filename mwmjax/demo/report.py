@@ -62,18 +62,39 @@ def report_markdown(res: dict) -> str:
         text.append("\n## Ablations (rollout LPIPS, DDIM 5, same held-out trajectories)\n")
         text.append("Each variant is post-trained with several seeds (one `mwm sweep`); a cell is the mean over "
                     "seeds [95 % t-interval over seeds]. Variants equal to the base ACC config share its runs.\n")
-        text.append("| variant | seeds | " + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |")
-        text.append("|---|---|" + "---|" * len(hs))
-        for name, a in res["ablations"].items():
-            cell = lambda h, a=a: _fmt(a["lpips"].get(h)) + (  # noqa: E731
-                f" [{_fmt(a['ci95'][h][0])}, {_fmt(a['ci95'][h][1])}]" if a["ci95"] and h in a["ci95"] else "")
-            text.append(f"| {name} | {a['seeds']} | " + " | ".join(cell(h) for h in hs) + " |")
+        text += _ablation_table(res["ablations"], hs)
+    if res.get("paradigm"):
+        pa = res["paradigm"]
+        text.append(f"\n## Training paradigm on a second world (world seed {pa['world_seed']}, its own held-out "
+                    "trajectories; rollout LPIPS, DDIM 5)\n")
+        text.append(f"The Stage I model adapted to a world it was not trained on, {pa['updates']} updates per variant "
+                    "(fine-tuning + ACC: half each); cells as above.\n")
+        text += _ablation_table(pa["rows"], hs, seconds=True)
+    if res.get("ablation_seconds") is not None:
+        text.append(f"\nThe ablations took {res['ablation_seconds'] / 60:.1f} min.\n")
     text.append("\n## Figures\n")
     for f in res["figures"]:
         caption = res.get("captions", {}).get(f, f)
         text.append(f"![{caption}]({f})\n\n*{caption}*\n")
     text.append(f"\nModels: {res['models']}.\n")
+    reused = {n: t for n, t in res.get("evaluated", {}).items() if t < res["started"]}
+    if reused:  # ISO times in UTC compare as strings
+        text.append("Rows reused from an earlier run into this folder (the same settings and weights; their timings "
+                    "are that run's): " + "; ".join(f"{n} (evaluated {t})" for n, t in reused.items()) + ".\n")
     return "\n".join(text) + "\n"
+
+
+def _ablation_table(rows: dict, hs: list[str], seconds: bool = False) -> list[str]:
+    """Markdown rows of an ablation table: variant, seeds, LPIPS [interval over seeds] per horizon
+    (and the training seconds with `seconds`)."""
+    head = "| variant | seeds | " + ("training s | " if seconds else "")
+    lines = [head + " | ".join(f"LPIPS@{h[:-1]}" for h in hs) + " |", "|---|---|" + "---|" * (len(hs) + seconds)]
+    for name, a in rows.items():
+        cell = lambda h, a=a: _fmt(a["lpips"].get(h)) + (  # noqa: E731
+            f" [{_fmt(a['ci95'][h][0])}, {_fmt(a['ci95'][h][1])}]" if a["ci95"] and h in a["ci95"] else "")
+        extra = f"{a['train_s']:.0f} | " if seconds else ""
+        lines.append(f"| {name} | {a['seeds']} | {extra}" + " | ".join(cell(h) for h in hs) + " |")
+    return lines
 
 
 # the figures of each row the report shows, and what each shows

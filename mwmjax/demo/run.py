@@ -5,6 +5,7 @@ report.md, metrics.json and the figures written into one folder."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import time
@@ -20,11 +21,11 @@ from mwmjax.demo.claims import COPY, MEAN, claims, mwm_model, mwm_row, stage1_ro
 from mwmjax.demo.report import FIGURES, report_markdown
 from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
-from mwmjax.files import write_json, write_text
+from mwmjax.files import jsonable, write_json, write_text
 from mwmjax.model import WorldModel, load_model
 from mwmjax.planning.cem import CEMConfig
 from mwmjax.planning.scorers import default_scorer
-from mwmjax.train.config import RunConfig, load_config
+from mwmjax.train.config import RunConfig, dataset, load_config
 
 ASSETS = shipped.ASSETS / "world64"
 # The planner of every row: CEM sized for a CPU, scored by −LPIPS to the goal image (with the row's sampler).
@@ -148,6 +149,11 @@ def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict
         log(f"demo: ACC + ICSD post-training for {k}-step inference (LPIPS loss)")
         acc_k = with_value(with_value(ac, "init.world_model", r1["model"]), "acc.train_steps", k)
         if k != 5:
+            # truncate on the K-step sampler's own steps: MWM's subset {100, …, 900} is chosen for
+            # DDIM 5 (whose 250, 500 and 749 lie in it); DDIM 2's steps {0, 999} lie outside it,
+            # so an adapter trained there is never trained at the steps it infers with
+            acc_k = with_value(acc_k, "acc.subset", "inference")
+        if k != 5:
             acc_k = _own_latents(acc_k, out / f"{name}_latents.npz")
         models[mwm_model(k)] = load_model(train("acc", acc_k, out / name, st.acc_steps)["model"])[0]
         runs[name] = str(out / name)
@@ -189,6 +195,37 @@ def _rollout_config(st: DemoSettings, sampler: SamplerConfig) -> E.RolloutEvalCo
                                seed=st.seed, strips=2, context=st.rollout_context, actions=st.rollout_actions)
 
 
+# what a row's evaluation depends on besides its model, sampler and navigate flag: a demo rerun into
+# the same folder reuses each row evaluated with these (an interrupted run continues where it stopped)
+ROW_SETTINGS = ("stage1_config", "overrides", "test_traj", "rollout_samples", "rollout_batch", "horizons",
+                "plan_samples", "plan_batch", "nav_episodes", "replan_every", "success_radius", "rollout_context",
+                "rollout_actions", "cem", "seed")
+
+
+def row_key(wm: WorldModel, sampler: SamplerConfig, st: DemoSettings, navigate: bool) -> dict:
+    """The record a row's saved evaluation must match to be reused: ROW_SETTINGS, the sampler, the
+    navigate flag and a digest of the model's weights."""
+    from mwmjax.train.builders import tree_digest
+
+    return jsonable({"settings": {f: getattr(st, f) for f in ROW_SETTINGS}, "sampler": sampler.name, "navigate": navigate,
+                     "model": tree_digest({"params": wm.params, "tok": wm.tok_params})})
+
+
+def cached_row(key: dict, path: Path, evaluate, log=print) -> tuple[dict, str]:
+    """(row, UTC time it was evaluated): the row saved at path if its key matches, else
+    evaluate() written there (atomically) with the key."""
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("key") == key:
+            log(f"demo: reusing {path} (evaluated {saved['evaluated']})")
+            return saved["row"], saved["evaluated"]
+        log(f"demo: {path} was evaluated with other settings or another model; evaluating again")
+    row = evaluate()
+    when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    write_json(path, {"key": key, "evaluated": when, "row": row})
+    return jsonable(row), when
+
+
 def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st: DemoSettings, out: Path,
                  log=print, nav: bool = True, navigate: bool = True, model_name: str = "model") -> dict:
     """Rollout LPIPS/PSNR per horizon; with nav, planning ATE/RPE and ms per plan (the planner
@@ -196,68 +233,92 @@ def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st:
     (named `model_name` in the figures) and sampler."""
     ro = E.eval_rollout(wm, test_ds, _rollout_config(st, sampler), lpips=lp, out_dir=out, log=log,
                         model_name=model_name)
-    run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
-    row = _rollout_row(run)
-    row.update(ms_per_rollout=run["ms_per_rollout"], rollout=ro)
     if not nav:
-        return row
+        return row_of(ro)
     scorer = default_scorer(*lp)
     cem = dataclasses.replace(st.cem, sampler=sampler)
     pl = E.eval_plan(wm, test_ds, cem, scorer=scorer, batch_size=st.plan_batch, max_samples=st.plan_samples,
                      seed=st.seed, figures=1, out_dir=out, log=log, model_name=model_name)
-    row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl,
-               ms_per_plan=pl["timing"]["ms_per_plan_call"], plan_call_ms=pl["timing"]["ms_per_call"],
-               ate_values=[float(v) for v in pl["per_episode"]["ate"]])
     if not navigate:
-        return row
+        return row_of(ro, pl)
     nv = E.eval_nav(wm, world, cem, E.NavConfig(episodes=st.nav_episodes, modes=("open", "closed"),
                                                 replan_every=st.replan_every, success_radius=st.success_radius,
                                                 seed=st.seed + 1, figures=2, traj_len=48), scorer=scorer,
                     out_dir=out, log=log, model_name=model_name)
-    row["nav"] = nv
-    for mode in ("open", "closed"):
-        m = nv["modes"][mode]
-        row[mode] = {"sr": m["success_rate"], "ci": m["success_ci95"], "successes": m["successes"],
-                     "ne": m["navigation_error"]["mean"], "collisions": m["collisions_per_episode"]["mean"],
-                     "ms_per_plan": m["ms_per_plan_call"], "plans_per_episode": m["plans_per_episode"],
-                     "success_values": [float(v) for v in m["success_per_episode"]],
-                     "ne_values": [float(v) for v in m["ne_per_episode"]]}
+    return row_of(ro, pl, nv)
+
+
+def row_of(ro: dict, pl: dict | None = None, nv: dict | None = None) -> dict:
+    """A demo row from its evaluations' results (eval_rollout's, eval_plan's and eval_nav's, as
+    they also write them to rollout.json, plan.json and nav.json)."""
+    run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
+    row = _rollout_row(run)
+    row.update(ms_per_rollout=run["ms_per_rollout"], rollout=ro)
+    if pl is not None:
+        row.update(ate=pl["metrics"]["ate"]["mean"], rpe=pl["metrics"]["rpe_trans"]["mean"], plan=pl,
+                   ms_per_plan=pl["timing"]["ms_per_plan_call"], plan_call_ms=pl["timing"]["ms_per_call"],
+                   ate_values=[float(v) for v in pl["per_episode"]["ate"]])
+    if nv is not None:
+        row["nav"] = nv
+        for mode in ("open", "closed"):
+            m = nv["modes"][mode]
+            row[mode] = {"sr": m["success_rate"], "ci": m["success_ci95"], "successes": m["successes"],
+                         "ne": m["navigation_error"]["mean"], "collisions": m["collisions_per_episode"]["mean"],
+                         "ms_per_plan": m["ms_per_plan_call"], "plans_per_episode": m["plans_per_episode"],
+                         "success_values": [float(v) for v in m["success_per_episode"]],
+                         "ne_values": [float(v) for v in m["ne_per_episode"]]}
     return row
 
 
-# name -> the ACC settings it changes (the demo's ACC config otherwise; "scratch": a fresh CDiT)
+# name -> the ACC settings it changes (the demo's ACC config otherwise)
 ABLATIONS = {"ACC loss L2 (pixels)": {"acc.loss": "pixel_l2"}, "ACC loss L1 (pixels)": {"acc.loss": "pixel_l1"},
              "ACC loss LPIPS": {"acc.loss": "lpips"}, "context x̂0 (MWM code)": {"acc.context_state": "x0"},
              "context re-noised x̂0 (MWM code's p_sample_skip)": {"acc.context_state": "renoised"},
              "context IC state (ICSD)": {"acc.context_state": "ic"},
              "truncation subset {100..900} (MWM code)": {"acc.subset": "reference"},
-             "truncation subset DDIM-5 steps": {"acc.subset": "inference"}, "ACC only (no Stage I)": "scratch"}
+             "truncation subset DDIM-5 steps": {"acc.subset": "inference"}}
+# ablation (iii), the paper's Table V: adapting the Stage I model to a world it has not seen, by
+# Stage I fine-tuning, by ACC, or by both (half the updates each), at the same number of updates
+PARADIGMS = ("no adaptation", "Stage I fine-tuning only", "ACC only", "fine-tuning + ACC")
+SECOND_WORLD = 1  # the procedural world (and operator seed) of ablation (iii); the demo's own is 0
+
+
+def _seed_rows(lpips_per_seed: list[dict], runs: list[str]) -> dict:
+    """An ablation row from its seeds' {horizon: LPIPS}: the mean over seeds with the t-interval
+    over seeds (None with one seed)."""
+    hs = list(lpips_per_seed[0])
+    return {"lpips": {h: float(np.mean([s[h] for s in lpips_per_seed])) for h in hs},
+            "ci95": ({h: stats.mean_ci([s[h] for s in lpips_per_seed])["ci95"] for h in hs}
+                     if len(lpips_per_seed) > 1 else None),
+            "seeds": len(lpips_per_seed), "runs": runs}
+
+
+def _scored(wms: list[WorldModel], names: list[str], test_ds, lp, st: DemoSettings, out: Path, log) -> list[dict]:
+    """{horizon: LPIPS} of each model's rollouts at DDIM 5, all on the same held-out rollouts."""
+    results = E.eval_rollout(wms, test_ds, _rollout_config(st, SamplerConfig("ddim", 5)), lpips=lp, names=names,
+                             out_dir=out, log=log)
+    return [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
 
 
 def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
     """ACC loss L2 / L1 (on decoded pixels) / LPIPS, rollout context x̂0 / re-noised x̂0 /
-    inference-consistent state, the truncation subset (MWM's {100, …, 900} vs the sampler's DDIM-5
-    steps), and Stage I only / ACC only / both: each post-trained for `ablation_steps` with
-    `ablation_seeds` seeds as one `mwm sweep` (variants whose configs coincide with the base are
-    trained once), and all the models scored together on the same rollouts (`eval_rollout` of the
-    sequence of models).
+    inference-consistent state and the truncation subset (MWM's {100, …, 900} vs the sampler's
+    DDIM-5 steps): each post-trained from `base` for `ablation_steps` with `ablation_seeds` seeds
+    as one `mwm sweep` (variants whose configs coincide with the base are trained once), and all
+    the models scored together on the same rollouts (`eval_rollout` of the sequence of models).
 
     Returns {name: {"lpips": {horizon: mean over seeds}, "ci95": {horizon: t-interval over seeds}
-    (None with one seed), "seeds": n, "runs": [sweep run names]}}."""
-    from mwmjax import cdit
+    (None with one seed), "seeds": n, "runs": [sweep run names]}}, "Stage I only" first."""
     from mwmjax.model import save_model
     from mwmjax.train import sweep
 
     out.mkdir(parents=True, exist_ok=True)
-    bases = {}
-    for kind, wm in (("stage1", base), ("scratch", base.replace(params=cdit.init(jax.random.PRNGKey(st.seed), base.cfg)))):
-        bases[kind] = out / f"base_{kind}.safetensors"
-        if not bases[kind].exists():
-            save_model(bases[kind], wm)
-    cfg = with_value(with_value(acc_cfg, "acc.steps", st.ablation_steps), "init.world_model", str(bases["stage1"]))
+    base_file = out / "base_stage1.safetensors"
+    if not base_file.exists():
+        save_model(base_file, base)
+    cfg = with_value(with_value(acc_cfg, "acc.steps", st.ablation_steps), "init.world_model", str(base_file))
     points, point_of = [], {}  # the distinct settings, and each variant's index among them
     for name, changes in ABLATIONS.items():
-        changes = {"init.world_model": str(bases["scratch"])} if changes == "scratch" else changes
         full = config.to_dict(override(cfg, *(f"{k}={v}" for k, v in changes.items())))
         same = [i for i, (_, f) in enumerate(points) if f == full]
         point_of[name] = same[0] if same else len(points)
@@ -265,22 +326,96 @@ def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettin
             points.append((changes, full))
     log(f"demo ablations: {len(ABLATIONS)} variants, {len(points)} distinct x {st.ablation_seeds} seeds as one sweep")
     sw_dir = out / "sweep"
-    sw = sweep.run_sweep("acc", cfg, [c for c, _ in points], st.ablation_seeds, sw_dir,
-                         resume=(sw_dir / "groups").exists(), progress=progress)
-    runs = sw["runs"]  # point-major, seeds within
-    wms = [base] + [load_model(r["model"])[0] for r in runs]
-    results = E.eval_rollout(wms, test_ds, _rollout_config(st, SamplerConfig("ddim", 5)), lpips=lp,
-                             names=["Stage I only"] + [r["name"] for r in runs], out_dir=out / "eval", log=log)
-    lpips_of = [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
-    res = {"Stage I only": {"lpips": lpips_of[0], "ci95": None, "seeds": 1, "runs": []}}
+    runs = sweep.run_sweep("acc", cfg, [c for c, _ in points], st.ablation_seeds, sw_dir,
+                           resume=(sw_dir / "groups").exists(), progress=progress)["runs"]  # point-major, seeds within
+    lpips_of = _scored([base] + [load_model(r["model"])[0] for r in runs], ["Stage I only"] + [r["name"] for r in runs],
+                       test_ds, lp, st, out / "eval", log)
+    res = {"Stage I only": _seed_rows(lpips_of[:1], [])}
     k = st.ablation_seeds
     for name in ABLATIONS:
         i = point_of[name]
-        per_seed = lpips_of[1 + i * k: 1 + (i + 1) * k]
-        res[name] = {"lpips": {h: float(np.mean([s[h] for s in per_seed])) for h in per_seed[0]},
-                     "ci95": {h: stats.mean_ci([s[h] for s in per_seed])["ci95"] for h in per_seed[0]} if k > 1 else None,
-                     "seeds": k, "runs": [r["name"] for r in runs[i * k:(i + 1) * k]]}
+        res[name] = _seed_rows(lpips_of[1 + i * k: 1 + (i + 1) * k], [r["name"] for r in runs[i * k:(i + 1) * k]])
     return res
+
+
+def second_world(cfg: RunConfig, path: Path) -> RunConfig:
+    """cfg recording its data in ablation (iii)'s second world: another procedural world
+    (SECOND_WORLD) driven by other operators (train seed SECOND_WORLD, test SECOND_WORLD + 10000),
+    its latent cache (if any) at path."""
+    cfg = override(cfg, f"data.sim.world_seed={SECOND_WORLD}", f"data.sim.seed={SECOND_WORLD}")
+    return _own_latents(cfg, path)
+
+
+def paradigm_configs(base: WorldModel, base_file: Path, s1_cfg: RunConfig, acc_cfg: RunConfig, steps: int,
+                     out: Path) -> dict:
+    """The run configs of ablation (iii), each starting from base (saved at base_file) on the
+    second world: "fine-tune" (Stage I for `steps` updates), "fine-tune half" (Stage I for
+    steps // 2), "acc" (ACC for `steps`) and "acc half" (ACC for the rest; its init is set per
+    fine-tuned run). Stage I fine-tunes with base's own tokenizer (a VAE embedded in the model
+    file is written out to out/tokenizer for it), a warm-up of a tenth of the updates and the
+    EMA's warm-up (its decay min(decay, (1 + n) / (10 + n))), so that its EMA weights move off
+    base within a short run."""
+    from mwmjax.checkpoints import diffusers
+
+    tok = base.tok_cfg
+    if tok.kind == "vae":
+        folder = out / "tokenizer"
+        if not (folder / "config.json").exists():
+            diffusers.save_vae(folder, base.tok_params, tok.vae, sample_size=s1_cfg.data.image_size)
+        tok = dataclasses.replace(tok, vae_path=str(folder))
+    s1 = second_world(dataclasses.replace(s1_cfg, tokenizer=tok), out / "stage1_latents.npz")
+    s1 = override(s1, f"init={{world_model: {base_file}}}", "train.ema_warmup=true")
+    ac = second_world(with_value(acc_cfg, "init.world_model", str(base_file)), out / "acc_latents.npz")
+
+    def s1_steps(n):
+        return override(s1, f"train.steps={n}", f"train.warmup={n // 10}")
+
+    return {"fine-tune": s1_steps(steps), "fine-tune half": s1_steps(steps // 2),
+            "acc": with_value(ac, "acc.steps", steps), "acc half": with_value(ac, "acc.steps", steps - steps // 2)}
+
+
+def _paradigm_ablation(base: WorldModel, s1_cfg: RunConfig, acc_cfg: RunConfig, lp, st: DemoSettings, out: Path,
+                       progress, log) -> dict:
+    """Ablation (iii) on the second world, `ablation_seeds` seeds each, all scored on the same
+    held-out rollouts of that world: the shipped Stage I as it is, fine-tuned by Stage I for
+    `ablation_steps` updates, post-trained by ACC for as many, and fine-tuned for half of them then
+    post-trained by ACC for the other half (seed i's ACC starts from seed i's fine-tuned model).
+
+    Returns {"world_seed": SECOND_WORLD, "updates": ablation_steps, "rows": {name: row as in
+    `_ablations` plus "train_s", the seconds spent training it} over PARADIGMS}."""
+    from mwmjax.model import save_model
+    from mwmjax.train import sweep
+
+    out.mkdir(parents=True, exist_ok=True)
+    base_file = out / "base_stage1.safetensors"
+    if not base_file.exists():
+        save_model(base_file, base)
+    cfgs = paradigm_configs(base, base_file, s1_cfg, acc_cfg, st.ablation_steps, out)
+    k, timed = st.ablation_seeds, {}
+
+    def trained(stage: str, name: str, grid: list[dict], seeds: int) -> list[dict]:
+        d = out / name.replace(" ", "_")
+        t0 = time.perf_counter()
+        runs = sweep.run_sweep(stage, cfgs[name], grid, seeds, d, resume=(d / "groups").exists(), progress=progress)["runs"]
+        timed[name] = time.perf_counter() - t0
+        return runs
+
+    log(f"demo ablation (iii): world {SECOND_WORLD}, {st.ablation_steps} updates per variant x {k} seeds")
+    ft, acc_only, ft_half = (trained("stage1", "fine-tune", [{}], k), trained("acc", "acc", [{}], k),
+                             trained("stage1", "fine-tune half", [{}], k))
+    both = trained("acc", "acc half", [{"init.world_model": r["model"]} for r in ft_half], 1)
+    groups = [ft, acc_only, both]
+    test_ds, _ = dataset(cfgs["acc"].data, "test", num_traj=st.test_traj)
+    runs = [r for g in groups for r in g]
+    lpips_of = _scored([base] + [load_model(r["model"])[0] for r in runs], ["no adaptation"] + [r["name"] for r in runs],
+                       test_ds, lp, st, out / "eval", log)
+    res = {"no adaptation": {**_seed_rows(lpips_of[:1], []), "train_s": 0.0}}
+    seconds = [timed["fine-tune"], timed["acc"], timed["fine-tune half"] + timed["acc half"]]
+    i = 1
+    for name, g, s in zip(PARADIGMS[1:], groups, seconds):
+        res[name] = {**_seed_rows(lpips_of[i:i + len(g)], [r["name"] for r in g]), "train_s": s}
+        i += len(g)
+    return {"world_seed": SECOND_WORLD, "updates": st.ablation_steps, "rows": res}
 
 
 def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = False, ablations: bool = False,
@@ -290,9 +425,8 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     from mwmjax import weights
     from mwmjax.lpips import canonical_net
     from mwmjax.sim.world import WorldConfig, make_world
-    from mwmjax.train.config import dataset
 
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     st = settings or (QUICK if quick else DemoSettings())
     s1cfg, acc_cfg = st.configs()
     out = Path(out_dir)
@@ -310,26 +444,35 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     test_ds, _ = dataset(s1cfg.data, "test", num_traj=st.test_traj)
     world_seed = s1cfg.data.sim.world
     world = make_world(world_seed, WorldConfig())
-    rows, figures, captions = {}, [], {}
+    rows, evaluated, figures, captions = {}, {}, [], {}
     for model_name, sampler in st.rows:
         name = f"{model_name} · {sampler.name}"
         log(f"demo: evaluating {name}")
-        sub = out / E.slug(name)
-        rows[name] = evaluate_row(models[model_name], sampler, test_ds, world, lp, st, sub, log=log,
-                                  navigate=name in st.nav_rows, model_name=model_name)
+        sub, wm, navigate = out / E.slug(name), models[model_name], name in st.nav_rows
+        rows[name], evaluated[name] = cached_row(
+            row_key(wm, sampler, st, navigate), sub / "row.json",
+            functools.partial(evaluate_row, wm, sampler, test_ds, world, lp, st, sub, log=log, navigate=navigate,
+                              model_name=model_name), log)
         for pattern, what in FIGURES.items():
             for p in sorted(sub.glob(pattern))[:1]:
                 figures.append(str(p.relative_to(out)))
                 captions[figures[-1]] = f"{name}: {what}"
     rows = {**baseline_rows(next(iter(rows.values()))["rollout"]), **rows}
-    abl = (_ablations(models["Stage I"], _own_latents(acc_cfg, out / "ablations" / "acc_latents.npz"), test_ds, lp, st,
-                      out / "ablations", progress, log) if ablations else None)
+    abl = paradigm = abl_s = None
+    if ablations:
+        t_abl = time.perf_counter()
+        abl = _ablations(models["Stage I"], _own_latents(acc_cfg, out / "ablations" / "acc_latents.npz"), test_ds, lp,
+                         st, out / "ablations", progress, log)
+        paradigm = _paradigm_ablation(models["Stage I"], s1cfg, acc_cfg, lp, st, out / "ablations" / "paradigm",
+                                      progress, log)
+        abl_s = time.perf_counter() - t_abl
     res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),
            "cem": config.to_dict(st.cem), "world_seed": world_seed, "models": source,
            "device": f"{jax.default_backend()} ({jax.device_count()} device)",
            "rows": {k: {kk: vv for kk, vv in v.items() if kk not in ("rollout", "plan", "nav")} for k, v in rows.items()},
            "details": {k: {kk: v[kk] for kk in ("rollout", "plan", "nav") if kk in v} for k, v in rows.items()},
-           "ablations": abl, "figures": figures, "captions": captions}
+           "started": started, "evaluated": evaluated, "ablations": abl, "paradigm": paradigm, "ablation_seconds": abl_s,
+           "figures": figures, "captions": captions}
     res["claims"] = claims(res["rows"])
     res["seconds"] = time.perf_counter() - t0
     write_json(out / "metrics.json", res)

@@ -65,6 +65,9 @@ def initial_params(init: InitConfig, model_cfg: cdit.CDiTConfig, key):
         return params
     if init.world_model:
         wm, _ = load_model(init.world_model)
+        if wm.cfg.to_dict() | {"dtype": model_cfg.dtype} != model_cfg.to_dict():
+            raise MWMError(f"init.world_model {init.world_model} is a {wm.cfg} but the config's model section asks for "
+                           f"{model_cfg}: set the model section to the one it was trained with")
         return wm.params
     return cdit.init(key, model_cfg)
 
