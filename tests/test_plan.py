@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from mwmjax import diffusion as D
@@ -184,9 +184,11 @@ def test_plan_deltas_and_path_match_nwm_fixture(fixtures):
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(1, 6), st.floats(-0.8, 0.8), st.floats(-0.8, 0.8), st.floats(-0.9, 0.9))
+@example(1, -0.5, -2.220446049250313e-16, 0.0)  # a heading on the ±π cut
 def test_shorter_horizon_laws(n, dx, dy, fy):
     """With n active steps: n equal unnormalised moves, the final-yaw term on step n−1, nothing
-    after, positions held, and the summed yaw = heading + fy·π."""
+    after, positions held, and the summed yaw = heading + fy·π (as angles: a heading of ±π is one
+    direction, and a move (−0.5, −2e-16) rounds to either side of it in float32)."""
     sample = jnp.array([[dx, dy, fy]], jnp.float32)
     d = plan_deltas(sample, 6, jnp.array([n]))
     pos, yaw = plan_path(d, jnp.array([n]))
@@ -195,7 +197,8 @@ def test_shorter_horizon_laws(n, dx, dy, fy):
     want[n:] = want[n - 1]
     np.testing.assert_allclose(np.asarray(pos[0]), want, rtol=1e-4, atol=1e-4)
     assert np.all(np.asarray(d[0, n:]) == 0)
-    np.testing.assert_allclose(float(yaw[0]), math.atan2(step[1], step[0]) + fy * math.pi, atol=1e-5)
+    off = float(yaw[0]) - (math.atan2(step[1], step[0]) + fy * math.pi)
+    assert abs(math.remainder(off, 2 * math.pi)) < 1e-5, off
 
 
 # ============================================================================ CEM
