@@ -95,10 +95,9 @@ def main():
              2, 16, 0.0),
             ("world64 tokenizer (16, 32, 64, 64), 64×64",  # the shipped one's architecture (world64_vae.yaml)
              vae.VAEConfig(block_out_channels=(16, 32, 64, 64), layers_per_block=1, norm_num_groups=8), 8, 64, 1.0)]
-    rows = [lambda args=args: bench(*args, steps=a.steps) for args in todo]
-    rows += [lambda args=args: bench_vae(*args, steps=a.steps) for args in vaes]
-    for make in rows:
-        for r in make():
+    runs = [(bench, args) for args in todo] + [(bench_vae, args) for args in vaes]
+    for fn, args in runs:  # each printed as soon as it is measured
+        for r in fn(*args, steps=a.steps):
             print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]:.1f} | {r[4]:.3f} | {r[5]:.0f} |", flush=True)
 
 

@@ -126,7 +126,7 @@ def test_demo_quick_end_to_end(tmp_path, capsys, monkeypatch):
     lp = [a["lpips"]["1s"] for name, a in abl.items() if name not in ("context IC state (ICSD)", "truncation subset {100..900} (MWM code)")]
     assert len(set(lp)) == len(lp)  # every distinct setting scored on its own models
     # ablation (iii): every variant from the trained Stage I, on the second world, at t updates in all
-    base_file = str(abl_dir / "paradigm" / "base_stage1.safetensors")
+    base_file = str(abl_dir / "base_stage1.safetensors")  # the same file as the ablations' base
     (_, ft, ft_grid, ft_seeds), (_, ac, ac_grid, ac_seeds), (_, half, _, _), (_, both, both_grid, both_seeds) = paradigm
     assert [c[0] for c in paradigm] == ["stage1", "acc", "stage1", "acc"]
     assert ft.init.world_model == ac.init.world_model == half.init.world_model == base_file

@@ -152,9 +152,7 @@ def train_models(out: Path, st: DemoSettings, progress: bool, log=print) -> dict
             # truncate on the K-step sampler's own steps: MWM's subset {100, …, 900} is chosen for
             # DDIM 5 (whose 250, 500 and 749 lie in it); DDIM 2's steps {0, 999} lie outside it,
             # so an adapter trained there is never trained at the steps it infers with
-            acc_k = with_value(acc_k, "acc.subset", "inference")
-        if k != 5:
-            acc_k = _own_latents(acc_k, out / f"{name}_latents.npz")
+            acc_k = _own_latents(with_value(acc_k, "acc.subset", "inference"), out / f"{name}_latents.npz")
         models[mwm_model(k)] = load_model(train("acc", acc_k, out / name, st.acc_steps)["model"])[0]
         runs[name] = str(out / name)
     return {**models, "_runs": runs}
@@ -202,13 +200,23 @@ ROW_SETTINGS = ("stage1_config", "overrides", "test_traj", "rollout_samples", "r
                 "rollout_actions", "cem", "seed")
 
 
-def row_key(wm: WorldModel, sampler: SamplerConfig, st: DemoSettings, navigate: bool) -> dict:
-    """The record a row's saved evaluation must match to be reused: ROW_SETTINGS, the sampler, the
-    navigate flag and a digest of the model's weights."""
+def _utc_now() -> str:
+    """The time as ISO 8601 UTC to the second (such strings order as the times do)."""
+    return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+
+
+def model_digest(wm: WorldModel) -> str:
+    """sha256 of a world model's weights (CDiT and tokenizer)."""
     from mwmjax.train.builders import tree_digest
 
+    return tree_digest({"params": wm.params, "tok": wm.tok_params})
+
+
+def row_key(digest: str, sampler: SamplerConfig, st: DemoSettings, navigate: bool) -> dict:
+    """The record a row's saved evaluation must match to be reused: ROW_SETTINGS, the sampler, the
+    navigate flag and the model's `model_digest`."""
     return jsonable({"settings": {f: getattr(st, f) for f in ROW_SETTINGS}, "sampler": sampler.name, "navigate": navigate,
-                     "model": tree_digest({"params": wm.params, "tok": wm.tok_params})})
+                     "model": digest})
 
 
 def cached_row(key: dict, path: Path, evaluate, log=print) -> tuple[dict, str]:
@@ -221,7 +229,7 @@ def cached_row(key: dict, path: Path, evaluate, log=print) -> tuple[dict, str]:
             return saved["row"], saved["evaluated"]
         log(f"demo: {path} was evaluated with other settings or another model; evaluating again")
     row = evaluate()
-    when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    when = _utc_now()
     write_json(path, {"key": key, "evaluated": when, "row": row})
     return jsonable(row), when
 
@@ -300,22 +308,20 @@ def _scored(wms: list[WorldModel], names: list[str], test_ds, lp, st: DemoSettin
     return [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
 
 
-def _ablations(base: WorldModel, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path, progress, log) -> dict:
+def _ablations(base: WorldModel, base_file: Path, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path,
+               progress, log) -> dict:
     """ACC loss L2 / L1 (on decoded pixels) / LPIPS, rollout context x̂0 / re-noised x̂0 /
     inference-consistent state and the truncation subset (MWM's {100, …, 900} vs the sampler's
-    DDIM-5 steps): each post-trained from `base` for `ablation_steps` with `ablation_seeds` seeds
-    as one `mwm sweep` (variants whose configs coincide with the base are trained once), and all
-    the models scored together on the same rollouts (`eval_rollout` of the sequence of models).
+    DDIM-5 steps): each post-trained from `base` (saved at base_file) for `ablation_steps` with
+    `ablation_seeds` seeds as one `mwm sweep` (variants whose configs coincide with the base are
+    trained once), and all the models scored together on the same rollouts (`eval_rollout` of the
+    sequence of models).
 
     Returns {name: {"lpips": {horizon: mean over seeds}, "ci95": {horizon: t-interval over seeds}
     (None with one seed), "seeds": n, "runs": [sweep run names]}}, "Stage I only" first."""
-    from mwmjax.model import save_model
     from mwmjax.train import sweep
 
     out.mkdir(parents=True, exist_ok=True)
-    base_file = out / "base_stage1.safetensors"
-    if not base_file.exists():
-        save_model(base_file, base)
     cfg = with_value(with_value(acc_cfg, "acc.steps", st.ablation_steps), "init.world_model", str(base_file))
     points, point_of = [], {}  # the distinct settings, and each variant's index among them
     for name, changes in ABLATIONS.items():
@@ -374,8 +380,8 @@ def paradigm_configs(base: WorldModel, base_file: Path, s1_cfg: RunConfig, acc_c
             "acc": with_value(ac, "acc.steps", steps), "acc half": with_value(ac, "acc.steps", steps - steps // 2)}
 
 
-def _paradigm_ablation(base: WorldModel, s1_cfg: RunConfig, acc_cfg: RunConfig, lp, st: DemoSettings, out: Path,
-                       progress, log) -> dict:
+def _paradigm_ablation(base: WorldModel, base_file: Path, s1_cfg: RunConfig, acc_cfg: RunConfig, lp, st: DemoSettings,
+                       out: Path, progress, log) -> dict:
     """Ablation (iii) on the second world, `ablation_seeds` seeds each, all scored on the same
     held-out rollouts of that world: the shipped Stage I as it is, fine-tuned by Stage I for
     `ablation_steps` updates, post-trained by ACC for as many, and fine-tuned for half of them then
@@ -383,13 +389,9 @@ def _paradigm_ablation(base: WorldModel, s1_cfg: RunConfig, acc_cfg: RunConfig, 
 
     Returns {"world_seed": SECOND_WORLD, "updates": ablation_steps, "rows": {name: row as in
     `_ablations` plus "train_s", the seconds spent training it} over PARADIGMS}."""
-    from mwmjax.model import save_model
     from mwmjax.train import sweep
 
     out.mkdir(parents=True, exist_ok=True)
-    base_file = out / "base_stage1.safetensors"
-    if not base_file.exists():
-        save_model(base_file, base)
     cfgs = paradigm_configs(base, base_file, s1_cfg, acc_cfg, st.ablation_steps, out)
     k, timed = st.ablation_seeds, {}
 
@@ -426,7 +428,7 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     from mwmjax.lpips import canonical_net
     from mwmjax.sim.world import WorldConfig, make_world
 
-    t0, started = time.perf_counter(), time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    t0, started = time.perf_counter(), _utc_now()
     st = settings or (QUICK if quick else DemoSettings())
     s1cfg, acc_cfg = st.configs()
     out = Path(out_dir)
@@ -445,12 +447,13 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     world_seed = s1cfg.data.sim.world
     world = make_world(world_seed, WorldConfig())
     rows, evaluated, figures, captions = {}, {}, [], {}
+    digests = {m: model_digest(models[m]) for m in dict.fromkeys(m for m, _ in st.rows)}
     for model_name, sampler in st.rows:
         name = f"{model_name} · {sampler.name}"
         log(f"demo: evaluating {name}")
         sub, wm, navigate = out / E.slug(name), models[model_name], name in st.nav_rows
         rows[name], evaluated[name] = cached_row(
-            row_key(wm, sampler, st, navigate), sub / "row.json",
+            row_key(digests[model_name], sampler, st, navigate), sub / "row.json",
             functools.partial(evaluate_row, wm, sampler, test_ds, world, lp, st, sub, log=log, navigate=navigate,
                               model_name=model_name), log)
         for pattern, what in FIGURES.items():
@@ -460,10 +463,15 @@ def run_demo(out_dir="demo_report", *, quick: bool = False, retrain: bool = Fals
     rows = {**baseline_rows(next(iter(rows.values()))["rollout"]), **rows}
     abl = paradigm = abl_s = None
     if ablations:
-        t_abl = time.perf_counter()
-        abl = _ablations(models["Stage I"], _own_latents(acc_cfg, out / "ablations" / "acc_latents.npz"), test_ds, lp,
+        from mwmjax.model import save_model
+
+        t_abl, base, base_file = time.perf_counter(), models["Stage I"], out / "ablations" / "base_stage1.safetensors"
+        if not base_file.exists():  # both ablations start from this file
+            base_file.parent.mkdir(parents=True, exist_ok=True)
+            save_model(base_file, base)
+        abl = _ablations(base, base_file, _own_latents(acc_cfg, out / "ablations" / "acc_latents.npz"), test_ds, lp,
                          st, out / "ablations", progress, log)
-        paradigm = _paradigm_ablation(models["Stage I"], s1cfg, acc_cfg, lp, st, out / "ablations" / "paradigm",
+        paradigm = _paradigm_ablation(base, base_file, s1cfg, acc_cfg, lp, st, out / "ablations" / "paradigm",
                                       progress, log)
         abl_s = time.perf_counter() - t_abl
     res = {"mode": "quick" if quick else ("retrain" if retrain else "shipped checkpoints"), "settings": dataclasses.asdict(st),

@@ -54,18 +54,23 @@ def _model_grid(world_model: Callable, truth_key: str, steps: int) -> Callable:
     return grid
 
 
+def same_architecture(found: cdit.CDiTConfig, wanted: cdit.CDiTConfig) -> bool:
+    """Whether the weights of `found` fit `wanted` (the compute dtype apart)."""
+    return found.to_dict() | {"dtype": wanted.dtype} == wanted.to_dict()
+
+
 def initial_params(init: InitConfig, model_cfg: cdit.CDiTConfig, key):
     """The CDiT's starting parameters: NWM's checkpoint, an earlier run's world model or fresh ones from key."""
     if init.nwm:
         from mwmjax.checkpoints.nwm import load_nwm
 
         params, loaded = load_nwm(init.nwm, which=init.which, num_heads=model_cfg.num_heads)
-        if loaded.to_dict() | {"dtype": model_cfg.dtype} != model_cfg.to_dict():
+        if not same_architecture(loaded, model_cfg):
             raise MWMError(f"NWM checkpoint {init.nwm} is a {loaded} but the config asks for {model_cfg}")
         return params
     if init.world_model:
         wm, _ = load_model(init.world_model)
-        if wm.cfg.to_dict() | {"dtype": model_cfg.dtype} != model_cfg.to_dict():
+        if not same_architecture(wm.cfg, model_cfg):
             raise MWMError(f"init.world_model {init.world_model} is a {wm.cfg} but the config's model section asks for "
                            f"{model_cfg}: set the model section to the one it was trained with")
         return wm.params
