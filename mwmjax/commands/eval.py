@@ -41,6 +41,26 @@ def _shown(options: dict[str, str], *leave_out: str) -> dict[str, str]:
     return {k: v for k, v in options.items() if k not in leave_out}
 
 
+def _program(s, name: str, help: str, *, data: bool = True):
+    """A program's parser with the model options and, unless `data` is False, the dataset's."""
+    q = s.add_parser(name, help=help)
+    add_model_args(q)
+    if data:
+        add_data_args(q)
+    return q
+
+
+def _finish(q, func, source: str, options: dict[str, str], *leave_out: str, cem: str | None = None) -> None:
+    """A program's parser completed: --out, the CEM options of preset `cem` if given, the launch
+    options, the defaults shown from `source`'s fields, and the function it runs."""
+    add_out_arg(q)
+    if cem is not None:
+        add_cem_args(q, cem)
+    O.add_launch_args(q)
+    O.link_defaults(q, source, _shown(options, *leave_out))
+    q.set_defaults(func=func)
+
+
 def add_model_args(p):
     """The model a program runs (--model, --adapter), its dataset spec, the LPIPS weights, the seed."""
     O.add_model_args(p)
@@ -146,9 +166,7 @@ def register(sub):
                                    "weights, the model and the data.")
     s = p.add_subparsers(dest="eval_command", metavar="PROGRAM", required=True)
 
-    r = s.add_parser("rollout", help="Tables I-II protocol: LPIPS/PSNR/SSIM/FID per horizon and sampler")
-    add_model_args(r)
-    add_data_args(r)
+    r = _program(s, "rollout", "Tables I-II protocol: LPIPS/PSNR/SSIM/FID per horizon and sampler")
     r.add_argument("--samplers", type=O.samplers, help="samplers compared, e.g. ddim25,ddim5,ddpm250")
     r.add_argument("--modes", type=O.listed(metavar="MODE,...", choices=("rollout", "time")),
                    help="rollout (autoregressive) and/or time (one jump to each horizon)")
@@ -166,26 +184,15 @@ def register(sub):
     r.add_argument("--video", action="store_true", default=None,
                    help="also write rollout_<run>_<i>.mp4 for the first 3 samples of each rollout-mode run: truth | "
                         "model | copy last frame at every step with their LPIPS (default: off, PNG strips only)")
-    add_out_arg(r)
-    O.add_launch_args(r)
-    O.link_defaults(r, "mwmjax.evaluate:RolloutEvalConfig", _shown(ROLLOUT_OPTIONS, "max_samples"))
-    r.set_defaults(func=run_rollout)
+    _finish(r, run_rollout, "mwmjax.evaluate:RolloutEvalConfig", ROLLOUT_OPTIONS, "max_samples")
 
-    pl = s.add_parser("plan", help="Table III protocol: CEM planning, ATE/RPE/final errors")
-    add_model_args(pl)
-    add_data_args(pl)
+    pl = _program(s, "plan", "Table III protocol: CEM planning, ATE/RPE/final errors")
     pl.add_argument("--batch-size", type=int, help="episodes per plan call")
     pl.add_argument("--max-samples", type=int, help=EVERY_SAMPLE)
     pl.add_argument("--figures", type=int, help="episodes drawn as figures")
-    add_out_arg(pl)
-    add_cem_args(pl, "benchmark")
-    O.add_launch_args(pl)
-    O.link_defaults(pl, "mwmjax.evaluate:eval_plan", _shown(PLAN_OPTIONS, "max_samples"))
-    pl.set_defaults(func=run_plan)
+    _finish(pl, run_plan, "mwmjax.evaluate:eval_plan", PLAN_OPTIONS, "max_samples", cem="benchmark")
 
-    rk = s.add_parser("rank", help="rank the true trajectory among seeded perturbations of it: how often it comes first")
-    add_model_args(rk)
-    add_data_args(rk)
+    rk = _program(s, "rank", "rank the true trajectory among seeded perturbations of it: how often it comes first")
     rk.add_argument("--num-candidates", type=int, help="N: the truth and N - 1 perturbations (chance is 1/N)")
     rk.add_argument("--perturb", type=O.numbers(3, "DX,DY,YAW"),
                     help="std of each perturbation's offset: dx,dy (normalised),yaw (rad)")
@@ -197,13 +204,9 @@ def register(sub):
     rk.add_argument("--sampler", type=O.sampler, help="diffusion sampler per predicted frame: ddim5, ddim25, ddpm250")
     rk.add_argument("--chunk", type=int, help="candidates per model call (0 = all)")
     rk.add_argument("--context", choices=CONTEXTS, help="rollout context: latents, or decode-clip-re-encode (NWM)")
-    add_out_arg(rk)
-    O.add_launch_args(rk)
-    O.link_defaults(rk, "mwmjax.evaluate:RankEvalConfig", _shown(RANK_OPTIONS, "max_samples"))
-    rk.set_defaults(func=run_rank)
+    _finish(rk, run_rank, "mwmjax.evaluate:RankEvalConfig", RANK_OPTIONS, "max_samples")
 
-    n = s.add_parser("nav", help="image-goal navigation in the built-in world, open and closed loop")
-    add_model_args(n)
+    n = _program(s, "nav", "image-goal navigation in the built-in world, open and closed loop", data=False)
     w = n.add_mutually_exclusive_group()
     w.add_argument("--synth-data", type=O.existing("dir", "synthesised dataset", "pass a folder `mwm data synth` wrote"),
                    help="a `mwm data synth` folder: navigate in the world it was recorded in (default: --world-seed)")
@@ -219,12 +222,8 @@ def register(sub):
     n.add_argument("--batch-size", type=int,
                    help="episodes per plan call; a run of several processes needs it, each process planning its own "
                         "batches (default: every episode in one call)")
-    add_out_arg(n)
-    add_cem_args(n, "robot")
-    O.add_launch_args(n)
-    O.link_defaults(n, "mwmjax.evaluate:NavConfig", _shown(NAV_OPTIONS, "batch_size"))
+    _finish(n, run_nav, "mwmjax.evaluate:NavConfig", NAV_OPTIONS, "batch_size", cem="robot")
     O.link_defaults(n, "mwmjax.sim.world:WorldConfig", {"world_size": "size"})
-    n.set_defaults(func=run_nav)
 
 
 def _done(results: dict, out: str, name: str) -> int:

@@ -51,22 +51,13 @@ def parse_grid(items: list[str]) -> dict[str, list[str]]:
 
 
 def run(args) -> int:
-    from mwmjax import distributed
-    from mwmjax.commands.train import flag_settings
-    from mwmjax.config import override
-    from mwmjax.errors import MWMError
+    from mwmjax.commands.train import process_field, stage_config
     from mwmjax.train import sweep
-    from mwmjax.train.config import load_config
 
-    cfg = load_config(args.config)
-    if cfg.stage not in (None, args.stage):
-        raise MWMError(f"{args.config} is a {cfg.stage!r} config; sweep it with `mwm sweep {cfg.stage}`")
-    cfg = override(cfg, *args.set, *flag_settings(args))
-    O.launch(args)
+    cfg = stage_config(args, "sweep")
     summary = sweep.run_sweep(args.stage, cfg, parse_grid(args.grid), args.seeds, args.out, resume=args.resume,
                               max_steps=args.steps, devices=args.devices, progress=not args.no_progress)
-    tag = {"process": distributed.process_index()} if distributed.process_count() > 1 else {}
     diverged = [r["name"] for r in summary["runs"] if "diverged" in r]
-    print(json.dumps({**tag, "runs": len(summary["runs"]), "groups": len(summary["groups"]), "compiles": summary["compiles"],
-                      "diverged": diverged, "sweep": f"{args.out}/sweep.json"}))
+    print(json.dumps({**process_field(), "runs": len(summary["runs"]), "groups": len(summary["groups"]),
+                      "compiles": summary["compiles"], "diverged": diverged, "sweep": f"{args.out}/sweep.json"}))
     return 0

@@ -50,21 +50,34 @@ def flag_settings(args) -> list[str]:
     return out + [f"log.{sink}=true" for sink in dict.fromkeys(args.log)]
 
 
-def run(args) -> int:
-    from mwmjax import distributed
+def stage_config(args, command: str):
+    """The run's config: --config with --set and the flags applied, refused if it is another
+    stage's (`mwm COMMAND STAGE` names the right one); then this process joins the run (--coordinator …)."""
     from mwmjax.config import override
     from mwmjax.errors import MWMError
-    from mwmjax.files import json_text
-    from mwmjax.train import loop
     from mwmjax.train.config import load_config
 
     cfg = load_config(args.config)
     if cfg.stage not in (None, args.stage):
-        raise MWMError(f"{args.config} is a {cfg.stage!r} config; run it with `mwm train {cfg.stage}`")
+        raise MWMError(f"{args.config} is a {cfg.stage!r} config; run it with `mwm {command} {cfg.stage}`")
     cfg = override(cfg, *args.set, *flag_settings(args))
     O.launch(args)
+    return cfg
+
+
+def process_field() -> dict:
+    """{"process": I} to start a command's summary line with in a run of several processes, else {}."""
+    from mwmjax import distributed
+
+    return {"process": distributed.process_index()} if distributed.process_count() > 1 else {}
+
+
+def run(args) -> int:
+    from mwmjax.files import json_text
+    from mwmjax.train import loop
+
+    cfg = stage_config(args, "train")
     out = loop.train(args.stage, cfg, args.out, resume=args.resume, max_steps=args.steps, progress=not args.no_progress)
-    tag = {"process": distributed.process_index()} if distributed.process_count() > 1 else {}
-    print(json_text({**tag, "step": out["step"], "model": out["model"], "compile_s": round(out["compile_s"], 2),
+    print(json_text({**process_field(), "step": out["step"], "model": out["model"], "compile_s": round(out["compile_s"], 2),
                      **{k: round(v, 6) for k, v in out["last"].items()}}))
     return 0

@@ -79,6 +79,26 @@ def _f32(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32)
 
 
+def _context_index(ds, spec: DatasetSpec, context_size: int, end_margin: int, stride: int, what: str, on_bad: str,
+                   skipped: list | None) -> np.ndarray:
+    """`build_index` for samples whose context reaches (context_size - 1) spacings back."""
+    begin = (context_size - 1) * spec.context_spacing
+    return build_index(ds, begin, end_margin, stride, on_bad, what, skipped)
+
+
+def _frames(ds, spec: DatasetSpec, context_size: int, i: int, t: int, times) -> tuple:
+    """Trajectory i's context frames at t (ctx, H, W, 3), its frames at `times` (T, H, W, 3),
+    read in one call, and its world poses (n, 3)."""
+    imgs = ds.frames(i, np.concatenate([context_times(t, context_size, spec.context_spacing), times]))
+    return imgs[:context_size], imgs[context_size:], ds.poses(i)
+
+
+def _normalized(spec: DatasetSpec, poses_to, pose_from) -> np.ndarray:
+    """Poses in the frame of `pose_from`, in spacing units, normalised to the spec's action bounds."""
+    act = relative_poses(poses_to, pose_from, spec.metric_waypoint_spacing)
+    return normalize_actions(act, spec.action_min, spec.action_max)
+
+
 @dataclass(frozen=True)
 class Stage1Samples:
     """Stage I (teacher-forced diffusion) samples, as NWM's TrainingDataset."""
@@ -100,8 +120,8 @@ class Stage1Samples:
 
     def index(self, ds, on_bad: str = "error", skipped: list | None = None) -> np.ndarray:
         """(M, 4) rows (traj, t, lo, hi): [lo, hi] is the goal-offset range at t."""
-        begin = (self.context_size - 1) * self.spec.context_spacing
-        rows = build_index(ds, begin, self.len_traj_pred, self.traj_stride, on_bad, "Stage I", skipped)
+        rows = _context_index(ds, self.spec, self.context_size, self.len_traj_pred, self.traj_stride, "Stage I",
+                              on_bad, skipped)
         n = np.array([ds.traj_len(i) for i in range(ds.num_trajectories)], np.int64)[rows[:, 0]]
         rows[:, 2] = np.maximum(self.min_goal_offset, -rows[:, 1])
         rows[:, 3] = np.minimum(self.max_goal_offset, n - 1 - rows[:, 1])
@@ -112,15 +132,11 @@ class Stage1Samples:
         i, t, lo, hi = (int(v) for v in row)
         offsets = rng.integers(lo, hi + 1, size=self.goals_per_obs)
         goal_t = t + offsets
-        ctx_t = context_times(t, self.context_size, self.spec.context_spacing)
-        imgs = ds.frames(i, np.concatenate([ctx_t, goal_t]))
-        poses = ds.poses(i)
-        act = relative_poses(poses[goal_t], poses[t], self.spec.metric_waypoint_spacing)
-        act = normalize_actions(act, self.spec.action_min, self.spec.action_max)
+        obs, goals, poses = _frames(ds, self.spec, self.context_size, i, t, goal_t)
         return {
-            "obs": imgs[: self.context_size],
-            "goals": imgs[self.context_size :],
-            "actions": _f32(act),
+            "obs": obs,
+            "goals": goals,
+            "actions": _f32(_normalized(self.spec, poses[goal_t], poses[t])),
             "rel_t": _f32(offsets / REL_T_SCALE),
         }
 
@@ -140,23 +156,19 @@ class RolloutSamples:
             raise MWMError(f"num_future must be >= 1, got {self.num_future}")
 
     def index(self, ds, on_bad: str = "error", skipped: list | None = None) -> np.ndarray:
-        begin = (self.context_size - 1) * self.spec.context_spacing
-        return build_index(ds, begin, self.num_future, self.traj_stride, on_bad, "rollout", skipped)
+        return _context_index(ds, self.spec, self.context_size, self.num_future, self.traj_stride, "rollout", on_bad,
+                              skipped)
 
     def sample(self, ds, row, rng: np.random.Generator | None = None) -> dict:
         """→ obs (ctx, H, W, 3), future (L, H, W, 3), deltas (L, 3), poses (1 + L, 3) world poses of
         the current and future frames, traj (), t ()."""
         i, t = int(row[0]), int(row[1])
         fut_t = t + 1 + np.arange(self.num_future, dtype=np.int64)
-        ctx_t = context_times(t, self.context_size, self.spec.context_spacing)
-        imgs = ds.frames(i, np.concatenate([ctx_t, fut_t]))
-        poses = ds.poses(i)
-        act = relative_poses(poses[fut_t], poses[t], self.spec.metric_waypoint_spacing)
-        act = normalize_actions(act, self.spec.action_min, self.spec.action_max)
+        obs, future, poses = _frames(ds, self.spec, self.context_size, i, t, fut_t)
         return {
-            "obs": imgs[: self.context_size],
-            "future": imgs[self.context_size :],
-            "deltas": _f32(get_delta(act)),
+            "obs": obs,
+            "future": future,
+            "deltas": _f32(get_delta(_normalized(self.spec, poses[fut_t], poses[t]))),
             "poses": np.asarray(poses[np.concatenate([[t], fut_t])], np.float64),
             "traj": np.int32(i),
             "t": np.int32(t),
@@ -179,24 +191,22 @@ class PlanningSamples:
             raise MWMError("goal_offset and len_traj_pred must be >= 1")
 
     def index(self, ds, on_bad: str = "error", skipped: list | None = None) -> np.ndarray:
-        begin = (self.context_size - 1) * self.spec.context_spacing
-        return build_index(ds, begin, max(self.len_traj_pred, self.goal_offset), self.traj_stride, on_bad, "planning", skipped)
+        return _context_index(ds, self.spec, self.context_size, max(self.len_traj_pred, self.goal_offset),
+                              self.traj_stride, "planning", on_bad, skipped)
 
     def sample(self, ds, row, rng: np.random.Generator | None = None) -> dict:
         """→ obs (ctx, H, W, 3), goal (H, W, 3), actions (L, 3), goal_pose (3,), traj (), t ().
         actions are the true future poses 1..L in the current frame, unnormalised (xy in
         spacing units), comparable with `get_action` of planned deltas."""
         i, t = int(row[0]), int(row[1])
-        ctx_t = context_times(t, self.context_size, self.spec.context_spacing)
         goal_t = t + self.goal_offset
-        imgs = ds.frames(i, np.concatenate([ctx_t, [goal_t]]))
-        poses = ds.poses(i)
+        obs, goal_img, poses = _frames(ds, self.spec, self.context_size, i, t, [goal_t])
         fut_t = t + 1 + np.arange(self.len_traj_pred, dtype=np.int64)
         act = relative_poses(poses[fut_t], poses[t], self.spec.metric_waypoint_spacing)
         goal = relative_poses(poses[goal_t][None], poses[t], self.spec.metric_waypoint_spacing)[0]
         return {
-            "obs": imgs[: self.context_size],
-            "goal": imgs[self.context_size],
+            "obs": obs,
+            "goal": goal_img[0],
             "actions": _f32(act),
             "goal_pose": _f32(goal),
             "traj": np.int32(i),
@@ -227,8 +237,7 @@ class AccSamples:
             raise MWMError(f"num_future ({self.num_future}) must be in [1, window={self.window}]")
 
     def index(self, ds, on_bad: str = "error", skipped: list | None = None) -> np.ndarray:
-        begin = (self.context_size - 1) * self.spec.context_spacing
-        return build_index(ds, begin, self.window, self.traj_stride, on_bad, "ACC", skipped)
+        return _context_index(ds, self.spec, self.context_size, self.window, self.traj_stride, "ACC", on_bad, skipped)
 
     def offsets(self, rng: np.random.Generator) -> np.ndarray:
         """(N,) sorted future offsets of one sample."""
@@ -241,18 +250,16 @@ class AccSamples:
         i, t = int(row[0]), int(row[1])
         offsets = self.offsets(rng)
         tgt_t = t + offsets
-        ctx_t = context_times(t, self.context_size, self.spec.context_spacing)
-        imgs = ds.frames(i, np.concatenate([ctx_t, tgt_t]))
-        poses = ds.poses(i)
-        sp, lo, hi = self.spec.metric_waypoint_spacing, self.spec.action_min, self.spec.action_max
+        obs, targets, poses = _frames(ds, self.spec, self.context_size, i, t, tgt_t)
         if self.actions == "relative":
+            sp, lo, hi = self.spec.metric_waypoint_spacing, self.spec.action_min, self.spec.action_max
             deltas = step_actions(poses[np.concatenate([[t], tgt_t])], sp, lo, hi)
         else:
-            deltas = get_delta(normalize_actions(relative_poses(poses[tgt_t], poses[t], sp), lo, hi))
+            deltas = get_delta(_normalized(self.spec, poses[tgt_t], poses[t]))
         gaps = np.diff(offsets, prepend=0)
         return {
-            "obs": imgs[: self.context_size],
-            "targets": imgs[self.context_size :],
+            "obs": obs,
+            "targets": targets,
             "deltas": _f32(deltas),
             "rel_t": _f32(gaps / REL_T_SCALE),
         }

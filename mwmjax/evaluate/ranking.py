@@ -24,15 +24,7 @@ from mwmjax import distributed, stats
 from mwmjax.data.actions import angle_difference, get_delta, normalize_data
 from mwmjax.data.samples import PlanningSamples
 from mwmjax.errors import MWMError
-from mwmjax.evaluate.common import (
-    encode_jit,
-    gather_lists,
-    markdown_table,
-    process_batches,
-    select_rows,
-    summary,
-    timed,
-)
+from mwmjax.evaluate import common as C
 from mwmjax.files import write_json, write_text
 from mwmjax.model import WorldModel
 from mwmjax.planning.rank import RankConfig, Ranker
@@ -88,15 +80,15 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
     spec = spec or getattr(ds, "spec", None) or wm.spec
     builder = PlanningSamples(spec, context_size=wm.cfg.context_size, goal_offset=cfg.len_traj, len_traj_pred=cfg.len_traj)
     skipped: list[str] = []
-    rows = select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
+    rows = C.select_rows(builder.index(ds, on_bad="skip", skipped=skipped), cfg.max_samples)
     if len(rows) < 1:
         raise MWMError(f"no planning samples of {cfg.len_traj} steps in this split (trajectories too short?)")
     scorer = as_scorer(scorer)
-    encode = encode_jit(wm)
+    encode = C.encode_jit(wm)
     key = jax.random.PRNGKey(cfg.seed)
     per = {k: [] for k in ("hit", "truth_rank", "truth_score", "others_mean_score", "truth_index")}
     ranker, mine = None, {"call_s": [], "compile_s": []}
-    for bi, batch, n in process_batches(ds, builder, rows, cfg.batch_size):  # this process's share
+    for bi, batch, n in C.process_batches(ds, builder, rows, cfg.batch_size):  # this process's share
         made = [perturbed_candidates(true_deltas(a, spec), cfg, tr, t)
                 for a, tr, t in zip(batch["actions"], batch["traj"], batch["t"])]
         cand = jnp.asarray(np.stack([c for c, _ in made]))
@@ -108,7 +100,7 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
             mine["compile_s"].append(ranker.compile_s)
         done = bi * cfg.batch_size  # the samples before this batch (every earlier batch is full)
         keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(done, done + cfg.batch_size))
-        r, dt = timed(ranker, wm, ctx, goal, cand, keys)
+        r, dt = C.timed(ranker, wm, ctx, goal, cand, keys)
         mine["call_s"].append(dt)
         s = np.asarray(r.scores)[:n]
         ts = s[np.arange(n), at[:n]]
@@ -119,13 +111,13 @@ def eval_rank(wm: WorldModel, ds, cfg: RankEvalConfig = RankEvalConfig(), *, sco
         per["others_mean_score"] += np.nanmean(others, axis=1).tolist()
         per["truth_index"] += at[:n].tolist()
         log(f"{distributed.tag()}rank eval: batch {bi + 1}/{-(-len(rows) // cfg.batch_size)}")
-    every = gather_lists(per | mine)  # every process's, in the order of the batches
+    every = C.gather_lists(per | mine)  # every process's, in the order of the batches
     per = {k: every[k] for k in per}
     chance = 1.0 / cfg.num_candidates
     results = {"protocol": "rank", "dataset": spec.name, "num_episodes": int(len(rows)), "skipped": skipped,
                "num_candidates": cfg.num_candidates, "perturb": list(cfg.perturb), "len_traj": cfg.len_traj,
                "seed": cfg.seed, "rank": {**dataclasses.asdict(cfg.rank), "sampler": cfg.rank.sampler.name},
-               "top1": summary(per["hit"]), "chance": chance, "mean_truth_rank": summary(per["truth_rank"]),
+               "top1": C.summary(per["hit"]), "chance": chance, "mean_truth_rank": C.summary(per["truth_rank"]),
                "per_episode": per, "claims": _claims(per, chance),
                "timing": {"compile_s": every["compile_s"][0], "ms_per_rank_call": 1000 * float(np.mean(every["call_s"])),
                           "episodes_per_call": cfg.batch_size}}
@@ -158,9 +150,9 @@ def rank_markdown(results: dict) -> str:
             f"Candidates: the true {results['len_traj']} steps and {results['num_candidates'] - 1} perturbations "
             f"(per-candidate offset std {results['perturb']} on normalised dx, dy and yaw, seed {results['seed']}); "
             f"scored by {r['sampler']}, {r['repeats']} repeat(s) ({r['aggregate']}).\n\n"
-            + markdown_table(["metric", "value", "chance", "n"], rows))
+            + C.markdown_table(["metric", "value", "chance", "n"], rows))
     if results["claims"]:
-        text += "\n" + markdown_table(["claim", "paired difference [95% CI]", "verdict"], [
+        text += "\n" + C.markdown_table(["claim", "paired difference [95% CI]", "verdict"], [
             [c["claim"], f"{c['diff']:+.4f} [{c['ci95'][0]:+.4f}, {c['ci95'][1]:+.4f}]", c["verdict"]]
             for c in results["claims"]])
     return text + (f"\nTime: compile {t['compile_s']:.2f} s, {t['ms_per_rank_call']:.1f} ms per rank call of "

@@ -14,18 +14,8 @@ from mwmjax.compilation import Program, abstract, compiled
 from mwmjax.diffusion import SamplerConfig
 from mwmjax.errors import MWMError
 from mwmjax.model import WorldModel
+from mwmjax.planning import rollout as R
 from mwmjax.planning.cem import CEMConfig
-from mwmjax.planning.rollout import (
-    CONTEXT_MODES,
-    action_bounds,
-    aggregate_repeats,
-    candidate_keys,
-    episode_inputs,
-    episode_keys,
-    plan_path,
-    prepare_goals,
-    score_rollouts,
-)
 from mwmjax.planning.scorers import as_scorer, default_scorer
 
 
@@ -47,8 +37,8 @@ class RankConfig:
             raise MWMError(f"rank repeats must be >= 1, got {self.repeats}")
         if self.aggregate not in ("best", "mean"):
             raise MWMError(f"rank aggregate must be 'best' or 'mean', got {self.aggregate!r}")
-        if self.context not in CONTEXT_MODES:
-            raise MWMError(f"rank context must be one of {CONTEXT_MODES}, got {self.context!r}")
+        if self.context not in R.CONTEXT_MODES:
+            raise MWMError(f"rank context must be one of {R.CONTEXT_MODES}, got {self.context!r}")
         if self.chunk < 0:
             raise MWMError(f"rank chunk must be >= 0, got {self.chunk}")
 
@@ -74,32 +64,32 @@ class RankResult(NamedTuple):
 def rank_core(wm: WorldModel, ctx, goal, keys, deltas, n_steps, scorer, cfg: RankConfig, goal_kind: str) -> RankResult:
     """The ranking, traceable: keys (E, R, N) rollout keys · deltas (E, N, L, 3) · n_steps (E, N)."""
     e, n, lt = deltas.shape[:3]
-    raw, lat = score_rollouts(wm, ctx, prepare_goals(wm, scorer, goal, goal_kind), deltas, n_steps, keys, scorer,
+    raw, lat = R.score_rollouts(wm, ctx, R.prepare_goals(wm, scorer, goal, goal_kind), deltas, n_steps, keys, scorer,
                               cfg.sampler, context=cfg.context, chunk=cfg.chunk, keep_latents=cfg.keep_latents)
-    scores = aggregate_repeats(raw, cfg.aggregate)
-    amin, amax = action_bounds(wm)
-    pos, yaw = plan_path(deltas.reshape(e * n, lt, 3), n_steps.reshape(e * n), amin, amax)
+    scores = R.aggregate_repeats(raw, cfg.aggregate)
+    amin, amax = R.action_bounds(wm)
+    pos, yaw = R.plan_path(deltas.reshape(e * n, lt, 3), n_steps.reshape(e * n), amin, amax)
     return RankResult(scores, raw, jnp.argmax(scores, axis=1), jnp.max(scores, axis=1), pos.reshape(e, n, lt, 2),
                       yaw.reshape(e, n), lat)
 
 
 rank_jit = jax.jit(rank_core, static_argnames=("cfg", "goal_kind"))
-_candidate_keys_jit = jax.jit(candidate_keys, static_argnums=(1, 2))
+_candidate_keys_jit = jax.jit(R.candidate_keys, static_argnums=(1, 2))
 
 
 def rank_keys(key, e: int, repeats: int, n: int):
-    """One key, (E,) episode keys (`candidate_keys` of each) or (E, R, N) rollout keys -> (E, R, N)."""
+    """One key, (E,) episode keys (`rollout.candidate_keys` of each) or (E, R, N) rollout keys -> (E, R, N)."""
     typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
     if key.ndim == (3 if typed else 4):
         if tuple(key.shape[:3]) != (e, repeats, n):
             raise MWMError(f"rank: rollout keys of shape {tuple(key.shape[:3])} for (E, R, N) = {(e, repeats, n)}")
         return key
-    return _candidate_keys_jit(episode_keys(key, e), repeats, n)
+    return _candidate_keys_jit(R.episode_keys(key, e), repeats, n)
 
 
 def rank_inputs(ctx_latents, goal, candidates, goal_kind: str, n_steps=None):
     """The host side of a rank call: -> (context latents, goals, candidates (E, N, L, 3), n_steps (E, N))."""
-    ctx_latents, goal = episode_inputs(ctx_latents, goal, goal_kind)
+    ctx_latents, goal = R.episode_inputs(ctx_latents, goal, goal_kind)
     candidates = jnp.asarray(candidates, jnp.float32)
     e = ctx_latents.shape[0]
     if candidates.ndim != 4 or candidates.shape[0] != e or candidates.shape[-1] != 3:
@@ -116,7 +106,7 @@ def rank_inputs(ctx_latents, goal, candidates, goal_kind: str, n_steps=None):
 def rank(wm: WorldModel, ctx_latents, goal, candidates, key, cfg: RankConfig = RankConfig(), scorer=None, *,
          goal_kind: str = "image", n_steps=None) -> RankResult:
     """Score given candidate action sequences of E episodes and pick the best, one compiled graph
-    sharing the CEM's rollout and scorers (`score_rollouts`).
+    sharing the CEM's rollout and scorers (`R.score_rollouts`).
 
     ctx_latents (E, ctx, h, w, c) · goal as for `cem_plan` · candidates (E, N, L, 3) normalised
     per-step actions (the CEM's `deltas`; e.g. a policy's proposals) · key: one key, (E,) episode
