@@ -1,5 +1,7 @@
 """Diffusion maths against NWM's create_diffusion (diffusion_nwm.npz) and its laws."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -393,3 +395,28 @@ def test_bad_sampler_texts_are_named():
             SamplerConfig.parse(bad)
     with pytest.raises(MWMError, match="spacing"):
         SamplerConfig("ddim", 5, spacing="leading")
+
+
+def test_a_sampler_keeps_and_schedules_the_steps_of_a_process_of_any_length():
+    """kept / schedule follow `num_steps`, for both spacings (every caller passes 1000)."""
+    from mwmjax.diffusion import SamplerConfig
+
+    assert SamplerConfig("ddim", 5).kept(500) == D.kept_steps("5", 500) == [0, 125, 250, 374, 499]
+    assert SamplerConfig("ddim", 2, spacing="trailing").kept(100) == D.trailing_steps(2, 100) == [49, 99]
+    s = SamplerConfig("ddim", 2, spacing="trailing").schedule(100)
+    np.testing.assert_allclose(s.alphas_cumprod, np.cumprod(1 - D.linear_betas(100))[[49, 99]], rtol=1e-6)
+
+
+def test_sampler_texts_read_through_spaces_case_and_one_eta():
+    from mwmjax.diffusion import SamplerConfig
+
+    assert SamplerConfig.parse(" DDIM 25 ") == SamplerConfig("ddim", 25)
+    assert SamplerConfig.parse("ddim 10 : 0.5") == SamplerConfig("ddim", 10, 0.5)
+    # everything after the first ':' is η: a second one makes it no number, whatever precedes it
+    with pytest.raises(MWMError, match="η after ':' must be a number"):
+        SamplerConfig.parse("ddim10:0.5:0.2")
+
+
+def test_refused_kept_steps_are_shown_by_their_first_and_last_three():
+    with pytest.raises(ValueError, match=re.escape("got [0, 1, 2]...[998, 999, 1000]")):
+        D.schedule_arrays(list(range(1001)))
