@@ -4,6 +4,7 @@
     python experiments/mutation.py cem "mwmjax.planning.cem.x_plan_deltas__*"   # only these mutants
     python experiments/mutation.py cem --results           # the tally and the survivors of the last run
     python experiments/mutation.py cem --recheck           # each survivor against the tests as they are now
+    python experiments/mutation.py stage1 "*init_state*" --recheck --tests tests/test_guard.py -k stage1   # other tests
 
 A target runs in its own folder, mutation/TARGET/ (git ignores it): a pyproject.toml made of the
 repository's [tool.mutmut] and [tool.pytest.ini_options] plus the target's file and test
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import collections
 import concurrent.futures
+import fnmatch
 import json
 import os
 import shutil
@@ -106,10 +108,15 @@ def apply_edit(text: str, old: str, new: str, indent: str = "") -> str:
     return "\n".join(lines)
 
 
-def recheck(folder: Path, target: dict, env: dict, workers: int = 2) -> dict:
-    """Apply each survivor of the last run to a fresh copy of the package and run the target's
-    tests as they are now (mutmut itself would not use tests added since its run): {name: status}."""
-    survivors = [name for name, status in results(folder, env).items() if status == "survived"]
+def recheck(folder: Path, target: dict, env: dict, workers: int = 2, tests: list[str] | None = None,
+            only: list[str] | None = None) -> dict:
+    """Apply each survivor of the last run (those matching the globs `only`, if given) to a fresh
+    copy of the package and run the target's tests as they are now (mutmut itself would not use
+    tests added since its run), or the pytest arguments `tests` instead (for default-suite tests
+    outside the target's fast selection): {name: status}."""
+    survivors = [name for name, status in results(folder, env).items() if status == "survived"
+                 and (not only or any(fnmatch.fnmatchcase(name, g) for g in only))]
+    tests = target["tests"] if tests is None else tests
 
     def one(name):
         try:
@@ -122,7 +129,7 @@ def recheck(folder: Path, target: dict, env: dict, workers: int = 2) -> dict:
                 method = "ǁ" in name  # mutmut names a method's mutant xǁClassǁmethod__mutmut_N
                 src.write_text(apply_edit(src.read_text(), old, new, "    " if method else ""))
                 r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:randomly", "-p", "no:cacheprovider",
-                                    *target["tests"]], cwd=work, env={**env, "PYTHONPATH": work}, capture_output=True, text=True)
+                                    *tests], cwd=work, env={**env, "PYTHONPATH": work}, capture_output=True, text=True)
             return name, "killed" if r.returncode else "survived"
         except ValueError as e:
             return name, f"not rechecked: {e}"
@@ -143,7 +150,10 @@ def main(argv=None) -> int:
     ap.add_argument("mutants", nargs="*", help="mutant-name globs (default: the target's `functions`, else all)")
     ap.add_argument("--results", action="store_true", help="only print the tally of the last run")
     ap.add_argument("--recheck", action="store_true",
-                    help="apply each survivor of the last run to a copy of the package and run the current tests")
+                    help="apply each survivor of the last run (those the mutant globs match, if given) to a copy of "
+                         "the package and run the current tests")
+    ap.add_argument("--tests", nargs=argparse.REMAINDER,
+                    help="with --recheck, last: pytest arguments run instead of the target's tests")
     a = ap.parse_args(argv)
     folder, target = prepare(a.target)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # the mutated copy must be what tests import
@@ -152,7 +162,7 @@ def main(argv=None) -> int:
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(folder / "jax-cache"))
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
     if a.recheck:
-        recheck(folder, target, env)
+        recheck(folder, target, env, tests=a.tests, only=a.mutants)
         return 0
     if not a.results:
         rc = subprocess.run(["mutmut", "run", *(a.mutants or target.get("functions", []))], cwd=folder, env=env).returncode
