@@ -315,6 +315,9 @@ def test_two_digit_horizons_are_named_whole():
     hs = ("1s", "4s", "16s")
     lp = {name: {h: _vals(0.5) for h in hs} for name in (B5, B25, M5, COPY)}
     got = [c["claim"] for c in claims(_rows(lp))]
+    for name in (B25, M5):
+        for metric in ("LPIPS", "PSNR"):
+            assert f"{name} predicts better than copying the last frame at 16 s ({metric})" in got
     assert got[-4:] == [
         "the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 16 s (LPIPS)",
         "post-training improves 16-s rollout LPIPS at 5 DDIM steps",
@@ -323,12 +326,42 @@ def test_two_digit_horizons_are_named_whole():
     ]
 
 
-def test_a_horizon_a_compared_row_lacks_gives_no_claim():
+@pytest.mark.parametrize("lacking", [B5, B25, M5, COPY])
+def test_a_horizon_a_compared_row_lacks_gives_no_claim(lacking):
+    """Each comparison is made at the horizons all its rows have: a row without 2 s takes the
+    2-s claims it is part of away (not a KeyError), and leaves the others."""
     lp = {name: {h: _vals(0.5) for h in ("1s", "2s")} for name in (B5, B25, M5, COPY)}
     rows = _rows(lp)
-    del rows[B5]["lpips_values"]["2s"]
-    few = [c["claim"] for c in claims(rows) if "few-step" in c["claim"]]
-    assert few == ["the few-step gap: Stage I is better with 25 DDIM steps than with 5 at 1 s (LPIPS)"]
+    del rows[lacking]["lpips_values"]["2s"]
+    got = [c["claim"] for c in claims(rows)]
+    at2 = [c for c in got if " 2 s " in c or "2-s" in c]
+    copy2 = [c for c in at2 if "copying" in c]
+    few2 = [c for c in at2 if "copying" not in c]
+    uses_copy = {COPY: (B25, M5), B25: (B25,), M5: (M5,), B5: ()}[lacking]
+    assert sorted({c.split(" predicts")[0] for c in copy2}) == sorted({B25, M5} - set(uses_copy))
+    assert len(few2) == (0 if lacking in (B5, B25, M5) else 4)
+    assert len([c for c in got if " 1 s " in c or "1-s" in c]) == 4 + 4  # every 1-s claim stays
+
+
+def test_the_ate_claim_needs_both_rows_ate():
+    ate = {M5: {"ate_values": _vals(1.0)}, B5: {"ate_values": _vals(1.5)}}
+    assert [c["claim"] for c in claims(_rows({B25: {"1s": _vals(0.5)}}, nav=ate)) if "ATE" in c["claim"]] == [
+        "5-step MWM plans closer to the true path than Stage I DDIM 5 (ATE)"]
+    for drop in (M5, B5):
+        partial = {k: v for k, v in ate.items() if k != drop}
+        assert not [c for c in claims(_rows({B25: {"1s": _vals(0.5)}}, nav=partial)) if "ATE" in c["claim"]]
+
+
+def test_no_worse_p_and_side_are_measured_from_the_margin():
+    """p tests mean(a − b) = margin, in float64 whatever a's dtype; side says whether the mean
+    difference lies below the margin (the claim's side), even when it is above 0."""
+    b = np.full(N, 0.5)
+    a = np.asarray(b + 0.004 + 0.002 * PATTERN, np.float32)  # mean difference 0.004: above 0, below the margin
+    d = decide(a, b, kind="no worse", margin=NONINFERIORITY_MARGIN)
+    want = stats.t_test_p(stats.paired_ci(np.asarray(a, np.float64) - NONINFERIORITY_MARGIN, b))
+    assert d["p"] == want and d["p"] < 0.05 and d["side"] == 1
+    at_margin = decide(b + NONINFERIORITY_MARGIN + 0.002 * PATTERN, b, kind="no worse", margin=NONINFERIORITY_MARGIN)
+    assert at_margin["p"] == pytest.approx(1.0)  # the mean difference is the margin (to rounding)
 
 
 def test_speed_planning_and_success_claims_need_both_rows():

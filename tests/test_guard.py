@@ -106,10 +106,11 @@ def test_guard_starts_a_record_for_a_state_saved_without_one():
     assert _record(out) == {"steps": 1, "skipped": 0, "first": -1, "what": 0}
 
 
-def test_every_trainer_refuses_an_unknown_mode():
-    for make in (lambda: stage1.Stage1Config(on_nonfinite="ignore"), lambda: acc.ACCConfig(on_nonfinite="ignore"),
-                 lambda: TV.VAETrainConfig(on_nonfinite="ignore")):
-        with pytest.raises(ValueError, match="on_nonfinite must be one of"):
+def test_every_trainer_refuses_an_unknown_mode_naming_its_config_section():
+    for section, make in (("train", lambda: stage1.Stage1Config(on_nonfinite="ignore")),
+                          ("acc", lambda: acc.ACCConfig(on_nonfinite="ignore")),
+                          ("vae", lambda: TV.VAETrainConfig(on_nonfinite="ignore"))):
+        with pytest.raises(ValueError, match=rf"^{section}\.on_nonfinite must be one of"):
             make()
 
 
@@ -129,13 +130,21 @@ def test_stage1_step_keeps_the_state_on_a_nan_batch():
     batch = {"obs": rng.uniform(-1, 1, (2, 2, 8, 8, 3)).astype(np.float32),
              "goals": rng.uniform(-1, 1, (2, 1, 8, 8, 3)).astype(np.float32),
              "actions": rng.normal(size=(2, 1, 3)).astype(np.float32), "rel_t": np.full((2, 1), 1 / 128, np.float32)}
+    assert _record(state) == {"steps": 0, "skipped": 0, "first": -1, "what": 0}  # the record from the start
     good, _ = step(state, batch, jax.random.PRNGKey(1), tok_params)
+    # the same tree out as in: the compiled step's second call reuses its program
+    assert jax.tree_util.tree_structure(good) == jax.tree_util.tree_structure(state)
     assert not _leaves_equal(good["params"], state["params"]) and _record(good)["first"] == -1
     poisoned = dict(batch, goals=np.full_like(batch["goals"], np.nan))
     kept, m = step(good, poisoned, jax.random.PRNGKey(2), tok_params)
     assert not np.isfinite(float(m["loss"]))
-    assert _leaves_equal({k: kept[k] for k in ("params", "ema", "opt")}, {k: good[k] for k in ("params", "ema", "opt")})
+    trained = ("params", "ema", "opt")
+    assert _leaves_equal({k: kept[k] for k in trained}, {k: good[k] for k in trained})
     assert _record(kept) == {"steps": 2, "skipped": 1, "first": 2, "what": 7}
+    # "stop" (the config's default) keeps the state for every later step, finite or not
+    after, _ = step(kept, batch, jax.random.PRNGKey(3), tok_params)
+    assert _leaves_equal({k: after[k] for k in trained}, {k: good[k] for k in trained})
+    assert _record(after) == {"steps": 3, "skipped": 2, "first": 2, "what": 7}
 
 
 def test_acc_step_keeps_the_adapters_on_a_nan_batch():

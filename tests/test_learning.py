@@ -211,6 +211,51 @@ def test_stage1_step_encodes_images_with_its_weights_and_encode_key(monkeypatch)
     assert jax.tree_util.tree_structure(seen[1][0]) == jax.tree_util.tree_structure(weights)  # traced, the same tree
 
 
+def test_stage1_step_trains_the_process_of_its_num_diffusion_steps(monkeypatch):
+    """train.num_diffusion_steps sets the process the loss draws from (every step of it kept). Run
+    eagerly with a free loss that records its schedule."""
+    seen = []
+    monkeypatch.setattr(stage1, "loss_fn", lambda params, m, schedule, *a: seen.append(schedule) or (jnp.sum(params["w"]), {}))
+    mc = cdit.CDiTConfig(input_size=4, in_channels=3, hidden_size=32, depth=1, num_heads=2, context_size=1)
+    batch = {"obs": jnp.zeros((1, 1, 4, 4, 3)), "goals": jnp.zeros((1, 1, 4, 4, 3)), "actions": jnp.zeros((1, 1, 3)),
+             "rel_t": jnp.zeros((1, 1))}
+    setup = stage1.Stage1Setup(mc, pixel_tokenizer(), dataclasses.replace(S1, num_diffusion_steps=100))
+    stage1.train_step(stage1.init_state({"w": jnp.ones((2,))}), batch, jax.random.PRNGKey(0), None, setup)
+    (s,) = seen
+    assert s.num_steps == 100
+    np.testing.assert_allclose(s.alphas_cumprod, np.cumprod(1 - stage1.D.linear_betas(100)), rtol=1e-6)
+
+
+def test_stage1_context_noise_reaches_the_model_as_the_level_drawn(monkeypatch):
+    """With train.context_noise_max > 0 the step noises the context with `noise_context` (from
+    the loss key's second half) and hands the loss that noised context and its level, which the
+    loss passes to the model at every call. Run eagerly with the model recorded."""
+    seen = []
+
+    def model(params, cfg, x, t, y, x_cond, rel_t, ctx_noise=None):
+        seen.append((x_cond, ctx_noise))
+        return jnp.zeros(x.shape[:-1] + (2 * x.shape[-1],), x.dtype)
+
+    monkeypatch.setattr(stage1.cdit, "apply", model)
+    mc = cdit.CDiTConfig(input_size=4, in_channels=3, hidden_size=32, depth=1, num_heads=2, context_size=1,
+                         context_noise=True)
+    rng = np.random.default_rng(0)
+    batch = {"obs": jnp.asarray(rng.uniform(-1, 1, (2, 1, 4, 4, 3)), jnp.float32),
+             "goals": jnp.asarray(rng.uniform(-1, 1, (2, 1, 4, 4, 3)), jnp.float32),
+             "actions": jnp.zeros((2, 1, 3)), "rel_t": jnp.zeros((2, 1))}
+    key = jax.random.PRNGKey(3)
+    setup = stage1.Stage1Setup(mc, pixel_tokenizer(), dataclasses.replace(S1, context_noise_max=0.5))
+    stage1.train_step(stage1.init_state({"w": jnp.ones((2,))}), batch, key, None, setup)
+    kenc, kloss = jax.random.split(key)
+    ctx, goals = stage1.encode_batch(batch, None, pixel_tokenizer(), kenc)
+    x_cond = stage1.flatten_goals(ctx, goals, batch["actions"], batch["rel_t"])[0]
+    want_x, want_level = stage1.noise_context(jax.random.split(kloss)[1], x_cond, 0.5)
+    assert seen and float(jnp.min(want_level)) > 0
+    for got_x, got_level in seen:
+        np.testing.assert_array_equal(got_level, want_level)
+        np.testing.assert_array_equal(got_x, want_x)
+
+
 def test_stage1_loss_draws_every_diffusion_step_uniformly(monkeypatch):
     """t ~ U{0, …, K−1} per row, t = 0 (the decoder-likelihood term) and K−1 included."""
     seen, training_losses = [], stage1.D.training_losses
