@@ -501,20 +501,31 @@ def test_cem_context_mode_reaches_the_rollouts(wm, ctx, branch_goal, best_and_me
     assert not np.allclose(np.asarray(pix.latents), np.asarray(best.latents), atol=1e-3)
 
 
-def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged):
+# action bounds other than the built-in world's (its dx range is not its dy range either way)
+OTHER_BOUNDS = ((-1.0, -3.0), (2.0, 1.5))
+
+
+@pytest.mark.parametrize("bounds", ["model", pytest.param("other", marks=pytest.mark.long)])
+def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged, bounds):
     """refit="nwm" with n < L active steps refits to the elites' deltas at step n − 1 (the last
-    active one; the steps after it are zero), yaw = heading + sample·π."""
+    active one; the steps after it are zero), yaw = heading + sample·π; the candidates' deltas,
+    the plan and its path use the model's action bounds (also with bounds of another dataset)."""
+    if bounds == "other":
+        wm = wm.replace(spec=dataclasses.replace(wm.spec, action_min=OTHER_BOUNDS[0], action_max=OTHER_BOUNDS[1]))
     cfg = dataclasses.replace(CONVERGE, chunk=5, refit="nwm")  # the chunking test's compilation
     n = np.array([2, 3])
     r = cem_plan(wm, ctx, TARGET, jax.random.PRNGKey(4), cfg, PoseScorer(yaw_weight=1.0), n_steps=jnp.asarray(n))
     samples = np.asarray(r.samples)
-    d = np.asarray(plan_deltas(samples.reshape(-1, 3), 4, np.repeat(n, 48))).reshape(2, 48, 4, 3)
+    d = np.asarray(plan_deltas(samples.reshape(-1, 3), 4, np.repeat(n, 48), *action_bounds(wm))).reshape(2, 48, 4, 3)
     last = d[np.arange(2), :, n - 1]  # (E, S, 3)
     elite = np.take_along_axis(last, np.asarray(r.elite)[..., None], axis=1)
     np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
     assert np.all(np.abs(np.asarray(r.mu[:, :2])) > 1e-3)  # not the zero deltas after the horizon
     assert np.all(np.asarray(r.deltas)[0, 2:] == 0) and np.all(np.asarray(r.deltas)[1, 3:] == 0)
+    chosen = r.mu if cfg.select == "mean" else r.best_sample
+    np.testing.assert_allclose(np.asarray(r.deltas), np.asarray(plan_deltas(chosen, 4, jnp.asarray(n), *action_bounds(wm))),
+                               rtol=1e-6, atol=1e-6)
     held, _ = plan_path(r.deltas, jnp.asarray(n), *action_bounds(wm))  # the plan's path stops at step n − 1
     np.testing.assert_allclose(np.asarray(r.positions), np.asarray(held), rtol=1e-6, atol=1e-6)
     assert np.all(np.asarray(r.positions)[0, 2:] == np.asarray(r.positions)[0, 1])
@@ -522,6 +533,17 @@ def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged):
     pos, yaw = plan_path(jnp.asarray(d.reshape(-1, 4, 3)), jnp.asarray(np.repeat(n, 48)), *action_bounds(wm))
     want = PoseScorer(yaw_weight=1.0)(None, None, pos, yaw, jnp.asarray(np.repeat(TARGET, 48, axis=0)))
     np.testing.assert_allclose(np.asarray(r.scores), np.asarray(want).reshape(2, 48), rtol=1e-5, atol=1e-5)
+
+
+def test_plan_deltas_use_the_action_bounds_given():
+    """The yaw of a step is the heading of its unnormalised (dx, dy), so it depends on the bounds:
+    plan_deltas passes the ones given to cem_deltas, at the full and at a shorter horizon."""
+    samples = jnp.asarray([[0.5, 0.3, 0.1], [-0.2, 0.6, -0.3]], jnp.float32)
+    want = np.asarray(A.cem_deltas(samples, 4, *OTHER_BOUNDS))
+    assert not np.allclose(want, np.asarray(A.cem_deltas(samples, 4)))  # the bounds matter here
+    np.testing.assert_allclose(np.asarray(plan_deltas(samples, 4, None, *OTHER_BOUNDS)), want, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(plan_deltas(samples, 4, jnp.asarray([4, 4]), *OTHER_BOUNDS)), want,
+                               rtol=1e-6, atol=1e-7)
 
 
 def test_candidate_keys_follow_their_documented_derivation():
