@@ -522,6 +522,8 @@ def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged, bounds):
     np.testing.assert_allclose(np.asarray(r.mu), elite.mean(1), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(r.std), elite.std(1, ddof=1), rtol=1e-4, atol=1e-6)
     assert np.all(np.abs(np.asarray(r.mu[:, :2])) > 1e-3)  # not the zero deltas after the horizon
+    # the last active step carries the candidates' final-yaw term, so the yaw is still searched
+    assert np.all(np.asarray(r.std[:, 2]) > 1e-3)
     assert np.all(np.asarray(r.deltas)[0, 2:] == 0) and np.all(np.asarray(r.deltas)[1, 3:] == 0)
     chosen = r.mu if cfg.select == "mean" else r.best_sample
     np.testing.assert_allclose(np.asarray(r.deltas), np.asarray(plan_deltas(chosen, 4, jnp.asarray(n), *action_bounds(wm))),
