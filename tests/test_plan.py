@@ -537,15 +537,23 @@ def test_cem_nwm_refit_at_a_shortened_horizon(wm, ctx, converged, bounds):
     np.testing.assert_allclose(np.asarray(r.scores), np.asarray(want).reshape(2, 48), rtol=1e-5, atol=1e-5)
 
 
-def test_plan_deltas_use_the_action_bounds_given():
+def test_plan_deltas_and_path_use_the_action_bounds_given():
     """The yaw of a step is the heading of its unnormalised (dx, dy), so it depends on the bounds:
-    plan_deltas passes the ones given to cem_deltas, at the full and at a shorter horizon."""
+    plan_deltas passes the ones given to cem_deltas, at the full and at a shorter horizon, and
+    plan_path to get_action."""
     samples = jnp.asarray([[0.5, 0.3, 0.1], [-0.2, 0.6, -0.3]], jnp.float32)
     want = np.asarray(A.cem_deltas(samples, 4, *OTHER_BOUNDS))
     assert not np.allclose(want, np.asarray(A.cem_deltas(samples, 4)))  # the bounds matter here
     np.testing.assert_allclose(np.asarray(plan_deltas(samples, 4, None, *OTHER_BOUNDS)), want, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(plan_deltas(samples, 4, jnp.asarray([4, 4]), *OTHER_BOUNDS)), want,
                                rtol=1e-6, atol=1e-7)
+    # plan_path unnormalises the positions with them too
+    pos, yaw = A.get_action(want, *OTHER_BOUNDS)
+    assert not np.allclose(np.asarray(pos), np.asarray(A.get_action(want)[0]))
+    for n in (None, jnp.asarray([4, 4])):
+        got_pos, got_yaw = plan_path(jnp.asarray(want), n, *OTHER_BOUNDS)
+        np.testing.assert_allclose(np.asarray(got_pos), np.asarray(pos), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(got_yaw), np.asarray(yaw), rtol=1e-6, atol=1e-7)
 
 
 def test_candidate_keys_follow_their_documented_derivation():
