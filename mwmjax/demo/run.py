@@ -228,10 +228,9 @@ def cached_row(key: dict, path: Path, evaluate, log=print) -> tuple[dict, str]:
             log(f"demo: reusing {path} (evaluated {saved['evaluated']})")
             return saved["row"], saved["evaluated"]
         log(f"demo: {path} was evaluated with other settings or another model; evaluating again")
-    row = evaluate()
-    when = _utc_now()
+    row, when = jsonable(evaluate()), _utc_now()  # plain JSON values, as a reused row comes back
     write_json(path, {"key": key, "evaluated": when, "row": row})
-    return jsonable(row), when
+    return row, when
 
 
 def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st: DemoSettings, out: Path,
@@ -256,10 +255,15 @@ def evaluate_row(wm: WorldModel, sampler: SamplerConfig, test_ds, world, lp, st:
     return row_of(ro, pl, nv)
 
 
+def _model_run(ro: dict) -> dict:
+    """The model's run of an eval_rollout result with one sampler (the others are its baselines)."""
+    return next(r for r in ro["runs"].values() if r["mode"] != "baseline")
+
+
 def row_of(ro: dict, pl: dict | None = None, nv: dict | None = None) -> dict:
     """A demo row from its evaluations' results (eval_rollout's, eval_plan's and eval_nav's, as
     they also write them to rollout.json, plan.json and nav.json)."""
-    run = next(r for r in ro["runs"].values() if r["mode"] != "baseline")
+    run = _model_run(ro)
     row = _rollout_row(run)
     row.update(ms_per_rollout=run["ms_per_rollout"], rollout=ro)
     if pl is not None:
@@ -305,7 +309,7 @@ def _scored(wms: list[WorldModel], names: list[str], test_ds, lp, st: DemoSettin
     """{horizon: LPIPS} of each model's rollouts at DDIM 5, all on the same held-out rollouts."""
     results = E.eval_rollout(wms, test_ds, _rollout_config(st, SamplerConfig("ddim", 5)), lpips=lp, names=names,
                              out_dir=out, log=log)
-    return [_rollout_row(next(r for r in res["runs"].values() if r["mode"] != "baseline"))["lpips"] for res in results]
+    return [_rollout_row(_model_run(res))["lpips"] for res in results]
 
 
 def _ablations(base: WorldModel, base_file: Path, acc_cfg: RunConfig, test_ds, lp, st: DemoSettings, out: Path,

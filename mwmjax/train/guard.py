@@ -58,9 +58,9 @@ def apply(old: dict, new: dict, loss, grad_norm, updated, mode: str) -> dict:
     bad = what > 0
     frozen = g["first"] >= 0 if mode == "stop" else jnp.zeros((), bool)
     keep = ~bad & ~frozen
-    # one conditional, not a select per leaf: predicated on the new values' finiteness, the
-    # selects made XLA's CPU compiler take 5x as long on a small VAE's step (55 s against 12 s,
-    # level 1); under vmap (a sweep) the conditional becomes those selects again
+    # one conditional, not a select per leaf: selects predicated on the new values' finiteness
+    # make XLA's CPU compiler several times slower on a training step (docs/benchmarks.md); under
+    # vmap (a sweep) the conditional becomes those selects again
     body = jax.lax.cond(keep, lambda: new, lambda: {k: old[k] for k in new})
     steps = g["steps"] + 1
     first_bad = bad & (g["first"] < 0)
